@@ -1,0 +1,91 @@
+"""The planner's typed configuration, with the paper's Table 1 defaults (Drones 2026, 10, 177).
+
+The paper publishes no cost weights; ours are chosen so the reference scenarios finish no slower
+than the paper's and are documented in docs/REPRODUCTION.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import msgspec
+from scipy.special import erfinv
+
+
+class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    # Model and horizon.
+    h: float = 0.2  # planning step (s)
+    K: int = 15  # horizon length (steps)
+    # Safety geometry.
+    r_phy: float = 0.1  # physical radius (m)
+    r_min: float = 0.2  # deterministic separation, 2 r_phy (m)
+    sigma: float = 0.03  # localisation standard deviation (m)
+    delta: float = 0.0027  # collision probability threshold
+    # None derives r'_min = r_min + 2 eps from sigma and delta; the paper sets 0.4 m directly.
+    r_min_prime: float | None = 0.4
+    theta_z: float = 2.0  # vertical scaling of the collision ellipsoid
+    # Kinematic limits, with diagonal weighting Theta_v, Theta_u.
+    v_max: float = 1.0
+    a_max: float = 2.0
+    theta_v: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    theta_u: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # "box": per-axis |.| <= limit; "polytope": a polytope inscribed in the norm ball.
+    limit_shape: Literal["box", "polytope"] = "box"
+    polytope_facets: int = 8  # facets around z for the polytope approximation
+    # Cost weights (stage, terminal, effort, input variation).
+    w_stage: float = 1.0
+    w_terminal: float = 10.0
+    w_u: float = 0.05
+    w_d: float = 0.5
+    # Collision constraint activation: the paper's risk rule or the always-on BVC baseline.
+    activation: Literal["risk", "always"] = "risk"
+    activation_margin: float = 0.0  # added to r'_min in the activation test (0 = the paper)
+    comm_range: float = 5.0  # neighbours farther than this are ignored (m)
+    max_neighbours: int = 12  # collision rows allocated once for this many neighbours
+    # Solver.
+    solver: Literal["osqp", "daqp"] = "osqp"
+    time_budget_ms: float = 100.0  # over budget the ladder falls to its last rung
+    osqp_eps_abs: float = 1e-4
+    osqp_eps_rel: float = 1e-4
+    osqp_max_iter: int = 4000
+    slack_weight: float = 1e4  # penalty on slack of collision and tube rows (rung 2)
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.h > 0, "h must be > 0"),
+            (self.K >= 2, "K must be >= 2"),
+            (self.r_phy > 0 and self.r_min > 0, "r_phy and r_min must be > 0"),
+            (0 < self.delta < 1, "delta must be in (0, 1)"),
+            (self.sigma >= 0, "sigma must be >= 0"),
+            (self.r_min_prime is None or self.r_min_prime > 0, "r_min_prime must be > 0"),
+            (self.theta_z > 0, "theta_z must be > 0"),
+            (self.v_max > 0 and self.a_max > 0, "v_max and a_max must be > 0"),
+            (min(self.theta_v) > 0 and min(self.theta_u) > 0, "theta_v, theta_u must be > 0"),
+            (self.polytope_facets >= 4, "polytope_facets must be >= 4"),
+            (min(self.w_stage, self.w_terminal, self.w_u, self.w_d) >= 0, "weights >= 0"),
+            (self.activation_margin >= 0, "activation_margin must be >= 0"),
+            (self.comm_range > 0, "comm_range must be > 0"),
+            (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
+            (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @property
+    def eps(self) -> float:
+        """Uncertainty margin eps = sqrt(2) sigma erfinv(1 - delta) (3 sigma at delta = 0.0027)."""
+        return math.sqrt(2.0) * self.sigma * float(erfinv(1.0 - self.delta))
+
+    @property
+    def r_safe(self) -> float:
+        """r'_min: the separation the planner enforces (set directly, or r_min + 2 eps)."""
+        if self.r_min_prime is not None:
+            return self.r_min_prime
+        return self.r_min + 2.0 * self.eps
+
+    @property
+    def braking_feasible(self) -> bool:
+        """The paper's recursive-feasibility condition K > v_max / (a_max h)."""
+        return self.K > self.v_max / (self.a_max * self.h)

@@ -1,0 +1,49 @@
+"""Geometry shared by the tube service (which builds it) and the planner (which uses it).
+
+Kept as plain numpy-backed dataclasses so the pure cores can exchange them without a bus; the wire
+message of the runtime is converted to and from these at the process boundary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class HullConstraint:
+    """An agent's local convex region of the tube: {p : A p_xy <= b, z_min <= p_z <= z_max}.
+
+    `A` rows are outward unit normals in x-y, so `b - A p_xy` is the clearance to each face.
+    `subgoal` is where the agent's cost pulls it (on the tube centreline ahead, in its lane).
+    `outside` says the agent was outside the effective tube when the hull was built: the hull is
+    then the nearest valid region and the planner softens its tube rows instead of failing.
+    `blocked` says the tube ahead is blocked by an obstacle that no deformation can clear: the agent
+    should hold before it (its sub-goal is already placed before the blocked section).
+    """
+
+    A: np.ndarray  # (M, 2) outward unit normals
+    b: np.ndarray  # (M,)
+    z_min: float
+    z_max: float
+    subgoal: np.ndarray  # (3,)
+    tube_version: int = 0
+    outside: bool = False
+    blocked: bool = False
+    is_final: bool = False  # the sub-goal is the agent's exit slot
+    stamp: float = 0.0  # run time (s) at which the hull was built
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2), for display
+
+    def contains(self, p: np.ndarray, tol: float = 1e-9) -> bool:
+        """True if the point p (x, y[, z]) lies in the hull (and altitude band if p has z)."""
+        p = np.asarray(p, dtype=float)
+        inside_xy = bool(np.all(self.A @ p[:2] <= self.b + tol))
+        if p.shape[0] < 3:
+            return inside_xy
+        return inside_xy and self.z_min - tol <= p[2] <= self.z_max + tol
+
+    def clearance(self, p: np.ndarray) -> float:
+        """Smallest distance from p (x, y) to a face, positive inside."""
+        p = np.asarray(p, dtype=float)
+        return float(np.min(self.b - self.A @ p[:2]))

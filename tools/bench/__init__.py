@@ -1,0 +1,1 @@
+"""Benchmarks: commands that print figures (`python -m tools.bench NAME --json`)."""

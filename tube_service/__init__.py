@@ -1,0 +1,1 @@
+"""The persistent virtual tube: geometry, local hulls, elastic reconstruction and its service."""
