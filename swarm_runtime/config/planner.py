@@ -22,8 +22,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     r_min: float = 0.2  # deterministic separation, 2 r_phy (m)
     sigma: float = 0.03  # localisation standard deviation (m)
     delta: float = 0.0027  # collision probability threshold
-    # None derives r'_min = r_min + 2 eps from sigma and delta; the paper sets 0.4 m directly.
-    r_min_prime: float | None = 0.4
+    # "derived" gives r'_min = r_min + 2 eps from sigma and delta; the paper sets 0.4 m directly.
+    r_min_prime: float | Literal["derived"] = 0.4
     theta_z: float = 2.0  # vertical scaling of the collision ellipsoid
     # Kinematic limits, with diagonal weighting Theta_v, Theta_u.
     v_max: float = 1.0
@@ -58,7 +58,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.r_phy > 0 and self.r_min > 0, "r_phy and r_min must be > 0"),
             (0 < self.delta < 1, "delta must be in (0, 1)"),
             (self.sigma >= 0, "sigma must be >= 0"),
-            (self.r_min_prime is None or self.r_min_prime > 0, "r_min_prime must be > 0"),
+            (self.r_min_prime == "derived" or self.r_min_prime > 0, "r_min_prime must be > 0"),
             (self.theta_z > 0, "theta_z must be > 0"),
             (self.v_max > 0 and self.a_max > 0, "v_max and a_max must be > 0"),
             (min(self.theta_v) > 0 and min(self.theta_u) > 0, "theta_v, theta_u must be > 0"),
@@ -81,9 +81,9 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     @property
     def r_safe(self) -> float:
         """r'_min: the separation the planner enforces (set directly, or r_min + 2 eps)."""
-        if self.r_min_prime is not None:
-            return self.r_min_prime
-        return self.r_min + 2.0 * self.eps
+        if self.r_min_prime == "derived":
+            return self.r_min + 2.0 * self.eps
+        return float(self.r_min_prime)
 
     @property
     def braking_feasible(self) -> bool:

@@ -1,0 +1,109 @@
+"""The world core: the agents' plants, motion-capture noise, moving obstacles and arrival.
+
+A plain object with explicit state; `step(dt, commands)` advances it and returns what every process
+may see. The plants are exact discretisations of the double integrator under a zero-order hold of
+the last command, so any dt (the planning step, or finer in wall-clock runs) is exact.
+Measurement noise is drawn from one generator per agent seeded by (seed, agent id), so the noise
+an agent sees does not depend on how many other agents there are or in which order they step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm_runtime.obstacles import Obstacle
+
+
+def exact_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """Double integrator [p; v] under constant acceleration u for dt seconds (exact)."""
+    p, v = x[:3], x[3:]
+    return np.concatenate([p + dt * v + 0.5 * dt * dt * u, v + dt * u])
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """What the world publishes after a step: truth for metrics, measurements for agents."""
+
+    t: float
+    truth: dict[int, np.ndarray]  # (6,) true [p; v]
+    measured: dict[int, np.ndarray]  # (6,) what the agent sees
+    arrived: frozenset[int]
+    newly_arrived: tuple[int, ...]
+    obstacles: tuple[Obstacle, ...]
+
+
+@dataclass
+class World:
+    """Plants, noise, obstacles and arrival detection for a whole swarm."""
+
+    initial: Mapping[int, np.ndarray]  # (6,) initial [p; v] per agent
+    exit_slots: Mapping[int, np.ndarray]  # (3,) per agent
+    obstacles: Sequence[Obstacle] = ()
+    sigma: float = 0.0  # position noise standard deviation (m)
+    seed: int = 0
+    arrival_tolerance: float = 0.15
+    t: float = 0.0
+    _x: dict[int, np.ndarray] = field(init=False)
+    _u: dict[int, np.ndarray] = field(init=False)
+    _rng: dict[int, np.random.Generator] = field(init=False)
+    _arrived_at: dict[int, float] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._x = {i: np.asarray(x, dtype=float).copy() for i, x in self.initial.items()}
+        self._u = {i: np.zeros(3) for i in self._x}
+        self._rng = {i: np.random.default_rng([self.seed, i]) for i in self._x}
+        self._arrived_at = {}
+        self._check_arrivals()
+
+    @property
+    def agent_ids(self) -> list[int]:
+        return sorted(self._x)
+
+    @property
+    def arrival_times(self) -> dict[int, float]:
+        return dict(self._arrived_at)
+
+    def set_command(self, agent_id: int, u: np.ndarray) -> None:
+        """Latch a command; it is held (zero-order) until the next one. Non-finite is refused."""
+        u = np.asarray(u, dtype=float)
+        if u.shape == (3,) and np.all(np.isfinite(u)):
+            self._u[agent_id] = u.copy()
+
+    def step(self, dt: float, commands: Mapping[int, np.ndarray] | None = None) -> WorldSnapshot:
+        for i, u in (commands or {}).items():
+            self.set_command(i, u)
+        for i, x in self._x.items():
+            self._x[i] = exact_step(x, self._u[i], dt)
+        self.t += dt
+        return self.snapshot(self._check_arrivals())
+
+    def snapshot(self, newly: tuple[int, ...] = ()) -> WorldSnapshot:
+        truth = {i: x.copy() for i, x in self._x.items()}
+        return WorldSnapshot(
+            t=self.t,
+            truth=truth,
+            measured={i: self._measure(i, x) for i, x in truth.items()},
+            arrived=frozenset(self._arrived_at),
+            newly_arrived=newly,
+            obstacles=tuple(self.obstacles),
+        )
+
+    def _measure(self, agent_id: int, x: np.ndarray) -> np.ndarray:
+        if self.sigma <= 0:
+            return x
+        noisy = x.copy()
+        noisy[:3] += self._rng[agent_id].normal(0.0, self.sigma, 3)
+        return noisy
+
+    def _check_arrivals(self) -> tuple[int, ...]:
+        newly = []
+        for i, x in self._x.items():
+            if i in self._arrived_at:
+                continue
+            if np.linalg.norm(x[:3] - self.exit_slots[i]) <= self.arrival_tolerance:
+                self._arrived_at[i] = self.t
+                newly.append(i)
+        return tuple(newly)

@@ -1,0 +1,37 @@
+"""Metrics: the ellipsoidal distance, collision and violation counts, Table 2 fields."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarm_runtime.metrics import MetricsAccumulator, pair_distances, pairwise_min
+
+
+def test_ellipsoidal_distance_scales_vertical_by_theta_z() -> None:
+    pts = np.array([[0.0, 0, 0], [0, 0, 0.8]])
+    assert pairwise_min(pts, theta_z=2.0) == pytest.approx(0.4)
+    pts = np.array([[0.0, 0, 0], [0.3, 0.4, 0], [5, 5, 5]])
+    assert pairwise_min(pts, 2.0) == pytest.approx(0.5)
+    assert pair_distances(pts, 2.0).shape == (3,)
+    assert pairwise_min(pts[:1], 2.0) == float("inf")
+
+
+def test_accumulator_counts_and_summarises() -> None:
+    acc = MetricsAccumulator("x", 0, "risk", [0, 1], r_min=0.2, r_safe=0.4, theta_z=2.0)
+    far = {0: np.zeros(6), 1: np.array([0.5, 0, 0, 0, 0, 0])}
+    near = {0: np.zeros(6), 1: np.array([0.1, 0, 0, 0, 0, 0])}
+    acc.record_truth(far, {0: 0.3, 1: 0.2})
+    acc.record_truth(near, {0: -0.01, 1: 0.2}, obstacle_distance=0.7)
+    acc.record_solve(1.0, 0.5, 1, 10)
+    acc.record_solve(3.0, 2.0, 2, 20)
+    m = acc.finish({0: 4.0}, t_end=10.0)
+    assert m.d_min_m == pytest.approx(0.1)
+    assert m.collisions == 1 and m.tube_violations == 1
+    assert m.min_boundary_clearance_m == pytest.approx(-0.01)
+    assert m.min_obstacle_distance_m == pytest.approx(0.7)
+    assert m.solve_mean_ms == pytest.approx(2.0) and m.solve_max_ms == pytest.approx(3.0)
+    assert m.fallbacks == {"2": 1, "3": 0}
+    assert m.arrived == 1 and m.t_finish_s is None and m.holding == [1]
+    assert m.s_margin_pct == pytest.approx(100 * (0.1 - 0.4) / 0.4)
+    assert not m.success

@@ -1,0 +1,144 @@
+"""`swarm`: list scenarios, simulate in one process, and (later issues) launch, replay, analyse.
+
+Exit codes: 0 success, 1 a failed mission (collision, violation, not all arrived), 2 bad input,
+3 a runtime fault. Bad input gets one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+from enum import Enum, IntEnum
+from typing import Annotated, Any
+
+import msgspec
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from swarm_runtime.config import scenario as scenarios
+
+app = typer.Typer(
+    name="swarm",
+    help="UAV swarms through persistent virtual tubes: dynamic tube-based distributed MPC.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+scenarios_app = typer.Typer(
+    help="List and show the built-in scenarios.", invoke_without_command=True
+)
+app.add_typer(scenarios_app, name="scenarios")
+
+console = Console()
+errors = Console(stderr=True)
+
+
+class Exit(IntEnum):
+    OK = 0
+    MISSION_FAILED = 1
+    BAD_INPUT = 2
+    RUNTIME_FAULT = 3
+
+
+class Activation(str, Enum):
+    risk = "risk"
+    always = "always"
+
+
+def fail(message: str, code: Exit = Exit.BAD_INPUT) -> typer.Exit:
+    errors.print(f"[red]error:[/] {message}", highlight=False, soft_wrap=True)
+    return typer.Exit(int(code))
+
+
+def load_scenario(
+    source: str, overrides: list[str] | None = None, **named: Any
+) -> scenarios.Scenario:
+    """Resolve built-in defaults -> scenario file -> `--set` overrides -> named flags."""
+    items = list(overrides or [])
+    items += [f"{key}={_toml_literal(value)}" for key, value in named.items() if value is not None]
+    try:
+        return scenarios.resolve(source, items)
+    except scenarios.ScenarioError as exc:
+        raise fail(str(exc)) from exc
+
+
+def _toml_literal(value: Any) -> str:
+    if isinstance(value, Enum):
+        value = value.value
+    return json.dumps(value) if isinstance(value, str) else str(value).lower()
+
+
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", help="Override any scenario field, e.g. --set planner.K=20 (repeatable)."
+    ),
+]
+
+
+@scenarios_app.callback()
+def scenarios_list(ctx: typer.Context) -> None:
+    """List the built-in scenarios (a path to your own TOML works wherever a name does)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    table = Table(title="built-in scenarios")
+    table.add_column("name")
+    table.add_column("agents", justify="right")
+    table.add_column("description")
+    for name in scenarios.builtin_names():
+        s = scenarios.resolve(name)
+        table.add_row(name, str(s.swarm.agents), s.description)
+    console.print(table)
+
+
+@scenarios_app.command("show")
+def scenarios_show(
+    name: Annotated[str, typer.Argument(help="A built-in name or a path to a TOML file.")],
+    overrides: SetOption = None,
+) -> None:
+    """Print the fully resolved scenario as TOML."""
+    print(scenarios.to_toml(load_scenario(name, overrides)), end="")
+
+
+@app.command()
+def simulate(
+    scenario: Annotated[str, typer.Argument(help="Built-in scenario name or TOML path.")],
+    seed: Annotated[int | None, typer.Option(help="Seed of noise and faults.")] = None,
+    agents: Annotated[int | None, typer.Option(help="Number of agents.")] = None,
+    activation: Annotated[Activation | None, typer.Option(help="Collision activation.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    overrides: SetOption = None,
+) -> None:
+    """Run a scenario in one process (the paper's synchronous scheme) and print its metrics."""
+    from tools.report import metrics_table
+    from tools.simulate import simulate as run_simulation
+
+    s = load_scenario(
+        scenario,
+        overrides,
+        **{"run.seed": seed, "swarm.agents": agents, "planner.activation": activation},
+    )
+    try:
+        result = run_simulation(s)
+    except scenarios.ScenarioError as exc:
+        raise fail(str(exc)) from exc
+    m = result.metrics
+    if as_json:
+        print(msgspec.json.encode(m).decode())
+    else:
+        console.print(metrics_table(m))
+    raise typer.Exit(int(Exit.OK if m.success else Exit.MISSION_FAILED))
+
+
+@app.command()
+def demo() -> None:
+    """Run the default scenario end to end and print its table (what `make demo` does)."""
+    simulate("paper-dynamic-12", None, None, None, False, None)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

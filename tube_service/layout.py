@@ -1,0 +1,119 @@
+"""From a scenario to the tube service's inputs: the nominal tube, agent start slots and tasks.
+
+Start slots are a grid across the tube's entrance and exit slots a grid across its far end, rows
+`spacing` apart along the tube and columns `spacing` apart across it, each inside the effective
+tube. Agents that start at the front of the grid get the exit rows farthest along, so that the
+swarm does not have to overtake itself to reach its slots. `[[agents]]` tables override single
+agents' start and exit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm_runtime.config.scenario import GeometrySpec, Scenario, ScenarioError
+from tube_service.hull import AgentTask
+from tube_service.tube import Tube, TubeGeometryError
+
+EDGE_MARGIN_M = 0.05  # slots keep this far inside the effective boundary
+
+
+@dataclass(frozen=True)
+class Layout:
+    tube: Tube
+    starts: dict[int, np.ndarray]  # (3,) per agent
+    tasks: dict[int, AgentTask]
+
+
+def build_tube(geometry: GeometrySpec, r_safe: float) -> Tube:
+    """The nominal tube of a scenario; a degenerate shape is a ScenarioError."""
+    band = (geometry.z_min, geometry.z_max)
+    g = geometry
+    try:
+        if g.kind == "straight":
+            return Tube.straight(g.start, g.end, g.radius, band, r_safe, spacing=g.spacing)
+        if g.kind == "arc":
+            return Tube.arc(
+                g.centre, g.arc_radius, g.angle_start, g.angle_end, g.radius, band, r_safe,
+                spacing=g.spacing,
+            )  # fmt: skip
+        if g.kind == "s_bend":
+            return Tube.s_bend(
+                g.start, g.length, g.amplitude, g.radius, band, r_safe, spacing=g.spacing
+            )
+        radii = list(g.radii) if g.radii else [g.radius] * len(g.waypoints)
+        return Tube.polyline(
+            np.asarray(g.waypoints), np.asarray(radii), band, r_safe, spacing=g.spacing
+        )
+    except TubeGeometryError as exc:
+        raise ScenarioError(f"geometry: {exc}") from exc
+
+
+def _row_slots(tube: Tube, s: float, spacing: float, altitude: float) -> list[np.ndarray]:
+    """Slots across the tube at arc length s, centred, inside the effective radius."""
+    half = float(np.interp(s, tube.arc_lengths, tube.effective_radii)) - EDGE_MARGIN_M
+    count = int(np.floor(2.0 * max(half, 0.0) / spacing)) + 1
+    offsets = (np.arange(count) - (count - 1) / 2.0) * spacing
+    centre, normal = tube.point_at(s), tube.normal_at(s)
+    return [np.array([*(centre + o * normal), altitude]) for o in offsets]
+
+
+def _grid(
+    tube: Tube, n: int, s0: float, step: float, spacing: float, alt: float
+) -> list[np.ndarray]:
+    """n slots in rows starting at arc length s0 and moving by `step` per row."""
+    slots: list[np.ndarray] = []
+    s = s0
+    while len(slots) < n:
+        if not 0.0 <= s <= tube.length:
+            raise ScenarioError(
+                f"swarm: {n} agents do not fit in the tube at spacing {spacing} m; "
+                "use fewer agents, a smaller swarm.spacing or a longer tube"
+            )
+        slots.extend(_row_slots(tube, s, spacing, alt))
+        s += step
+    return slots[:n]
+
+
+def lateral_offset(tube: Tube, p: np.ndarray) -> float:
+    s = tube.project(p[:2])
+    return float(np.dot(p[:2] - tube.point_at(s), tube.normal_at(s)))
+
+
+def build_layout(scenario: Scenario) -> Layout:
+    tube = build_tube(scenario.geometry, scenario.planner.r_safe)
+    sw = scenario.swarm
+    altitude = sw.altitude if sw.altitude is not None else 0.5 * (tube.z_min + tube.z_max)
+    n = sw.agents
+    # Starts fill rows from the entrance forwards; reversed, the front row comes first and is paired
+    # with the exit rows filled from the far end backwards.
+    starts = _grid(tube, n, sw.start_s, sw.spacing, sw.spacing, altitude)[::-1]
+    exits = _grid(tube, n, tube.length - sw.exit_margin, -sw.spacing, sw.spacing, altitude)
+    start_of = {i: starts[i] for i in range(n)}
+    exit_of = {i: exits[i] for i in range(n)}
+    for spec in scenario.agents:
+        if spec.start is not None:
+            start_of[spec.id] = np.array(spec.start, dtype=float)
+        if spec.exit is not None:
+            exit_of[spec.id] = np.array(spec.exit, dtype=float)
+    _check_slots(tube, start_of, "start", scenario.planner.r_safe)
+    _check_slots(tube, exit_of, "exit", scenario.planner.r_safe)
+    tasks = {
+        i: AgentTask(lane=lateral_offset(tube, exit_of[i]), exit_slot=exit_of[i]) for i in exit_of
+    }
+    return Layout(tube=tube, starts=start_of, tasks=tasks)
+
+
+def _check_slots(tube: Tube, slots: dict[int, np.ndarray], what: str, r_safe: float) -> None:
+    for i, p in slots.items():
+        if not tube.contains(p[:2]) or not tube.z_min <= p[2] <= tube.z_max:
+            raise ScenarioError(f"agents[{i}].{what}: {p.round(3).tolist()} is outside the tube")
+    ids = sorted(slots)
+    for a in ids:
+        for b in ids:
+            if a < b and np.linalg.norm(slots[a][:2] - slots[b][:2]) < r_safe:
+                raise ScenarioError(
+                    f"agents[{a}].{what} and agents[{b}].{what} are closer than r'_min = {r_safe} m"
+                )
