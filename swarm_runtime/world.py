@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm_runtime.config.scenario import Scenario
+from swarm_runtime.messages import AgentState, ObstacleMsg, vec
 from swarm_runtime.obstacles import Obstacle
 
 
@@ -72,12 +74,19 @@ class World:
         if u.shape == (3,) and np.all(np.isfinite(u)):
             self._u[agent_id] = u.copy()
 
-    def step(self, dt: float, commands: Mapping[int, np.ndarray] | None = None) -> WorldSnapshot:
+    def step(
+        self,
+        dt: float,
+        commands: Mapping[int, np.ndarray] | None = None,
+        t_next: float | None = None,
+    ) -> WorldSnapshot:
+        """Advance dt seconds; `t_next` sets the new time exactly (a lockstep tick time) instead
+        of accumulating dt, so every process agrees on it to the bit."""
         for i, u in (commands or {}).items():
             self.set_command(i, u)
         for i, x in self._x.items():
             self._x[i] = exact_step(x, self._u[i], dt)
-        self.t += dt
+        self.t = self.t + dt if t_next is None else t_next
         return self.snapshot(self._check_arrivals())
 
     def snapshot(self, newly: tuple[int, ...] = ()) -> WorldSnapshot:
@@ -107,3 +116,57 @@ class World:
                 self._arrived_at[i] = self.t
                 newly.append(i)
         return tuple(newly)
+
+
+# --- from a scenario, and to messages ------------------------------------------------------------
+
+
+def obstacles_from_scenario(s: Scenario) -> list[Obstacle]:
+    return [
+        Obstacle(
+            obstacle_id=o.id,
+            shape=o.shape,
+            size=o.size,
+            height=o.height,
+            heading=o.heading,
+            path=np.asarray(o.path, dtype=float),
+            velocity=o.velocity,
+            speed=o.speed,
+            t_start=o.t_start,
+        )
+        for o in s.obstacles
+    ]
+
+
+def world_from_scenario(s: Scenario) -> World:
+    """The world of an explicit scenario (every agent has a start and an exit slot)."""
+    starts = {a.id: a.start for a in s.agents if a.start is not None}
+    exits = {a.id: a.exit for a in s.agents if a.exit is not None}
+    if len(starts) != s.swarm.agents or len(exits) != s.swarm.agents:
+        raise ValueError("the world needs an explicit scenario: start and exit for every agent")
+    return World(
+        initial={i: np.array([*p, 0.0, 0.0, 0.0]) for i, p in starts.items()},
+        exit_slots={i: np.asarray(e, dtype=float) for i, e in exits.items()},
+        obstacles=obstacles_from_scenario(s),
+        sigma=s.planner.sigma if s.run.noise else 0.0,
+        seed=s.run.seed,
+        arrival_tolerance=s.run.arrival_tolerance,
+    )
+
+
+def state_msg(i: int, x: np.ndarray, t_ns: int, seq: int) -> AgentState:
+    return AgentState(stamp_ns=t_ns, seq=seq, agent_id=i, p=vec(x[:3]), vel=vec(x[3:]))  # type: ignore[arg-type]
+
+
+def obstacle_msg(o: Obstacle, t: float, t_ns: int, seq: int) -> ObstacleMsg:
+    return ObstacleMsg(
+        stamp_ns=t_ns,
+        seq=seq,
+        obstacle_id=o.obstacle_id,
+        shape=o.shape,
+        size=o.size,
+        height=o.height,
+        heading=o.heading,
+        position=vec(o.position_at(t)),  # type: ignore[arg-type]
+        velocity=vec(o.velocity_at(t)),  # type: ignore[arg-type]
+    )

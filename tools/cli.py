@@ -130,10 +130,67 @@ def simulate(
     raise typer.Exit(int(Exit.OK if m.success else Exit.MISSION_FAILED))
 
 
+class Clock(str, Enum):
+    sim = "sim"
+    wall = "wall"
+
+
+@app.command()
+def launch(
+    scenario: Annotated[str, typer.Argument(help="Built-in scenario name or TOML path.")] = (
+        "paper-dynamic-12"
+    ),
+    clock: Annotated[Clock, typer.Option(help="sim: deterministic lockstep; wall: real time.")] = (
+        Clock.sim
+    ),
+    agents: Annotated[int | None, typer.Option(help="Number of agents.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of noise and faults.")] = None,
+    activation: Annotated[Activation | None, typer.Option(help="Collision activation.")] = None,
+    stop_after: Annotated[
+        float | None, typer.Option(help="Stop after this many seconds of run time.")
+    ] = None,
+    out: Annotated[str | None, typer.Option(help="MCAP log (default runs/<run>.mcap).")] = None,
+    no_record: Annotated[bool, typer.Option("--no-record", help="Do not record.")] = False,
+    listen: Annotated[str, typer.Option(help="Zenoh endpoint the launcher listens on.")] = (
+        "tcp/127.0.0.1:0"
+    ),
+    run_id: Annotated[str | None, typer.Option("--run", help="Run id (default: new).")] = None,
+    timeout: Annotated[float, typer.Option(help="Wall-clock limit of the run (s).")] = 600.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    overrides: SetOption = None,
+) -> None:
+    """Launch the swarm: every agent its own OS process over Zenoh, with world, tube, recorder."""
+    from tools.launch import launch_run
+
+    s = load_scenario(
+        scenario,
+        overrides,
+        **{
+            "run.seed": seed,
+            "swarm.agents": agents,
+            "planner.activation": activation,
+            "run.duration": stop_after,
+        },
+    )
+    code = launch_run(
+        s,
+        clock=clock.value,
+        record=not no_record,
+        out=out,
+        listen=listen,
+        run_id=run_id,
+        timeout=timeout,
+        as_json=as_json,
+        console=console,
+        errors=errors,
+    )
+    raise typer.Exit(code)
+
+
 @app.command()
 def demo() -> None:
-    """Run the default scenario end to end and print its table (what `make demo` does)."""
-    simulate("paper-dynamic-12", None, None, None, False, None)
+    """Launch the default scenario end to end and print its table (what `make demo` does)."""
+    launch()
 
 
 def main() -> None:

@@ -1,9 +1,14 @@
 """One-process swarm simulation in the paper's synchronous scheme.
 
-Every step, in this order: the world publishes measured states; the tube core updates the tube and
-the agents' hulls; each agent plans with its neighbours' APTs from the previous step; the world
-applies the commands for one step h. The multi-process runtime runs the same cores in the same
-order under its sim clock, so both give the same trajectories.
+Every step k, in this order, exactly as the multi-process sim clock runs it:
+
+1. the world's snapshot at t_k becomes state messages (measured) and obstacle messages;
+2. the tube runner deforms the tube and builds every agent's hull from them;
+3. every agent runner plans with its state, its hull and its neighbours' APTs of step k-1;
+4. the world latches the commands and integrates to t_{k+1}.
+
+The runners are the same objects the processes use and the messages are the same structs, so the
+trajectories equal those of `swarm launch --clock sim` to the bit.
 """
 
 from __future__ import annotations
@@ -13,44 +18,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.apt import APT
-from agents.planner import PlanInput, Planner, PlanOutput
+from agents.runner import AgentRunner, deterministic
+from swarm_runtime.clock import tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
+from swarm_runtime.messages import AptMsg
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
 from swarm_runtime.obstacles import Obstacle
-from swarm_runtime.world import World, WorldSnapshot
-from tube_service.core import TubeServiceCore, TubeUpdate
-from tube_service.layout import Layout, build_layout
+from swarm_runtime.world import WorldSnapshot, obstacle_msg, state_msg, world_from_scenario
+from tube_service.core import TubeServiceCore
+from tube_service.layout import build_layout, explicit_scenario
+from tube_service.runner import TubeRunner
 from tube_service.tube import Tube
-
-
-def build_obstacles(scenario: Scenario) -> list[Obstacle]:
-    return [
-        Obstacle(
-            obstacle_id=o.id,
-            shape=o.shape,
-            size=o.size,
-            height=o.height,
-            heading=o.heading,
-            path=np.asarray(o.path, dtype=float),
-            velocity=o.velocity,
-            speed=o.speed,
-            t_start=o.t_start,
-        )
-        for o in scenario.obstacles
-    ]
-
-
-def build_world(scenario: Scenario, layout: Layout, obstacles: list[Obstacle]) -> World:
-    initial = {i: np.concatenate([p, np.zeros(3)]) for i, p in layout.starts.items()}
-    return World(
-        initial=initial,
-        exit_slots={i: t.exit_slot for i, t in layout.tasks.items()},
-        obstacles=obstacles,
-        sigma=scenario.planner.sigma if scenario.run.noise else 0.0,
-        seed=scenario.run.seed,
-        arrival_tolerance=scenario.run.arrival_tolerance,
-    )
 
 
 def truth_clearance(tube: Tube, p: np.ndarray) -> float:
@@ -68,7 +46,7 @@ def obstacle_distance(
     for o in obstacles:
         for x in truth.values():
             d_xy = o.distance(x[:2], t)
-            above = max(0.0, x[2] - o.height)
+            above = x[2] - o.height
             best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
     return best
 
@@ -77,15 +55,15 @@ def obstacle_distance(
 class StepRecord:
     """What one synchronous step produced (kept for equivalence tests and plots)."""
 
-    t: float
+    t_ns: int
     truth: dict[int, np.ndarray]
-    apts: dict[int, APT]
-    hull_versions: dict[int, int]
+    apts: dict[int, AptMsg]
 
 
 @dataclass
 class SimResult:
     metrics: Metrics
+    scenario: Scenario
     steps: list[StepRecord] = field(default_factory=list)
 
 
@@ -93,76 +71,63 @@ class SwarmSimulation:
     """The cores of one run, wired in one process; `step()` advances one planning step."""
 
     def __init__(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        self.layout = build_layout(scenario)
-        self.obstacles = build_obstacles(scenario)
-        self.world = build_world(scenario, self.layout, self.obstacles)
-        self.tube = TubeServiceCore(self.layout.tube, self.layout.tasks, scenario.tube)
-        self.planners = {i: Planner(i, scenario.planner) for i in self.layout.starts}
-        self.apts: dict[int, APT] = {}
-        self.u_prev = {i: np.zeros(3) for i in self.planners}
+        self.scenario = scenario = explicit_scenario(scenario)
+        layout = build_layout(scenario)
         cfg = scenario.planner
+        self.world = world_from_scenario(scenario)
+        self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, scenario.tube))
+        planner_cfg = deterministic(cfg)
+        self.agents = {i: AgentRunner(i, planner_cfg) for i in sorted(layout.starts)}
+        self.apts: dict[int, AptMsg] = {}
+        self.k = 0
         self.metrics = MetricsAccumulator(
             scenario=scenario.name,
             seed=scenario.run.seed,
             activation=cfg.activation,
-            agent_ids=sorted(self.planners),
+            agent_ids=sorted(self.agents),
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
         )
         self.snapshot: WorldSnapshot = self.world.snapshot()
-        self.last_update: TubeUpdate | None = None
+        self.current_tube: Tube = layout.tube
 
     @property
     def done(self) -> bool:
-        return len(self.snapshot.arrived) == len(self.planners)
+        return len(self.snapshot.arrived) == len(self.agents)
 
     def step(self) -> StepRecord:
-        h = self.scenario.planner.h
-        snap = self.snapshot
-        positions = {i: x[:3] for i, x in snap.measured.items()}
-        update = self.tube.step(snap.t, h, positions, self.obstacles)
-        self._record_truth(snap, update.tube)
-        outputs = {i: self._plan(i, snap, update) for i in sorted(self.planners)}
-        self.apts = {i: out.apt for i, out in outputs.items()}
-        self.metrics.record_plans({i: out.positions[0] for i, out in outputs.items()})
-        commands = {i: out.u for i, out in outputs.items()}
-        self.u_prev = commands
-        record = StepRecord(
-            t=snap.t,
-            truth=snap.truth,
-            apts=self.apts,
-            hull_versions={i: hull.tube_version for i, hull in update.hulls.items()},
-        )
-        self.snapshot = self.world.step(h, commands)
-        self.last_update = update
+        h, snap, k = self.scenario.planner.h, self.snapshot, self.k
+        t_ns, seq = tick_ns(k, h), k + 1
+        states = {i: state_msg(i, x, t_ns, seq) for i, x in snap.measured.items()}
+        obstacles = [obstacle_msg(o, snap.t, t_ns, seq) for o in snap.obstacles]
+        tube_out = self.tube.step(t_ns, h, states, obstacles)
+        self.current_tube = tube_out.update.tube
+        self._record_truth(snap)
+        apts: dict[int, AptMsg] = {}
+        for i, runner in self.agents.items():
+            out = runner.step(t_ns, states[i], tube_out.hulls[i], self.apts)
+            apts[i] = out.apt
+            self.world.set_command(i, np.asarray(out.cmd.u))
+            d = out.diag
+            self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+        self.metrics.record_plans({i: np.asarray(m.points[0]) for i, m in apts.items()})
+        self.apts = apts
+        record = StepRecord(t_ns=t_ns, truth=snap.truth, apts=apts)
+        self.k += 1
+        self.snapshot = self.world.step(h, t_next=tick_s(self.k, h))
         return record
 
-    def _plan(self, i: int, snap: WorldSnapshot, update: TubeUpdate) -> PlanOutput:
-        neighbours = [apt for j, apt in self.apts.items() if j != i]
-        out = self.planners[i].step(
-            PlanInput(
-                t=snap.t,
-                state=snap.measured[i],
-                hull=update.hulls[i],
-                neighbours=neighbours,
-                u_prev=self.u_prev[i],
-            )
-        )
-        d = out.diag
-        self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
-        return out
-
-    def _record_truth(self, snap: WorldSnapshot, tube: Tube) -> None:
+    def _record_truth(self, snap: WorldSnapshot) -> None:
+        tube = self.current_tube
         clearances = {i: truth_clearance(tube, x[:3]) for i, x in snap.truth.items()}
+        obstacles = list(snap.obstacles)
         self.metrics.record_truth(
-            snap.truth, clearances, obstacle_distance(self.obstacles, snap.truth, snap.t)
+            snap.truth, clearances, obstacle_distance(obstacles, snap.truth, snap.t)
         )
 
     def finish(self) -> Metrics:
-        tube = self.last_update.tube if self.last_update else self.layout.tube
-        self._record_truth(self.snapshot, tube)
+        self._record_truth(self.snapshot)
         return self.metrics.finish(self.world.arrival_times, self.snapshot.t)
 
 
@@ -171,13 +136,13 @@ def simulate(
     keep_steps: bool = False,
     on_step: Callable[[SwarmSimulation], None] | None = None,
 ) -> SimResult:
-    """Run a scenario to arrival of every agent or its duration; return its metrics."""
+    """Run a scenario to the arrival of every agent or its duration; return its metrics."""
     sim = SwarmSimulation(scenario)
     steps: list[StepRecord] = []
-    while not sim.done and sim.snapshot.t < scenario.run.duration - 1e-9:
+    while not sim.done and sim.snapshot.t < sim.scenario.run.duration - 1e-9:
         record = sim.step()
         if keep_steps:
             steps.append(record)
         if on_step is not None:
             on_step(sim)
-    return SimResult(metrics=sim.finish(), steps=steps)
+    return SimResult(metrics=sim.finish(), scenario=sim.scenario, steps=steps)

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
-from swarm_runtime.config.scenario import GeometrySpec, Scenario, ScenarioError
+from swarm_runtime.config.scenario import AgentSpec, GeometrySpec, Scenario, ScenarioError
 from tube_service.hull import AgentTask
 from tube_service.tube import Tube, TubeGeometryError
 
@@ -53,7 +54,7 @@ def build_tube(geometry: GeometrySpec, r_safe: float) -> Tube:
 
 def _row_slots(tube: Tube, s: float, spacing: float, altitude: float) -> list[np.ndarray]:
     """Slots across the tube at arc length s, centred, inside the effective radius."""
-    half = float(np.interp(s, tube.arc_lengths, tube.effective_radii)) - EDGE_MARGIN_M
+    half = float(tube.effective_radius_at(s)) - EDGE_MARGIN_M
     count = int(np.floor(2.0 * max(half, 0.0) / spacing)) + 1
     offsets = (np.arange(count) - (count - 1) / 2.0) * spacing
     centre, normal = tube.point_at(s), tube.normal_at(s)
@@ -117,3 +118,22 @@ def _check_slots(tube: Tube, slots: dict[int, np.ndarray], what: str, r_safe: fl
                 raise ScenarioError(
                     f"agents[{a}].{what} and agents[{b}].{what} are closer than r'_min = {r_safe} m"
                 )
+
+
+def explicit_scenario(scenario: Scenario) -> Scenario:
+    """The scenario with every agent's start and exit written out, as every process reads it.
+
+    The layout needs the tube geometry, which only the tube service knows; writing it into the
+    scenario once (the launcher does, and records it) lets the world and the agents use it
+    without importing the tube.
+    """
+    layout = build_layout(scenario)
+    agents = [
+        AgentSpec(
+            id=i,
+            start=tuple(float(v) for v in layout.starts[i]),  # type: ignore[arg-type]
+            exit=tuple(float(v) for v in layout.tasks[i].exit_slot),  # type: ignore[arg-type]
+        )
+        for i in sorted(layout.starts)
+    ]
+    return msgspec.structs.replace(scenario, agents=agents)

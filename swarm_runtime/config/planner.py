@@ -44,12 +44,17 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     comm_range: float = 5.0  # neighbours farther than this are ignored (m)
     max_neighbours: int = 12  # collision rows allocated once for this many neighbours
     # Solver.
-    solver: Literal["osqp", "daqp"] = "osqp"
+    # DAQP (dense active set) is the default: OSQP misses the per-step time targets of
+    # `python -m tools.bench planner`; OSQP stays supported behind agents/qp.py.
+    solver: Literal["osqp", "daqp"] = "daqp"
     time_budget_ms: float = 100.0  # over budget the ladder falls to its last rung
     osqp_eps_abs: float = 1e-4
     osqp_eps_rel: float = 1e-4
     osqp_max_iter: int = 4000
     slack_weight: float = 1e4  # penalty on slack of collision and tube rows (rung 2)
+    # Tube and collision rows are tightened by this much (m) so that a solution within the
+    # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
+    constraint_backoff: float = 1e-3
 
     def __post_init__(self) -> None:
         checks = [
@@ -68,6 +73,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.comm_range > 0, "comm_range must be > 0"),
             (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
             (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
+            (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:

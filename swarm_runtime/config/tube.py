@@ -16,6 +16,11 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     subgoal_lookahead: float = 2.0  # sub-goal distance ahead along the centreline (m)
     subgoal_tolerance: float = 0.5  # advance the sub-goal when closer than this (m)
     t_max: float = 1.0  # time trigger: rebuild a hull older than this (s)
+    look_behind: float = 1.0  # hull extent behind the agent along the tube (m)
+    goal_inset: float = 0.05  # keep the sub-goal this far inside the effective boundary (m)
+    block_standoff: float = 0.5  # hold this far before a blocked section (m of arc length)
+    bisection_steps: int = 6  # look-ahead shrink iterations when the hull leaves the tube
+    rebuild_shift: float = 0.02  # obstacle trigger: the tube near the agent moved this much (m)
 
     def __post_init__(self) -> None:
         if self.r_fov <= 0 or self.section_spacing <= 0 or self.subgoal_lookahead <= 0:
@@ -24,6 +29,12 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
             raise ValueError("max_vertices must be >= 3")
         if self.t_max <= 0 or self.subgoal_tolerance <= 0:
             raise ValueError("t_max and subgoal_tolerance must be > 0")
+        if self.look_behind < 0 or self.goal_inset < 0 or self.block_standoff < 0:
+            raise ValueError("look_behind, goal_inset and block_standoff must be >= 0")
+        if self.rebuild_shift <= 0:
+            raise ValueError("rebuild_shift must be > 0")
+        if self.bisection_steps < 0:
+            raise ValueError("bisection_steps must be >= 0")
 
 
 class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -35,6 +46,12 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     smoothing_sigma: float = 1.5  # kernel standard deviation (in waypoints)
     restore_rate: float = 1.0  # spring back towards nominal (1/s)
     waypoint_spacing: float = 0.25  # resampled centreline spacing (m)
+    compliance: float = 0.05  # m^2: lateral displacement per unit potential force (gentle bend)
+    clearance_margin: float = 0.05  # m: extra over r'_min/2 kept between footprint and tube
+    max_offset: float = 2.0  # m: bound on the lateral shift of the centreline from nominal
+    max_slope: float = 0.5  # lateral shift per m of tube: keeps the bend wider than R_tube
+    predict_horizon: float = 1.0  # s: obstacles are also cleared at their predicted position
+    snap_tolerance: float = 1e-3  # m: a relaxing waypoint closer than this to nominal snaps back
 
     def __post_init__(self) -> None:
         if self.deform_threshold <= 0 or self.gamma <= 0 or self.zeta <= 0:
@@ -43,6 +60,10 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             raise ValueError("v_shift, restore_rate and waypoint_spacing must be > 0")
         if self.smoothing_half_width < 0 or self.smoothing_sigma <= 0:
             raise ValueError("smoothing_half_width >= 0 and smoothing_sigma > 0 required")
+        if self.compliance < 0 or self.clearance_margin < 0 or self.predict_horizon < 0:
+            raise ValueError("compliance, clearance_margin and predict_horizon must be >= 0")
+        if self.max_offset <= 0 or self.max_slope <= 0 or self.snap_tolerance <= 0:
+            raise ValueError("max_offset, max_slope and snap_tolerance must be > 0")
 
 
 class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

@@ -1,0 +1,120 @@
+"""One UAV agent as its own OS process: the DMPC planner between the bus and its vehicle.
+
+    python -m agents --run RUN --connect ENDPOINT --scenario FILE --id I [--clock sim|wall]
+
+Under the sim clock it plans in the "agents" phase of every tick with exactly the inputs that
+tick announces; under the wall clock it plans every h on its own timer (with an optional phase
+offset), with the newest state, hull and neighbour APTs it has, evaluated by time.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+from agents.runner import AgentRunner, deterministic
+from swarm_runtime.clock import step_ns
+from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
+from swarm_runtime.node import (
+    EXIT_OK,
+    Node,
+    NodeArgs,
+    base_parser,
+    declare_alive,
+    parse_node_args,
+    run_node,
+)
+
+
+class AgentShell:
+    def __init__(self, node: Node, args: NodeArgs, agent_id: int) -> None:
+        s = args.scenario
+        config = deterministic(s.planner) if args.clock == "sim" else s.planner
+        self.node, self.keys, self.id = node, node.keys, agent_id
+        self.runner = AgentRunner(agent_id, config)
+        self.others = [j for j in range(s.swarm.agents) if j != agent_id]
+
+    def input_keys(self) -> list[str]:
+        k = self.keys
+        return [k.state(self.id), k.hull(self.id)] + [k.apt(j) for j in self.others]
+
+    def step(self, t_ns: int, upto: dict[str, int] | None) -> bool:
+        """Plan and publish; False if the inputs a plan needs (state, hull) are not there yet."""
+        k, inbox = self.keys, self.node.inbox
+
+        def newest(key: str) -> Message | None:
+            return inbox.latest(key, None if upto is None else upto.get(key))
+
+        state, hull = newest(k.state(self.id)), newest(k.hull(self.id))
+        if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
+            return False
+        apts = {j: m for j in self.others if isinstance(m := newest(k.apt(j)), AptMsg)}
+        out = self.runner.step(t_ns, state, hull, apts)
+        self.node.put(k.apt(self.id), out.apt)
+        self.node.put(k.cmd(self.id), out.cmd, block=True)
+        self.node.put(k.diag(self.id), out.diag)
+        return True
+
+
+def run_sim(node: Node, shell: AgentShell) -> int:
+    last_tick = -1
+    pending: ClockTick | None = None
+    keys = shell.input_keys()
+    while True:
+        for _key, msg in node.pump(timeout=0.05):
+            if isinstance(msg, ClockTick) and msg.phase == "agents" and msg.tick > last_tick:
+                pending = msg
+        if pending is not None and node.complete(pending, keys):
+            shell.step(pending.t_ns, pending.expect)
+            node.ack(pending)
+            last_tick, pending = pending.tick, None
+
+
+def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
+    """Plan every h; run time is the newest state's stamp plus the time since it arrived."""
+    period = step_ns(h) * 1e-9
+    t0 = time.monotonic() + phase
+    n = 0
+    while True:
+        next_at = t0 + n * period
+        n += 1
+        while time.monotonic() < next_at:
+            node.pump(timeout=max(0.0, next_at - time.monotonic()))
+        node.pump()
+        state = node.inbox.latest(shell.keys.state(shell.id))
+        if isinstance(state, AgentState):
+            shell.step(state.stamp_ns, None)
+    return EXIT_OK
+
+
+def body(node: Node, args: NodeArgs) -> int:
+    i = args.extra.id
+    shell = AgentShell(node, args, i)
+    k = node.keys
+    node.subscribe(k.state(i), AgentState)
+    node.subscribe(k.hull(i), HullMsg)
+    node.subscribe(k.all_agents("apt"), AptMsg)
+    if args.clock == "sim":
+        node.subscribe(k.clock(), ClockTick)
+    declare_alive(node)
+    if args.clock == "sim":
+        return run_sim(node, shell)
+    h = args.scenario.planner.h
+    phase = args.extra.phase if args.extra.phase is not None else 0.0
+    return run_wall(node, shell, h, phase)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = base_parser("python -m agents", "One UAV agent process.")
+    parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
+    parser.add_argument("--phase", type=float, default=None, help="wall clock: timer offset (s)")
+    args = parse_node_args(parser, argv)
+    if not 0 <= args.extra.id < args.scenario.swarm.agents:
+        print(f"agents: --id must be in 0..{args.scenario.swarm.agents - 1}", file=sys.stderr)
+        return 2
+    return run_node(f"agent-{args.extra.id}", args, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

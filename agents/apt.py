@@ -1,0 +1,90 @@
+"""Assumed predicted trajectories (APTs): what an agent tells its neighbours it will do.
+
+An APT is evaluated by time, not by index: a receiver asks where the sender will be at its own step
+times, so a message that is one step (or 0.37 s) old is shifted correctly. Between points it is
+interpolated linearly; before the first point it holds the first, past the end it holds the last
+(the sender is assumed to stop there, which is what its braking tail does).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class APT:
+    """Planned positions of one agent: points[k-1] belongs to run time t0 + k*h, k = 1..K."""
+
+    agent_id: int
+    t0: float
+    h: float
+    points: np.ndarray  # (K, 3)
+    cooperative: bool = True  # False: silent, dead or an obstacle -> the receiver takes it all
+    margin: float = 0.0  # extra separation (m) the receiver keeps from this neighbour
+
+    def at(self, times: np.ndarray) -> np.ndarray:
+        """Positions (n, 3) at the given run times (linear interpolation, ends held)."""
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        return _interpolate(self.points[None], np.array([self.t0]), np.array([self.h]), times)[0]
+
+
+def _interpolate(
+    points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.ndarray
+) -> np.ndarray:
+    """Batched `APT.at`: points (N, K, 3), t0 (N,), h (N,), times (n,) -> (N, n, 3)."""
+    K = points.shape[1]
+    # Fractional index of each time into points: time t0 + (s + 1) h is points[s].
+    s = (times[None, :] - t0[:, None]) / h[:, None] - 1.0
+    s = np.clip(s, 0.0, K - 1.0)
+    i0 = np.minimum(s.astype(np.intp), K - 2) if K > 1 else np.zeros_like(s, dtype=np.intp)
+    frac = (s - i0)[..., None]
+    rows = np.arange(points.shape[0])[:, None]
+    lower = points[rows, i0]
+    if K == 1:
+        return lower
+    return lower + frac * (points[rows, i0 + 1] - lower)
+
+
+def evaluate_apts(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:
+    """All APTs at the same times: (N, n, 3). APTs of equal length are evaluated in one batch."""
+    times = np.asarray(times, dtype=float)
+    out = np.empty((len(apts), times.shape[0], 3))
+    by_length: dict[int, list[int]] = {}
+    for idx, apt in enumerate(apts):
+        by_length.setdefault(apt.points.shape[0], []).append(idx)
+    for idxs in by_length.values():
+        pts = np.stack([apts[i].points for i in idxs])
+        t0 = np.array([apts[i].t0 for i in idxs], dtype=float)
+        h = np.array([apts[i].h for i in idxs], dtype=float)
+        out[idxs] = _interpolate(pts, t0, h, times)
+    return out
+
+
+def check_apt(apt: object, K_expected: int | None = None) -> str | None:
+    """None if the APT can be used, else a short reason; a refused APT is counted, never used."""
+    if not isinstance(apt, APT):
+        return "type"
+    points = apt.points
+    if not isinstance(points, np.ndarray) or points.ndim != 2 or points.shape[1] != 3:
+        return "shape"
+    if points.shape[0] < 1 or (K_expected is not None and points.shape[0] != K_expected):
+        return "shape"
+    if not np.issubdtype(points.dtype, np.number):
+        return "dtype"
+    if np.isnan(points).any():
+        return "nan"
+    if np.isinf(points).any():
+        return "inf"
+    try:
+        t0, h, margin = float(apt.t0), float(apt.h), float(apt.margin)
+    except (TypeError, ValueError):
+        return "time"
+    if not (math.isfinite(t0) and math.isfinite(h)) or h <= 0:
+        return "time"
+    if not math.isfinite(margin) or margin < 0:
+        return "margin"
+    return None

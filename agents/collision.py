@@ -1,0 +1,94 @@
+"""Risk-aware activation and the linearised (buffered-Voronoi) collision half-spaces.
+
+Metric: the ellipsoidal distance |Theta_r^-1 (p_i - p_j)| with Theta_r = diag(1, 1, theta_z), which
+lets agents pass closer vertically than horizontally (downwash). With p_bar the APTs of i and j at
+step k and w = Theta_r^-1 (p_bar_i - p_bar_j), n = w / |w|, agent i imposes on its variable p_i,k
+
+    n' Theta_r^-1 p_i,k >= n' Theta_r^-1 (p_bar_i + p_bar_j) / 2 + r / 2 + margin    (cooperative j)
+    n' Theta_r^-1 p_i,k >= n' Theta_r^-1 p_bar_j + r + margin                        (otherwise)
+
+If i and j both satisfy their cooperative halves, n' Theta_r^-1 (p_i - p_j) >= r and so, by
+Cauchy-Schwarz, |Theta_r^-1 (p_i - p_j)| >= r. A neighbour that does not cooperate (silent, dead,
+an obstacle) will not move aside, so i keeps the whole separation from where j is predicted to be.
+Everything here is vectorised over neighbours and steps: it runs in the planner's hot loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_DEGENERATE = 1e-9  # |w| below this has no direction: fall back to a fixed, antisymmetric one
+
+
+def theta_r_inv(theta_z: float) -> np.ndarray:
+    """Diagonal of Theta_r^-1 = diag(1, 1, 1/theta_z)."""
+    return np.array([1.0, 1.0, 1.0 / theta_z])
+
+
+def scaled_distance(p_i: np.ndarray, p_j: np.ndarray, theta_z: float) -> np.ndarray:
+    """|Theta_r^-1 (p_i - p_j)| over the last axis (broadcasting)."""
+    return np.linalg.norm((np.asarray(p_i) - np.asarray(p_j)) * theta_r_inv(theta_z), axis=-1)
+
+
+@dataclass(frozen=True)
+class Activation:
+    """Which neighbours are active and from which step (0-based index into the horizon)."""
+
+    active: np.ndarray  # (N,) bool
+    k_risk: np.ndarray  # (N,) int, 0-based first imposed step; K where inactive
+    min_distance: np.ndarray  # (N,) min_k scaled distance between the APTs
+
+
+def risk_activation(
+    own: np.ndarray, others: np.ndarray, threshold: np.ndarray, theta_z: float
+) -> Activation:
+    """The paper's rule: j active iff min_k |Theta_r^-1 (p_bar_i,k - p_bar_j,k)| <= threshold_j.
+
+    own (K, 3), others (N, K, 3), threshold (N,). k_risk is the first step at which the predicted
+    distance is inside the threshold; rows k_risk..K are then imposed.
+    """
+    d = scaled_distance(own[None], others, theta_z)  # (N, K)
+    inside = d <= threshold[:, None]
+    active = inside.any(axis=1)
+    K = own.shape[0]
+    k_risk = np.where(active, inside.argmax(axis=1), K)
+    min_d = d.min(axis=1) if d.size else np.zeros(others.shape[0])
+    return Activation(active=active, k_risk=k_risk, min_distance=min_d)
+
+
+def halfspaces(
+    own: np.ndarray,
+    others: np.ndarray,
+    r_safe: float,
+    theta_z: float,
+    cooperative: np.ndarray,
+    margin: np.ndarray,
+    fallback: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-spaces c' p_i,k >= rhs for every neighbour and step: c (N, K, 3), rhs (N, K).
+
+    own (K, 3) and others (N, K, 3) are APT points at the same times; cooperative (N,) bool;
+    margin (N,) extra metres; fallback (N, 3) unit directions used where the APTs coincide (they
+    must be antisymmetric between i and j, e.g. signed by agent id, so the halves still add up).
+    """
+    inv = theta_r_inv(theta_z)
+    w = (own[None] - others) * inv  # (N, K, 3)
+    norm = np.linalg.norm(w, axis=-1, keepdims=True)
+    degenerate = norm < _DEGENERATE
+    n = np.where(degenerate, fallback[:, None, :], w / np.where(degenerate, 1.0, norm))
+    c = n * inv  # n' Theta_r^-1 as a row acting on p
+    coop = cooperative[:, None]
+    anchor = np.where(coop[..., None], 0.5 * (own[None] + others), others)
+    share = np.where(coop, 0.5 * r_safe, r_safe) + margin[:, None]
+    rhs = np.einsum("nkd,nkd->nk", c, anchor) + share
+    return c, rhs
+
+
+def fallback_normals(own_id: int, other_ids: np.ndarray) -> np.ndarray:
+    """Antisymmetric directions for coincident APTs: the lower id goes to -x, the higher to +x."""
+    sign = np.where(np.asarray(other_ids) > own_id, -1.0, 1.0)
+    out = np.zeros((sign.shape[0], 3))
+    out[:, 0] = sign
+    return out

@@ -1,0 +1,759 @@
+"""The per-agent distributed MPC planner: one condensed QP per step, with a fallback ladder.
+
+Decision variable U = [u_0; ...; u_{K-1}] (3K). Cost (DESIGN.md section 3) with sub-goal g:
+
+    F = sum_{k<K} W_k |p_k - g|^2 + W_K |p_K - g|^2 + W_u sum |u_k|^2
+        + W_d (|u_0 - u_prev|^2 + sum_{k>=1} |u_k - u_{k-1}|^2)
+
+condensed to 1/2 U'HU + f'U with H constant and f = F_z [x0; g; u_prev]. Constraint rows, in this
+order and allocated once for the life of the planner (fixed sparsity; unused rows get infinite
+bounds): velocity limits, acceleration limits, altitude band (lower, upper), hull faces
+(max_hull_faces x K), collision half-spaces (max_neighbours x K).
+
+Ladder: (1) the hard QP; (2) the same QP with penalised slack on every tube and collision row (a
+second problem, also allocated once; see agents.qp.SoftRows); (3) the previous plan shifted by one
+step with a braking tail. A step never raises: any exception lands on rung 3, named in the status.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import HalfspaceIntersection
+
+from agents.apt import APT, check_apt, evaluate_apts
+from agents.collision import fallback_normals, halfspaces, risk_activation, scaled_distance
+from agents.model import Prediction, prediction_matrices, rollout
+from agents.qp import QPResult, QPSettings, QPSolver, SoftRows, make_solver
+from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.geometry import HullConstraint
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class PlanInput:
+    t: float  # run time of this planning step (s)
+    state: np.ndarray  # (6,) measured [p; v]
+    hull: HullConstraint
+    neighbours: Sequence[APT]  # latest APTs of neighbours (any age)
+    u_prev: np.ndarray  # (3,) input applied over the previous step
+
+
+@dataclass(frozen=True)
+class PlanDiagnostics:
+    assembly_ms: float
+    solve_ms: float
+    total_ms: float
+    status: str  # solver status text (with the reason when a rung was skipped)
+    iterations: int
+    rung: int  # 1 hard QP, 2 slack QP, 3 shifted previous plan + braking tail
+    active: tuple[tuple[int, int], ...]  # (neighbour id, k_risk 1-based) of imposed neighbours
+    live_rows: int  # constraint rows with a finite bound this step
+    rejected_apts: int  # APTs refused by check_apt this step
+    max_violation: float  # of the returned plan against the rows imposed this step
+
+
+@dataclass(frozen=True)
+class PlanOutput:
+    u: np.ndarray  # (3,) command over [t, t+h)
+    apt: APT  # own APT: t0 = t, points = planned p_1..p_K
+    positions: np.ndarray  # (K, 3)
+    velocities: np.ndarray  # (K, 3)
+    inputs: np.ndarray  # (K, 3)
+    diag: PlanDiagnostics
+
+
+# --------------------------------------------------------------------------------------------
+# Limit shapes
+
+
+def limit_facets(shape: str, facets_around_z: int) -> tuple[np.ndarray, float]:
+    """Facet normals D (n, 3) and offset rho so that {x : D x <= rho} lies inside the unit ball.
+
+    "box" is the per-axis box (D = [I; -I], rho = 1, which contains the ball rather than lying in
+    it: the per-axis reading of the limits). "polytope" uses rings of facets at elevations 0 and
+    +-45 degrees plus the two caps, scaled so every vertex is on or inside the unit sphere.
+    """
+    if shape == "box":
+        return np.vstack([np.eye(3), -np.eye(3)]), 1.0
+    n = facets_around_z
+    normals = []
+    for elev, phase in ((0.0, 0.0), (math.pi / 4, math.pi / n), (-math.pi / 4, math.pi / n)):
+        for j in range(n):
+            az = 2 * math.pi * j / n + phase
+            normals.append(
+                [math.cos(elev) * math.cos(az), math.cos(elev) * math.sin(az), math.sin(elev)]
+            )
+    normals += [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]
+    D = np.array(normals)
+    hs = HalfspaceIntersection(np.hstack([D, -np.ones((D.shape[0], 1))]), np.zeros(3))
+    rho = 1.0 / float(np.max(np.linalg.norm(hs.intersections, axis=1)))
+    return D, rho
+
+
+# --------------------------------------------------------------------------------------------
+# Cost
+
+
+def cost_matrices(pred: Prediction, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """H (3K x 3K) and F_z (3K x 12) with f = F_z [x0; g; u_prev], cost = 1/2 U'HU + f'U + c."""
+    K = pred.K
+    n = 3 * K
+    w = np.full(n, cfg.w_stage)
+    w[-3:] = cfg.w_terminal
+    Bw = pred.B_pos.T * w  # B_pos' W_pos
+    R = np.eye(n) - np.eye(n, k=-3)  # (R U)_0 = u_0, (R U)_k = u_k - u_{k-1}
+    H = 2.0 * (Bw @ pred.B_pos + cfg.w_u * np.eye(n) + cfg.w_d * R.T @ R)
+    S = np.tile(np.eye(3), (K, 1))  # stacks g over the horizon
+    F_x = 2.0 * Bw @ pred.A_pos
+    F_g = -2.0 * Bw @ S
+    F_u = -2.0 * cfg.w_d * R.T[:, :3]
+    return 0.5 * (H + H.T), np.hstack([F_x, F_g, F_u])
+
+
+def cost_value(
+    U: np.ndarray, x0: np.ndarray, g: np.ndarray, u_prev: np.ndarray, cfg: PlannerConfig
+) -> float:
+    """F evaluated directly from a rollout (the reference the condensed cost is tested against)."""
+    P, _ = rollout(x0, U, cfg.h)
+    inputs = np.asarray(U, float).reshape(-1, 3)
+    err = np.sum((P - g) ** 2, axis=1)
+    diffs = np.diff(np.vstack([u_prev, inputs]), axis=0)
+    return float(
+        cfg.w_stage * err[:-1].sum()
+        + cfg.w_terminal * err[-1]
+        + cfg.w_u * np.sum(inputs**2)
+        + cfg.w_d * np.sum(diffs**2)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Constraint layout: fixed sparsity, values written into a COO buffer and gathered to CSC order
+
+
+class _Layout:
+    """Row blocks and entry templates of the constraint matrix, built once per planner."""
+
+    def __init__(self, pred: Prediction, cfg: PlannerConfig, max_faces: int) -> None:
+        K, n = pred.K, 3 * pred.K
+        self.K, self.n, self.M, self.N = K, n, max_faces, cfg.max_neighbours
+        self.Dv, self.rho_v = limit_facets(cfg.limit_shape, cfg.polytope_facets)
+        self.box = cfg.limit_shape == "box"
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        r0 = 0
+
+        def add(block: np.ndarray) -> int:
+            nonlocal r0
+            coo = sp.coo_matrix(block)
+            rows.append(coo.row + r0)
+            cols.append(coo.col)
+            vals.append(coo.data)
+            start = r0
+            r0 += block.shape[0]
+            return start
+
+        theta_v, theta_u = np.array(cfg.theta_v), np.array(cfg.theta_u)
+        self.vel_rows = self._limit_matrix(pred.B_vel, theta_v)
+        self.acc_rows = self._limit_matrix(np.eye(n), theta_u)
+        self.r_vel = add(self.vel_rows)
+        self.r_acc = add(self.acc_rows)
+        Bz = pred.B_pos[2::3]
+        self.r_alt_lo = add(Bz)
+        self.r_alt_hi = add(Bz)
+        n_static = int(sum(v.size for v in vals))
+        # Hull and collision blocks: templates of one face / one neighbour slot, tiled.
+        self.hull_t = self._template(pred, axes=(0, 1))
+        self.coll_t = self._template(pred, axes=(0, 1, 2))
+        self.r_hull = r0
+        for m in range(max_faces):
+            rows.append(self.hull_t[0] + r0 + m * K)
+            cols.append(self.hull_t[1])
+            vals.append(self.hull_t[3] * (1.0 if m % 2 == 0 else -1.0))
+        r0 += max_faces * K
+        self.r_coll = r0
+        for s in range(self.N):
+            rows.append(self.coll_t[0] + r0 + s * K)
+            cols.append(self.coll_t[1])
+            vals.append(self.coll_t[3] / math.sqrt(3.0))
+        r0 += self.N * K
+        self.m = r0
+        self.rows, self.cols = np.concatenate(rows), np.concatenate(cols)
+        self.values = np.concatenate(vals)
+        self.hull_slice = slice(n_static, n_static + max_faces * self.hull_t[0].size)
+        self.coll_start = self.hull_slice.stop
+        self.coll_len = self.coll_t[0].size
+
+    def _limit_matrix(self, M: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Rows of the velocity/acceleration limits acting on U: Theta x_k (box) or D Theta x_k."""
+        K = self.K
+        scaled = M * np.tile(theta, K)[:, None]
+        if self.box:
+            return scaled
+        return np.kron(np.eye(K), self.Dv) @ scaled
+
+    @staticmethod
+    def _template(pred: Prediction, axes: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+        """Entries of one row group (K rows): local row k, column, axis, B_pos coefficient."""
+        K = pred.K
+        r, c, a, v = [], [], [], []
+        for k in range(K):
+            for m in range(k + 1):
+                for ax in axes:
+                    r.append(k)
+                    c.append(3 * m + ax)
+                    a.append(ax)
+                    v.append(pred.B_pos[3 * k + ax, 3 * m + ax])
+        return np.array(r), np.array(c), np.array(a), np.array(v)
+
+    def csc(self) -> tuple[sp.csc_matrix, np.ndarray]:
+        """CSC matrix of the pattern and the permutation from the COO buffer to CSC data order.
+
+        Tagging every entry with its COO position and letting scipy sort them gives the gather
+        index once; each step then costs one `values[perm]`.
+        """
+        shape = (self.m, self.n)
+        tag_values = np.arange(1, self.rows.size + 1, dtype=float)
+        tag = sp.csc_matrix((tag_values, (self.rows, self.cols)), shape=shape)
+        tag.sort_indices()
+        perm = tag.data.astype(np.intp) - 1
+        A = sp.csc_matrix((self.values[perm], tag.indices.copy(), tag.indptr.copy()), shape=shape)
+        return A, perm
+
+
+@dataclass
+class _Bounds:
+    l: np.ndarray
+    u: np.ndarray
+
+
+class Planner:
+    """One agent's DMPC planner: allocate once, then `step()` every h seconds."""
+
+    def __init__(self, agent_id: int, config: PlannerConfig, max_hull_faces: int = 16) -> None:
+        self.agent_id = int(agent_id)
+        self.cfg = config
+        self.K, self.h = config.K, config.h
+        self.n = 3 * self.K
+        self.pred = prediction_matrices(self.h, self.K)
+        self.H, self.F_z = cost_matrices(self.pred, config)
+        self.lay = _Layout(self.pred, config, max_hull_faces)
+        self.r_safe = config.r_safe
+        self.backoff = config.constraint_backoff
+        self._kh = self.h * np.arange(self.K + 1)  # offsets of t, t+h, ..., t+Kh
+        self._steps = np.arange(1, self.K + 1)[:, None] * self.h
+        self._setup_static_bounds()
+        self._setup_problems()
+        self.reset()
+
+    # ---------------------------------------------------------------- allocation
+
+    def _setup_static_bounds(self) -> None:
+        lay, cfg = self.lay, self.cfg
+        self.l0 = np.full(lay.m, -INF)
+        self.u0 = np.full(lay.m, INF)
+        n_acc = lay.acc_rows.shape[0]
+        acc = slice(lay.r_acc, lay.r_acc + n_acc)
+        if lay.box:
+            self.l0[acc], self.u0[acc] = -cfg.a_max, cfg.a_max
+        else:
+            self.u0[acc] = cfg.a_max * lay.rho_v
+        self._vel = slice(lay.r_vel, lay.r_vel + lay.vel_rows.shape[0])
+        self._alt_lo = slice(lay.r_alt_lo, lay.r_alt_lo + self.K)
+        self._alt_hi = slice(lay.r_alt_hi, lay.r_alt_hi + self.K)
+        self._hull = slice(lay.r_hull, lay.r_hull + lay.M * self.K)
+        self._coll = slice(lay.r_coll, lay.r_coll + lay.N * self.K)
+        self._theta_v = np.array(cfg.theta_v)
+        self._theta_u = np.array(cfg.theta_u)
+
+    def _setup_problems(self) -> None:
+        lay, cfg, n = self.lay, self.cfg, self.n
+        settings = QPSettings(cfg.osqp_eps_abs, cfg.osqp_eps_rel, cfg.osqp_max_iter)
+        self.A_hard, self.perm_hard = lay.csc()
+        # Dense copy for the violation check (a dense 45-column matvec beats scipy's overhead).
+        cols = np.repeat(np.arange(n), np.diff(self.A_hard.indptr))
+        self._dense_flat = self.A_hard.indices.astype(np.intp) * n + cols
+        self._A_dense = np.ascontiguousarray(self.A_hard.toarray())
+        P = sp.csc_matrix(np.triu(self.H))
+        q = np.zeros(n)
+        l1, u1 = self._feasible_placeholder(lay.m)
+        self.hard: QPSolver = make_solver(cfg.solver, P, q, self.A_hard, l1, u1, settings)
+        # Rung 2: the same problem with every tube and collision row soft (one slack per row).
+        rows = [
+            np.arange(sl.start, sl.stop)
+            for sl in (self._alt_lo, self._coll, self._alt_hi, self._hull)
+        ]
+        lower = [
+            np.ones(rows[0].size + rows[1].size, bool),
+            np.zeros(rows[2].size + rows[3].size, bool),
+        ]
+        rows_all = np.concatenate(rows)
+        weight = np.full(rows_all.size, cfg.slack_weight)
+        soft = SoftRows(rows_all, np.concatenate(lower), weight)
+        self.slack: QPSolver = make_solver(cfg.solver, P, q, self.A_hard, l1, u1, settings, soft)
+
+    @staticmethod
+    def _feasible_placeholder(m: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.full(m, -INF), np.full(m, INF)
+
+    def reset(self) -> None:
+        """Forget the previous plan (own APT, inputs, last hull): the next step is a first step."""
+        self._plan_t: float | None = None
+        self._plan_apt: APT | None = None
+        self._plan_inputs: np.ndarray | None = None
+        self._plan_vel: np.ndarray | None = None
+        self._hull_key: tuple[bytes, bytes] | None = None
+        self._last_hull: tuple[np.ndarray, np.ndarray, float, float, np.ndarray] | None = None
+        self._last_u = np.zeros(3)
+        self._last_qp: tuple[np.ndarray, _Bounds] | None = None
+        self.counters: dict[str, int] = {
+            "rung1": 0,
+            "rung2": 0,
+            "rung3": 0,
+            "errors": 0,
+            "rejected_apts": 0,
+        }
+
+    # ---------------------------------------------------------------- the step
+
+    def step(self, inp: PlanInput) -> PlanOutput:
+        """Plan one step. Never raises: a failure anywhere ends on rung 3 with its reason."""
+        t_start = time.perf_counter()
+        try:
+            return self._step(inp, t_start)
+        except Exception as exc:  # the ladder's last rung catches everything, by design
+            self.counters["errors"] += 1
+            return self._safe_fallback(inp, t_start, f"error: {type(exc).__name__}: {exc}")
+
+    def _step(self, inp: PlanInput, t_start: float) -> PlanOutput:
+        t = float(inp.t)
+        x0 = np.asarray(inp.state, dtype=float).reshape(6)
+        if not (math.isfinite(t) and np.all(np.isfinite(x0))):
+            return self._fallback(t, None, t_start, "non-finite state or time")
+        u_prev = np.asarray(inp.u_prev, dtype=float).reshape(3)
+        if not np.all(np.isfinite(u_prev)):
+            u_prev = self._last_u
+        P0 = x0[:3] + self._steps * x0[3:]  # free response p_1..p_K (zero input)
+        own = self._own_apt(t, P0)
+        l, u = self.l0.copy(), self.u0.copy()
+        self._limit_bounds(l, u, x0[3:])
+        g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
+        active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l)
+        f = self.F_z @ np.concatenate([x0, g, u_prev])
+        if dirty or coll_dirty:
+            self.A_hard.data[:] = self.lay.values[self.perm_hard]
+            self._A_dense.ravel()[self._dense_flat] = self.A_hard.data
+        bounds = _Bounds(l, u)
+        self._last_qp = (f, bounds)
+        assembly_ms = (time.perf_counter() - t_start) * 1e3
+        return self._solve_ladder(
+            t,
+            x0,
+            P0,
+            f,
+            bounds,
+            dirty or coll_dirty,
+            active,
+            rejected,
+            hull_note,
+            inp.hull,
+            t_start,
+            assembly_ms,
+        )
+
+    def export_qp(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The last hard QP as plain arrays (H, f, G, l, u), live rows only: for comparisons."""
+        if self._last_qp is None:
+            raise RuntimeError("no step assembled yet")
+        f, bounds = self._last_qp
+        live = np.isfinite(bounds.l) | np.isfinite(bounds.u)
+        return self.H.copy(), f.copy(), self._A_dense[live].copy(), bounds.l[live], bounds.u[live]
+
+    def _own_apt(self, t: float, P0: np.ndarray) -> np.ndarray:
+        """p_bar_i at t+h..t+Kh: the previous plan by time, or constant velocity on a first step."""
+        if self._plan_apt is None or self._plan_t is None:
+            return P0
+        steps = (t - self._plan_t) / self.h
+        shift = round(steps)
+        if abs(steps - shift) < 1e-9 and 0 <= shift < self.K:  # the usual case: whole steps
+            pts = self._plan_apt.points
+            return np.concatenate([pts[shift:], np.repeat(pts[-1:], shift, axis=0)])
+        return self._plan_apt.at(t + self._kh[1:])
+
+    def _limit_bounds(self, l: np.ndarray, u: np.ndarray, v0: np.ndarray) -> None:
+        """Velocity rows: the zero-input velocity is v0 at every step, so bounds shift by it."""
+        cfg, lay = self.cfg, self.lay
+        tv = self._theta_v * v0
+        if lay.box:
+            shift = np.tile(tv, self.K)
+            l[self._vel] = -cfg.v_max - shift
+            u[self._vel] = cfg.v_max - shift
+        else:
+            u[self._vel] = np.tile(cfg.v_max * lay.rho_v - lay.Dv @ tv, self.K)
+
+    def _tube_bounds(
+        self, hull: HullConstraint, x0: np.ndarray, P0: np.ndarray, l: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
+        """Hull faces and altitude band over all K steps; returns (sub-goal, note, A changed)."""
+        A, b, z_lo, z_hi, g, note = self._hull_data(hull, x0)
+        bo = self.backoff
+        if z_lo is not None:
+            l[self._alt_lo] = z_lo - P0[:, 2] + bo
+            u[self._alt_hi] = z_hi - P0[:, 2] - bo
+        M = A.shape[0]
+        if M:
+            clear = b[:, None] - A @ P0[:, :2].T - bo  # (M, K)
+            u[self._hull.start : self._hull.start + M * self.K] = clear.ravel()
+        dirty = False
+        key = (A.tobytes(), M)
+        if key != self._hull_key:
+            padded = np.zeros((self.lay.M, 2))
+            padded[:M] = A
+            _, _, t_axis, t_coef = self.lay.hull_t
+            self.lay.values[self.lay.hull_slice] = (padded[:, t_axis] * t_coef).ravel()
+            self._hull_key = key
+            dirty = True
+        return g, note, dirty
+
+    def _hull_data(self, hull: HullConstraint, x0: np.ndarray):
+        """Validated hull: faces with non-finite data are dropped, never passed to the solver."""
+        note = ""
+        A = np.asarray(hull.A, dtype=float).reshape(-1, 2)
+        b = np.asarray(hull.b, dtype=float).reshape(-1)
+        if A.shape[0] != b.shape[0]:
+            A, b, note = np.zeros((0, 2)), np.zeros(0), "hull: A/b mismatch"
+        keep = np.all(np.isfinite(A), axis=1) & np.isfinite(b)
+        if not keep.all():
+            A, b, note = A[keep], b[keep], "hull: non-finite faces dropped"
+        if A.shape[0] > self.lay.M:
+            # Dropping faces enlarges the region: keep the ones nearest the agent, and say so.
+            nearest = np.argsort(b - A @ x0[:2])[: self.lay.M]
+            A, b, note = A[nearest], b[nearest], f"hull: {A.shape[0]} faces > {self.lay.M}"
+        z_lo, z_hi = float(hull.z_min), float(hull.z_max)
+        if not (math.isfinite(z_lo) and math.isfinite(z_hi) and z_lo + 2 * self.backoff <= z_hi):
+            z_lo = z_hi = None
+            note = note or "hull: invalid altitude band ignored"
+        g = np.asarray(hull.subgoal, dtype=float).reshape(-1)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            g = x0[:3].copy()
+            note = note or "hull: invalid sub-goal, holding"
+        return A, b, z_lo, z_hi, g, note
+
+    def _collision_rows(
+        self,
+        neighbours: Sequence[APT],
+        t: float,
+        x0: np.ndarray,
+        own: np.ndarray,
+        P0: np.ndarray,
+        l: np.ndarray,
+    ):
+        """Validate APTs, activate, and write the collision half-spaces of the active set."""
+        cfg, lay = self.cfg, self.lay
+        valid: list[APT] = []
+        rejected = 0
+        for apt in neighbours:
+            if check_apt(apt) is not None:
+                rejected += 1
+            elif apt.agent_id != self.agent_id:
+                valid.append(apt)
+        self.counters["rejected_apts"] += rejected
+        if not valid or lay.N == 0:
+            return (), rejected, False
+        pts = evaluate_apts(valid, t + self._kh)  # (N, K+1, 3): at t, t+h, ..., t+Kh
+        in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
+        ids = np.array([a.agent_id for a in valid])
+        margin = np.array([float(a.margin) for a in valid])
+        coop = np.array([bool(a.cooperative) for a in valid])
+        others = pts[:, 1:]
+        if cfg.activation == "always":
+            d_min = scaled_distance(own[None], others, cfg.theta_z).min(axis=1)
+            active, k_risk = in_range, np.zeros(len(valid), dtype=np.intp)
+        else:
+            act = risk_activation(
+                own, others, self.r_safe + margin + cfg.activation_margin, cfg.theta_z
+            )
+            active, k_risk, d_min = act.active & in_range, act.k_risk, act.min_distance
+        sel = np.flatnonzero(active)
+        if sel.size == 0:
+            return (), rejected, False
+        if sel.size > lay.N:  # keep the nearest
+            sel = sel[np.argsort(d_min[sel], kind="stable")[: lay.N]]
+        C, rhs = halfspaces(
+            own,
+            others[sel],
+            self.r_safe,
+            cfg.theta_z,
+            coop[sel],
+            margin[sel],
+            fallback_normals(self.agent_id, ids[sel]),
+        )
+        t_rows, _, t_axis, t_coef = lay.coll_t
+        n_act = sel.size
+        start = lay.coll_start
+        lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
+        low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff
+        low[np.arange(self.K)[None, :] < k_risk[sel][:, None]] = -INF
+        l[self._coll.start : self._coll.start + n_act * self.K] = low.ravel()
+        active_ids = tuple((int(ids[s]), int(k_risk[s]) + 1) for s in sel)
+        return active_ids, rejected, True
+
+    # ---------------------------------------------------------------- the ladder
+
+    def _solve_ladder(
+        self,
+        t,
+        x0,
+        P0,
+        f,
+        bounds: _Bounds,
+        a_dirty: bool,
+        active,
+        rejected,
+        hull_note: str,
+        hull: HullConstraint,
+        t_start: float,
+        assembly_ms: float,
+    ):
+        budget = self.cfg.time_budget_ms * 1e-3
+        warm = self._warm_start_inputs(t)
+        solve_ms, iters, statuses = 0.0, 0, []
+        result: QPResult | None = None
+        rung = 1
+        if self._remaining(t_start, budget) <= 0:
+            statuses.append("assembly over time budget")
+            rung = 3
+        elif bool(getattr(hull, "outside", False)):
+            statuses.append("hull outside: tube rows softened")
+        else:
+            t_solve = time.perf_counter()
+            self.hard.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data if a_dirty else None)
+            self.hard.warm_start(warm)
+            result = self.hard.solve(self._remaining(t_start, budget))
+            solve_ms += (time.perf_counter() - t_solve) * 1e3  # update (refactorisation) included
+            iters += result.iterations
+            statuses.append(result.status)
+        if rung < 3 and (result is None or not result.ok):
+            rung = 2
+            remaining = self._remaining(t_start, budget)
+            if remaining > 0:
+                t_solve = time.perf_counter()
+                result = self._solve_slack(f, bounds, warm, remaining)
+                solve_ms += (time.perf_counter() - t_solve) * 1e3
+                iters += result.iterations
+                statuses.append(f"slack: {result.status}")
+        if result is None or not result.ok or time.perf_counter() - t_start > budget:
+            over = time.perf_counter() - t_start > budget
+            reason = "over time budget" if over else "QP failed"
+            return self._fallback(
+                t,
+                x0,
+                t_start,
+                "; ".join([*statuses, reason]),
+                bounds,
+                active,
+                rejected,
+                assembly_ms,
+                solve_ms,
+                iters,
+            )
+        U = result.x[: self.n]
+        status = "; ".join(s for s in [*statuses, hull_note] if s)
+        return self._output(
+            t, x0, U, rung, status, bounds, active, rejected, assembly_ms, solve_ms, iters, t_start
+        )
+
+    @staticmethod
+    def _remaining(t_start: float, budget: float) -> float:
+        return budget - (time.perf_counter() - t_start)
+
+    def _warm_start_inputs(self, t: float) -> np.ndarray:
+        """The previous inputs shifted by the elapsed steps, the last one repeated."""
+        if self._plan_inputs is None or self._plan_t is None:
+            return np.zeros(self.n)
+        shift = min(max(round((t - self._plan_t) / self.h), 0), self.K - 1)
+        prev = self._plan_inputs
+        shifted = np.vstack([prev[shift:], np.repeat(prev[-1:], shift, axis=0)])
+        return shifted.ravel()
+
+    def _solve_slack(self, f, bounds: _Bounds, warm: np.ndarray, remaining: float) -> QPResult:
+        """Rung 2: the same rows, tube and collision rows relaxed by penalised slack >= 0."""
+        self.slack.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data)
+        self.slack.warm_start(warm)
+        return self.slack.solve(remaining)
+
+    def _violation(self, U: np.ndarray, bounds: _Bounds | None) -> float:
+        if bounds is None or not np.all(np.isfinite(U)):
+            return math.nan
+        r = self._A_dense @ U
+        with np.errstate(invalid="ignore"):
+            worst = max(float(np.max(bounds.l - r)), float(np.max(r - bounds.u)), 0.0)
+        return worst
+
+    def _output(
+        self,
+        t,
+        x0,
+        U,
+        rung,
+        status,
+        bounds,
+        active,
+        rejected,
+        assembly_ms,
+        solve_ms,
+        iters,
+        t_start,
+    ) -> PlanOutput:
+        inputs = U.reshape(self.K, 3)
+        positions = x0[:3] + self._steps * x0[3:] + (self.pred.B_pos @ U).reshape(self.K, 3)
+        velocities = x0[3:] + (self.pred.B_vel @ U).reshape(self.K, 3)
+        apt = APT(agent_id=self.agent_id, t0=t, h=self.h, points=positions)
+        self._plan_t, self._plan_apt, self._plan_inputs = t, apt, inputs.copy()
+        self._plan_vel = velocities
+        u_cmd = inputs[0].copy()
+        self._last_u = u_cmd
+        self.counters[f"rung{rung}"] += 1
+        diag = PlanDiagnostics(
+            assembly_ms=assembly_ms,
+            solve_ms=solve_ms,
+            total_ms=(time.perf_counter() - t_start) * 1e3,
+            status=status,
+            iterations=iters,
+            rung=rung,
+            active=tuple(active),
+            live_rows=self._live_rows(bounds),
+            rejected_apts=rejected,
+            max_violation=self._violation(U, bounds),
+        )
+        return PlanOutput(
+            u=u_cmd, apt=apt, positions=positions, velocities=velocities, inputs=inputs, diag=diag
+        )
+
+    @staticmethod
+    def _live_rows(bounds: _Bounds | None) -> int:
+        if bounds is None:
+            return 0
+        return int(np.count_nonzero(np.isfinite(bounds.l) | np.isfinite(bounds.u)))
+
+    # ---------------------------------------------------------------- rung 3
+
+    def _fallback(
+        self,
+        t,
+        x0,
+        t_start,
+        reason,
+        bounds=None,
+        active=(),
+        rejected=0,
+        assembly_ms=0.0,
+        solve_ms=0.0,
+        iters=0,
+    ) -> PlanOutput:
+        """Rung 3: previous plan shifted by the elapsed steps, then brake within the limits."""
+        if x0 is None:
+            x0 = self._estimated_state()
+        if x0 is None:  # nothing known at all: command nothing, publish an unusable APT
+            U = np.zeros(self.n)
+            nan = np.full((self.K, 3), np.nan)
+            diag = PlanDiagnostics(
+                assembly_ms,
+                solve_ms,
+                (time.perf_counter() - t_start) * 1e3,
+                f"fallback: {reason}; no state",
+                iters,
+                3,
+                tuple(active),
+                0,
+                rejected,
+                math.nan,
+            )
+            self.counters["rung3"] += 1
+            self._last_u = np.zeros(3)
+            t_apt = t if math.isfinite(t) else 0.0
+            return PlanOutput(
+                np.zeros(3),
+                APT(self.agent_id, t_apt, self.h, nan),
+                nan,
+                nan.copy(),
+                U.reshape(self.K, 3),
+                diag,
+            )
+        if not math.isfinite(t):
+            t = (self._plan_t + self.h) if self._plan_t is not None else 0.0
+        prefix = self._warm_start_inputs(t).reshape(self.K, 3)
+        keep = self.K - 1 if self._plan_inputs is not None else 0
+        U = self._braking_plan(x0, prefix[:keep]).ravel()
+        return self._output(
+            t,
+            x0,
+            U,
+            3,
+            f"fallback: {reason}",
+            bounds,
+            active,
+            rejected,
+            assembly_ms,
+            solve_ms,
+            iters,
+            t_start,
+        )
+
+    def _safe_fallback(self, inp: PlanInput, t_start: float, reason: str) -> PlanOutput:
+        """Rung 3 reached through an exception: re-read only what is certainly usable."""
+        try:
+            t = float(inp.t)
+        except Exception:
+            t = math.nan
+        try:
+            x0 = np.asarray(inp.state, dtype=float).reshape(6)
+            x0 = x0 if np.all(np.isfinite(x0)) else None
+        except Exception:
+            x0 = None
+        try:
+            return self._fallback(t, x0, t_start, reason)
+        except Exception as exc:  # pragma: no cover - last resort, keeps the contract
+            return self._fallback(math.nan, None, t_start, f"{reason}; {exc}")
+
+    def _estimated_state(self) -> np.ndarray | None:
+        """The previous plan's first predicted state, when the measurement is unusable."""
+        if self._plan_apt is None or self._plan_vel is None:
+            return None
+        return np.concatenate([self._plan_apt.points[0], self._plan_vel[0]])
+
+    def _brake_accel(self, v: np.ndarray) -> np.ndarray:
+        """Deceleration along -v, as large as the acceleration limits allow, stopping exactly."""
+        speed = float(np.linalg.norm(v))
+        if speed < 1e-12:
+            return np.zeros(3)
+        d = -v / speed
+        lay = self.lay
+        reach = float(np.max(lay.Dv @ (self._theta_u * d)))
+        alpha = self.cfg.a_max * lay.rho_v / reach
+        return d * min(alpha, speed / self.h)
+
+    def _braking_plan(self, x0: np.ndarray, prefix: np.ndarray) -> np.ndarray:
+        """The longest prefix of the shifted plan after which braking still stops within K."""
+        from agents.model import double_integrator
+
+        A, B = double_integrator(self.h)
+        for j in range(prefix.shape[0], -1, -1):
+            x = x0.copy()
+            for k in range(j):
+                x = A @ x + B @ prefix[k]
+            tail = []
+            while len(tail) + j < self.K:
+                a = self._brake_accel(x[3:])
+                tail.append(a)
+                x = A @ x + B @ a
+            if np.linalg.norm(x[3:]) < 1e-9 or j == 0:
+                return np.vstack([prefix[:j], *tail]) if tail else prefix[:j].copy()
+        return np.zeros((self.K, 3))  # pragma: no cover - j == 0 always returns

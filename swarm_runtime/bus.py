@@ -1,0 +1,407 @@
+"""The Zenoh bus: the only module of the runtime that imports zenoh.
+
+A process main opens one `Bus`, declares publishers, channel-backed subscriptions and a liveliness
+token, and closes it on every exit path (context manager, `atexit`, and SIGTERM/SIGINT turned into
+`SystemExit` by `exit_on_signals`): a session left open with declared subscribers can hang a
+Python interpreter at exit.
+
+Topology, chosen by measurement (`python -m tools.bench bus`): the launcher opens a `router`-mode
+session listening on a loopback port (`BusConfig.hub`) and every other process is a `client` of it
+(`BusConfig.member`). With 30 processes at 5 Hz on the 2-core dev machine this took 8 threads per
+process against 27 for a gossip peer mesh (which grows with N: one link per pair), 1.0 core
+against 1.3, and a p50/p99 latency of 2.8/9 ms against 7.6/49 ms; a SIGKILLed process was seen
+gone in under 10 ms either way. A peer mesh stays available (`BusConfig.member(..., mode="peer")`).
+Multicast scouting is always off and only explicit endpoints are used, so the same configuration
+works with remote endpoints.
+
+Handlers are zenoh channels (RingChannel by default: the newest `capacity` samples are kept and a
+slow consumer never blocks Zenoh's network threads; FifoChannel on request, e.g. for the recorder).
+Waiting is done by polling `try_recv` with a short back-off, so a waiting process stays responsive
+to signals and to its own deadlines.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import signal
+import socket
+import threading
+import time
+import weakref
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from types import FrameType, TracebackType
+from typing import Literal
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+LOOPBACK_ANY = "tcp/127.0.0.1:0"
+_POLL_MIN_S = 1e-4
+POLL_MAX_S = 2e-3
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus. Serialisable (`to_json`/`from_json`) to hand to children."""
+
+    mode: Mode = "client"
+    listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:0",); the launcher listens
+    connect: tuple[str, ...] = ()  # children connect to the launcher's endpoint(s)
+    lease_ms: int | None = None  # shorter link lease detects frozen processes faster
+    connect_timeout_ms: int = 5000  # give up (zenoh.open raises) if no endpoint answers
+    gossip: bool = True  # peers learn of each other through the hub (peer mesh only)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"unknown zenoh mode {self.mode!r}")
+        if self.mode == "client" and self.listen:
+            raise ValueError("a zenoh client does not listen; use peer or router mode")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("a zenoh client needs at least one connect endpoint")
+        if self.lease_ms is not None and self.lease_ms < 100:
+            raise ValueError("lease_ms below 100 ms makes links flap on a loaded machine")
+
+    @classmethod
+    def hub(cls, listen: Sequence[str] = (LOOPBACK_ANY,), lease_ms: int | None = None) -> BusConfig:
+        """The launcher's session: a router listening on `listen` (default: any free loopback
+        port, read it back with `Bus.locators()`)."""
+        return cls(mode="router", listen=tuple(listen), lease_ms=lease_ms)
+
+    @classmethod
+    def member(
+        cls, connect: Sequence[str], mode: Mode = "client", lease_ms: int | None = None
+    ) -> BusConfig:
+        """A child's session connecting to the hub; a peer also listens on a loopback port so that
+        the other peers, told of it by gossip, can connect to it directly."""
+        listen = (LOOPBACK_ANY,) if mode == "peer" else ()
+        return cls(mode=mode, listen=listen, connect=tuple(connect), lease_ms=lease_ms)
+
+    def with_connect(self, connect: Sequence[str]) -> BusConfig:
+        return replace(self, connect=tuple(connect))
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> BusConfig:
+        raw = json.loads(text)
+        for name in ("listen", "connect"):
+            raw[name] = tuple(raw.get(name, ()))
+        return cls(**raw)
+
+    def zenoh_config(self) -> zenoh.Config:
+        """The zenoh.Config this describes (every setting explicit, nothing from the defaults
+        that would listen on all interfaces or scout the LAN)."""
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip and self.mode != "client"))
+        # Routers and peers default to listening on tcp/[::]; never listen unless asked.
+        c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.connect:
+            c.insert_json5("connect/timeout_ms", str(self.connect_timeout_ms))
+            c.insert_json5("connect/exit_on_failure", "true")
+        if self.lease_ms is not None:
+            c.insert_json5("transport/link/tx/lease", str(self.lease_ms))
+        # The admin space is where the bound port of a ":0" listener can be read back.
+        c.insert_json5("adminspace/enabled", json.dumps(bool(self.listen)))
+        return c
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """`tcp/<host>:<port>` for a port that was free a moment ago (prefer listening on :0 and
+    reading `Bus.locators()`, which has no race)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+class Publisher:
+    """A declared publisher on one concrete key; counts what it sent."""
+
+    def __init__(self, pub: zenoh.Publisher, key: str) -> None:
+        self._pub = pub
+        self.key = key
+        self.sent = 0
+
+    def put(self, data: bytes) -> None:
+        self._pub.put(data)
+        self.sent += 1
+
+    def close(self) -> None:
+        _quiet(self._pub.undeclare)
+
+
+class Subscription:
+    """A subscriber whose samples wait in a zenoh channel; yields (key, payload bytes)."""
+
+    def __init__(self, sub: zenoh.Subscriber, key_expr: str) -> None:
+        self._sub = sub
+        self.key_expr = key_expr
+        self.received = 0
+        self._closed = False
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        """The oldest waiting sample, or None at once if there is none."""
+        if self._closed:
+            return None
+        sample = self._sub.try_recv()
+        if sample is None:
+            return None
+        self.received += 1
+        return str(sample.key_expr), sample.payload.to_bytes()
+
+    def recv(
+        self, timeout: float | None = None, max_pause: float = POLL_MAX_S
+    ) -> tuple[str, bytes] | None:
+        """The next sample, waiting up to `timeout` seconds (forever if None); None on timeout."""
+        got = poll([self], timeout, max_pause)
+        return got[1] if got is not None else None
+
+    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
+        """Every sample waiting now (at most `limit`), oldest first, without blocking."""
+        out: list[tuple[str, bytes]] = []
+        while limit is None or len(out) < limit:
+            item = self.try_recv()
+            if item is None:
+                break
+            out.append(item)
+        return out
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            _quiet(self._sub.undeclare)
+
+
+def poll(
+    subs: Sequence[Subscription], timeout: float | None = None, max_pause: float = POLL_MAX_S
+) -> tuple[Subscription, tuple[str, bytes]] | None:
+    """Wait for a sample on any of `subs`; (subscription, (key, payload)) or None on timeout.
+
+    Polls try_recv with a back-off from 0.1 ms to `max_pause` (2 ms): the added latency is at
+    most `max_pause`, signals and deadlines are honoured, and an idle waiter costs about 1-2 %
+    of a core (measured); raise `max_pause` where latency matters less than CPU.
+    """
+    deadline = None if timeout is None else time.monotonic() + timeout
+    pause = _POLL_MIN_S
+    while True:
+        for s in subs:
+            item = s.try_recv()
+            if item is not None:
+                return s, item
+        now = time.monotonic()
+        if deadline is not None and now >= deadline:
+            return None
+        wait = pause if deadline is None else min(pause, deadline - now)
+        time.sleep(wait)
+        pause = min(pause * 2.0, max_pause)
+
+
+@dataclass
+class LivelinessEvent:
+    kind: Literal["joined", "left"]
+    key: str
+    t_mono: float  # time.monotonic() when this process noticed it
+
+
+@dataclass
+class LivelinessWatch:
+    """Liveliness tokens under one key expression: the alive set and join/leave events.
+
+    Call `poll()` (or `wait_for`) to move pending notifications from the channel into `alive`.
+    Tokens present when the watch was declared are reported as "joined" (history).
+    """
+
+    _sub: zenoh.Subscriber
+    key_expr: str
+    alive: set[str] = field(default_factory=set)
+    _closed: bool = False
+
+    def poll(self) -> list[LivelinessEvent]:
+        events: list[LivelinessEvent] = []
+        while not self._closed:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(key)
+                events.append(LivelinessEvent("joined", key, time.monotonic()))
+            else:
+                self.alive.discard(key)
+                events.append(LivelinessEvent("left", key, time.monotonic()))
+        return events
+
+    def wait_for(self, key: str, alive: bool, timeout: float) -> LivelinessEvent | None:
+        """Wait until `key` is (alive=True) or is not (alive=False) alive; the event that made it
+        so, or None if it already was or the timeout expired (check `key in watch.alive`)."""
+        deadline = time.monotonic() + timeout
+        pause = _POLL_MIN_S
+        while True:
+            for ev in self.poll():
+                if ev.key == key and (ev.kind == "joined") == alive:
+                    return ev
+            if (key in self.alive) == alive or time.monotonic() >= deadline:
+                return None
+            time.sleep(pause)
+            pause = min(pause * 2.0, POLL_MAX_S)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            _quiet(self._sub.undeclare)
+
+
+def _quiet(fn: object) -> None:
+    """Undeclare something, ignoring the error zenoh raises if the session is already closed."""
+    try:
+        fn()  # type: ignore[operator]
+    except Exception as e:  # closing must never fail half-way
+        log.debug("ignored error while closing: %r", e)
+
+
+class Bus:
+    """One zenoh session of one process, and everything declared on it."""
+
+    def __init__(self, config: BusConfig, name: str) -> None:
+        self.config = config
+        self.name = name
+        self._lock = threading.Lock()
+        self._closed = False
+        self._pubs: list[Publisher] = []
+        self._subs: list[Subscription] = []
+        self._watches: list[LivelinessWatch] = []
+        self._tokens: list[zenoh.LivelinessToken] = []
+        self._locators: list[str] | None = None
+        self._session = zenoh.open(config.zenoh_config())
+        # Close at interpreter exit even if the owner forgot: a declared subscriber left at
+        # exit can hang the process. weakref so the Bus can still be garbage-collected.
+        ref = weakref.ref(self)
+        self._atexit = lambda: (b := ref()) is not None and b.close()
+        atexit.register(self._atexit)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def zid(self) -> str:
+        return str(self._session.zid())
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"bus {self.name!r} is closed")
+
+    def publisher(self, key: str, *, block: bool = False, express: bool = False) -> Publisher:
+        """Declare a publisher. `block=True` waits rather than drops when a link queue is full
+        (for the lock-step clock and acks, where a lost message stalls the barrier)."""
+        self._check_open()
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        pub = self._session.declare_publisher(key, congestion_control=cc, express=express)
+        p = Publisher(pub, key)
+        self._pubs.append(p)
+        return p
+
+    def subscribe(self, key_expr: str, capacity: int = 256, *, fifo: bool = False) -> Subscription:
+        """Subscribe to `key_expr` into a bounded channel of `capacity` samples.
+
+        Default RingChannel: when full, the oldest samples are dropped (fresh state matters, and
+        Zenoh is never blocked). `fifo=True`: a FifoChannel that never drops but, when full,
+        makes Zenoh wait for this process (use a large capacity, e.g. the recorder)."""
+        self._check_open()
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        chan = (
+            zenoh.handlers.FifoChannel(capacity) if fifo else zenoh.handlers.RingChannel(capacity)
+        )
+        s = Subscription(self._session.declare_subscriber(key_expr, chan), key_expr)
+        self._subs.append(s)
+        return s
+
+    def liveliness_token(self, key: str) -> None:
+        """Declare a liveliness token (undeclared on close; vanishes if the process dies)."""
+        self._check_open()
+        self._tokens.append(self._session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, capacity: int = 1024) -> LivelinessWatch:
+        """Watch tokens matching `key_expr`, existing ones included. FifoChannel: a join or a
+        leave must never be dropped, and there are few of them."""
+        self._check_open()
+        sub = self._session.liveliness().declare_subscriber(
+            key_expr, zenoh.handlers.FifoChannel(capacity), history=True
+        )
+        w = LivelinessWatch(sub, key_expr)
+        self._watches.append(w)
+        return w
+
+    def locators(self, timeout: float = 2.0) -> list[str]:
+        """The endpoints this session actually listens on (with the real port of a ':0')."""
+        self._check_open()
+        if not self.config.listen:
+            return []
+        if self._locators is None:
+            key = f"@/{self.zid}/{self.config.mode}"
+            for reply in self._session.get(key, timeout=timeout):
+                if reply.ok is not None:
+                    info = json.loads(reply.ok.payload.to_bytes())
+                    self._locators = [str(x) for x in info.get("locators", [])]
+            if self._locators is None:
+                raise RuntimeError(f"no admin-space answer on {key}")
+        return list(self._locators)
+
+    def close(self) -> None:
+        """Undeclare everything, then close the session. Idempotent and thread-safe."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for item in (*self._subs, *self._watches, *self._pubs):
+            item.close()
+        for tok in self._tokens:
+            _quiet(tok.undeclare)
+        self._subs.clear()
+        self._watches.clear()
+        self._pubs.clear()
+        self._tokens.clear()
+        _quiet(self._session.close)
+        atexit.unregister(self._atexit)
+
+
+class Shutdown(SystemExit):
+    """Raised in the main thread on SIGTERM/SIGINT so `with Bus(...)` blocks unwind and close."""
+
+
+def exit_on_signals(signals: Iterable[int] = (signal.SIGTERM, signal.SIGINT)) -> None:
+    """Turn the given signals into `Shutdown(128 + signum)` in the main thread.
+
+    The default SIGTERM action kills the interpreter without running `finally`/`__exit__`, so
+    the session would not be closed; with this the exit code is still 128 + signum."""
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        for s in signals:  # a second signal must not interrupt the clean-up it started
+            signal.signal(s, signal.SIG_IGN)
+        raise Shutdown(128 + signum)
+
+    signals = tuple(signals)
+
+    for s in signals:
+        signal.signal(s, handler)

@@ -1,0 +1,116 @@
+"""Run time and the sim-clock lockstep, as pure bookkeeping (no bus).
+
+Time is integer nanoseconds of run time everywhere on the wire; step k of a run with step h is at
+`tick_ns(k, h)`, computed from k (never accumulated), so every process, and the one-process
+simulation, agree on every step time to the bit.
+
+Sim-clock lockstep (the world is the clock master). Each planning step has two phases:
+
+1. "tube": the world has published every agent's measured state for step k; the tube service
+   builds the hulls and acknowledges, listing what it published;
+2. "agents": every agent plans with its state, its hull and its neighbours' APTs of step k-1,
+   publishes its APT and command, and acknowledges.
+
+Every tick message carries `expect`, the last sequence number of every key published before it;
+a receiver waits until its `Inbox` holds those, so what it sees does not depend on delivery order
+across publishers. The world advances when every live member acknowledged (`Barrier`); a member
+that dies (per liveliness) no longer holds the barrier.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+PHASES = ("tube", "agents")
+
+
+def step_ns(h: float) -> int:
+    return round(h * 1e9)
+
+
+def tick_ns(k: int, h: float) -> int:
+    """Run time of step k in ns, computed from k so nothing accumulates rounding."""
+    return k * step_ns(h)
+
+
+def tick_s(k: int, h: float) -> float:
+    return tick_ns(k, h) * 1e-9
+
+
+@dataclass
+class Inbox:
+    """The messages received per key, by sequence number, with a short history per key.
+
+    `latest(key, upto)` is the newest message with seq <= upto: a receiver in lockstep asks for
+    what was announced, not for whatever newer message a fast sender already put on the wire.
+    """
+
+    depth: int = 8
+    _by_key: dict[str, deque[tuple[int, Any]]] = field(default_factory=dict)
+
+    def add(self, key: str, seq: int, message: Any) -> None:
+        history = self._by_key.setdefault(key, deque(maxlen=self.depth))
+        if history and seq <= history[-1][0]:
+            # Out of order or repeated: insert in place so `latest` stays correct.
+            items = sorted([*(i for i in history if i[0] != seq), (seq, message)])
+            history.clear()
+            history.extend(items[-self.depth :])
+            return
+        history.append((seq, message))
+
+    def last_seq(self, key: str) -> int | None:
+        history = self._by_key.get(key)
+        return history[-1][0] if history else None
+
+    def has(self, key: str, seq: int) -> bool:
+        last = self.last_seq(key)
+        return last is not None and last >= seq
+
+    def latest(self, key: str, upto: int | None = None) -> Any | None:
+        for seq, message in reversed(self._by_key.get(key, ())):
+            if upto is None or seq <= upto:
+                return message
+        return None
+
+    def missing(self, expect: Mapping[str, int], keys: Iterable[str] | None = None) -> list[str]:
+        """Keys (of `keys`, default all of `expect`) whose announced seq has not arrived."""
+        wanted = expect if keys is None else {k: expect[k] for k in keys if k in expect}
+        return [k for k, seq in wanted.items() if not self.has(k, seq)]
+
+
+@dataclass
+class Barrier:
+    """Which members must acknowledge the current (tick, phase), and what they published."""
+
+    members: set[str]
+    tick: int = -1
+    phase: str = ""
+    acked: set[str] = field(default_factory=set)
+    published: dict[str, int] = field(default_factory=dict)
+
+    def start(self, tick: int, phase: str) -> None:
+        self.tick, self.phase = tick, phase
+        self.acked = set()
+
+    def ack(self, process: str, tick: int, phase: str, published: Mapping[str, int]) -> bool:
+        """Record an ack; False (ignored) if it is for another tick or phase or from a stranger."""
+        if tick != self.tick or phase != self.phase or process not in self.members:
+            return False
+        self.acked.add(process)
+        for key, seq in published.items():
+            self.published[key] = max(seq, self.published.get(key, -1))
+        return True
+
+    def remove(self, process: str) -> None:
+        self.members.discard(process)
+
+    @property
+    def waiting_for(self) -> set[str]:
+        return self.members - self.acked
+
+    @property
+    def complete(self) -> bool:
+        return not self.waiting_for

@@ -1,0 +1,249 @@
+"""The launcher: spawns a run's processes, watches them, stops them all, leaves no orphan.
+
+It opens the hub of the bus (a Zenoh router on a loopback port), starts the recorder, the world,
+the tube service and one process per agent (`python -m ...`, spawned with subprocess, never
+forked), follows the run on the bus, and stops everything when the world says the run finished,
+on timeout, on Ctrl-C/SIGTERM, or when a child dies unexpectedly. Children also watch their
+parent and exit if it disappears, so even a SIGKILLed launcher leaves no orphan for long.
+It imports no agent or tube internals: processes are started by module name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import ClockTick, Event, Rejections
+
+STOP_GRACE_S = 5.0
+# Without these the run cannot go on; an agent, the tube service or the recorder that dies is
+# reported and the swarm flies on (the world drops a dead agent from the lock-step barrier).
+FATAL = frozenset({"world"})
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    argv: list[str]
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    run_id: str
+    scenario_path: Path  # explicit, resolved scenario (every agent's start and exit)
+    agents: int
+    clock: str = "sim"
+    listen: str = "tcp/127.0.0.1:0"
+    record: Path | None = None
+    timeout_s: float = 600.0  # wall-clock limit of the whole run
+    lease_ms: int = 1000
+    command_line: str = ""
+    faults: str = ""
+    agent_ids: tuple[int, ...] | None = None  # None: all; others may join by hand
+    extra_world_args: tuple[str, ...] = ()
+    log_dir: Path | None = None  # children's stderr; None: inherit
+
+    def common(self, endpoint: str) -> list[str]:
+        return [
+            "--run", self.run_id, "--connect", endpoint, "--scenario", str(self.scenario_path),
+            "--clock", self.clock, "--lease-ms", str(self.lease_ms),
+        ]  # fmt: skip
+
+    def processes(self, endpoint: str) -> list[ProcessSpec]:
+        py, common = sys.executable, self.common(endpoint)
+        specs: list[ProcessSpec] = []
+        world_extra = list(self.extra_world_args)
+        if self.record is not None:
+            specs.append(
+                ProcessSpec("recorder", [py, "-m", "swarm_runtime.recorder", *common,
+                                         "--out", str(self.record),
+                                         "--command-line", self.command_line,
+                                         "--faults", self.faults])
+            )  # fmt: skip
+            world_extra += ["--wait-for", "recorder"]
+        specs.append(ProcessSpec("tube", [py, "-m", "tube_service", *common]))
+        ids = range(self.agents) if self.agent_ids is None else self.agent_ids
+        for i in ids:
+            specs.append(ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i)]))
+        specs.append(
+            ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])
+        )
+        return specs
+
+
+@dataclass
+class LaunchOutcome:
+    reason: str  # "finished" | "timeout" | "interrupted" | "child-died" | "start-failed"
+    finished: Event | None = None
+    died: dict[str, int] = field(default_factory=dict)  # unexpected exits: name -> code
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    startup_s: float = 0.0
+    rejected: int = 0
+
+
+@dataclass
+class Progress:
+    sim_time_s: float = 0.0
+    arrived: int = 0
+    wall_s: float = 0.0
+
+
+class Launcher:
+    """Run one plan; `run()` returns how it ended. Always stops every child it started."""
+
+    def __init__(
+        self,
+        plan: LaunchPlan,
+        on_message: Callable[[str, bytes], None] | None = None,
+        on_progress: Callable[[Progress], None] | None = None,
+    ) -> None:
+        self.plan = plan
+        self.keys = Keys(plan.run_id)
+        self.on_message = on_message
+        self.on_progress = on_progress
+        self.children: dict[str, subprocess.Popen[bytes]] = {}
+        self.endpoint = ""
+        self.expected_exit: set[str] = set()
+        self._log_files: list[object] = []
+
+    def run(self) -> LaunchOutcome:
+        exit_on_signals()
+        t0 = time.monotonic()
+        outcome = LaunchOutcome(reason="start-failed")
+        try:
+            with Bus(
+                BusConfig.hub([self.plan.listen], lease_ms=self.plan.lease_ms), "launcher"
+            ) as bus:
+                self.endpoint = bus.locators()[0]
+                sub = bus.subscribe(self.keys.all(), capacity=1 << 16, fifo=True)
+                self._spawn_all()
+                outcome = self._watch(sub, t0)
+        except Shutdown:
+            outcome = LaunchOutcome(reason="interrupted")
+        except KeyboardInterrupt:
+            outcome = LaunchOutcome(reason="interrupted")
+        finally:
+            self.stop_all()
+        outcome.wall_s = time.monotonic() - t0
+        return outcome
+
+    # -- processes -------------------------------------------------------------------------------
+
+    def _spawn_all(self) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for spec in self.plan.processes(self.endpoint):
+            self.spawn(spec, env)
+
+    def spawn(self, spec: ProcessSpec, env: dict[str, str] | None = None) -> None:
+        stderr = None
+        if self.plan.log_dir is not None:
+            self.plan.log_dir.mkdir(parents=True, exist_ok=True)
+            stderr = open(self.plan.log_dir / f"{spec.name}.log", "wb")  # noqa: SIM115
+            self._log_files.append(stderr)
+        self.children[spec.name] = subprocess.Popen(  # spawned (posix_spawn/vfork+exec), no fork
+            spec.argv, env=env or dict(os.environ), stdin=subprocess.DEVNULL, stderr=stderr
+        )
+
+    def stop_all(self) -> None:
+        """SIGTERM every child (the recorder last, so it sees everything), then SIGKILL."""
+        order = sorted(self.children, key=lambda n: n == "recorder")
+        for name in order:
+            if name == "recorder":
+                self._wait_exit([c for n, c in self.children.items() if n != "recorder"])
+                time.sleep(0.2)  # let the last messages reach the recorder
+            self._terminate(self.children[name])
+        self._wait_exit(list(self.children.values()))
+        for proc in self.children.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for f in self._log_files:
+            f.close()  # type: ignore[attr-defined]
+
+    @staticmethod
+    def _terminate(proc: subprocess.Popen[bytes]) -> None:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGTERM)
+
+    @staticmethod
+    def _wait_exit(procs: list[subprocess.Popen[bytes]], timeout: float = STOP_GRACE_S) -> None:
+        deadline = time.monotonic() + timeout
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    # -- watching --------------------------------------------------------------------------------
+
+    def _watch(self, sub: object, t0: float) -> LaunchOutcome:
+        progress = Progress()
+        rejections = Rejections()
+        first_tick_at: float | None = None
+        clock_key, event_key = self.keys.clock(), self.keys.event()
+        last_report = 0.0
+        deaths: dict[str, int] = {}
+        while True:
+            for key, data in sub.drain():  # type: ignore[attr-defined]
+                if self.on_message is not None:
+                    self.on_message(key, data)
+                if key == clock_key:
+                    tick = rejections.decode(key, ClockTick, data)
+                    if tick is not None:
+                        progress.sim_time_s = tick.t_ns * 1e-9
+                        first_tick_at = first_tick_at or time.monotonic()
+                elif key == event_key:
+                    ev = rejections.decode(key, Event, data)
+                    if ev is None:
+                        continue
+                    if ev.kind == "arrived":
+                        progress.arrived += 1
+                    elif ev.kind == "finished" and ev.source == "world":
+                        out = self._outcome("finished", ev, progress, t0, first_tick_at)
+                        out.died = deaths
+                        return out
+            for name, code in self._dead_children().items():
+                self.expected_exit.add(name)  # report once
+                deaths[name] = code
+                if name in FATAL:
+                    out = self._outcome("child-died", None, progress, t0, first_tick_at)
+                    out.died = deaths
+                    return out
+            now = time.monotonic()
+            if now - t0 > self.plan.timeout_s:
+                return self._outcome("timeout", None, progress, t0, first_tick_at)
+            if self.on_progress is not None and now - last_report > 0.1:
+                progress.wall_s = now - t0
+                self.on_progress(progress)
+                last_report = now
+            time.sleep(0.002)
+
+    def _dead_children(self) -> dict[str, int]:
+        return {
+            name: code
+            for name, proc in self.children.items()
+            if (code := proc.poll()) is not None and name not in self.expected_exit
+        }
+
+    @staticmethod
+    def _outcome(
+        reason: str, ev: Event | None, p: Progress, t0: float, first_tick: float | None
+    ) -> LaunchOutcome:
+        return LaunchOutcome(
+            reason=reason,
+            finished=ev,
+            sim_time_s=p.sim_time_s,
+            startup_s=(first_tick - t0) if first_tick else 0.0,
+        )

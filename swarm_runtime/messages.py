@@ -1,0 +1,420 @@
+"""The wire format: one typed, versioned msgspec struct per message, encoded as JSON.
+
+The bytes `encode` returns are the bytes that go over Zenoh and the bytes that land in the MCAP
+recording, so a message is validated on both ends: `encode` refuses what a receiver would reject
+(NaN, ragged arrays, oversize lists), and `decode` turns every malformed payload into one named
+`DecodeError` kind instead of an exception deep inside a process main. `Rejections` wraps `decode`
+for the shells: it counts rejections per key, logs each (key, kind) once and never raises, so a
+bad sender cannot crash or flood a receiver (DESIGN 2, "every failure is named").
+
+Structs hold plain lists/tuples of floats, not numpy arrays: msgspec encodes them directly and the
+pure cores convert at the boundary with `np.asarray` (see the `*_from_msg` / `*_to_msg` helpers).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+import numpy as np
+
+from swarm_runtime.geometry import HullConstraint
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+"""Version every message of this module is written with; decoders accept `SUPPORTED_VERSIONS`."""
+SUPPORTED_VERSIONS: frozenset[int] = frozenset({SCHEMA_VERSION})
+MAX_ARRAY = 4096
+"""Upper bound on the length of any list or dict in a message (rows, not scalars)."""
+MAX_PAYLOAD = 1 << 20
+"""Largest payload decoded at all (1 MiB); anything bigger is rejected before parsing."""
+MAX_STR = 256
+
+_FMAX = 1.7976931348623157e308
+# Bounds that every finite float satisfies and NaN/inf do not: msgspec then rejects overflowing
+# numbers such as 1e999 (which parse to inf) at decode time with "Number out of range".
+Finite = Annotated[float, msgspec.Meta(ge=-_FMAX, le=_FMAX)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=_FMAX)]
+_IMAX = (1 << 63) - 1  # int64, what every consumer (numpy, MCAP, Rust) can hold
+Count = Annotated[int, msgspec.Meta(ge=0, le=_IMAX)]
+Id = Annotated[int, msgspec.Meta(ge=0, le=_IMAX)]
+Name = Annotated[str, msgspec.Meta(max_length=MAX_STR)]
+Vec2 = tuple[Finite, Finite]
+Vec3 = tuple[Finite, Finite, Finite]
+Scalar = str | int | Finite | bool
+_Max = msgspec.Meta(max_length=MAX_ARRAY)  # every list/dict: at most MAX_ARRAY entries
+Vec2List = Annotated[list[Vec2], _Max]
+Vec3List = Annotated[list[Vec3], _Max]
+FloatList = Annotated[list[Finite], _Max]
+NonNegList = Annotated[list[NonNeg], _Max]
+SeqMap = Annotated[dict[Name, Count], _Max]  # key -> last seq (or count)
+
+T = TypeVar("T", bound="Message")
+
+
+class DecodeError(Exception):
+    """A payload that is not a valid message; `kind` names why (counted per key by receivers)."""
+
+    KINDS = ("garbage", "schema", "version", "nonfinite", "shape", "oversize")
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+class EncodeError(ValueError):
+    """A message the sender must not put on the wire (a receiver would reject it as `kind`)."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+
+
+class Message(
+    msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, omit_defaults=False
+):
+    """Fields every message carries: schema version, run-clock stamp and per-key sequence."""
+
+    v: int = SCHEMA_VERSION
+    stamp_ns: Count
+    seq: Count
+
+
+def _shape(ok: bool, what: str) -> None:
+    """Raise the post-decode consistency error msgspec turns into a ValidationError."""
+    if not ok:
+        raise ValueError(f"shape: {what}")
+
+
+class AgentState(Message, frozen=True):
+    """Position and velocity of one UAV (measured on agent/<i>/state, true on agent/<i>/truth)."""
+
+    agent_id: Id
+    p: Vec3
+    vel: Vec3  # "v" in DESIGN; renamed because `v` is the schema version of every message
+
+
+class Command(Message, frozen=True):
+    """Acceleration set-point; the world holds it until `valid_until_ns`, then brakes."""
+
+    agent_id: Id
+    u: Vec3
+    valid_until_ns: Count
+
+
+class AptMsg(Message, frozen=True):
+    """Assumed predicted trajectory: K points sampled every `h` seconds from `t0_ns`."""
+
+    agent_id: Id
+    t0_ns: Count
+    h: NonNeg
+    points: Vec3List
+    cooperative: bool = True
+    margin: NonNeg = 0.0
+
+
+class HullMsg(Message, frozen=True):
+    """Local convex hull {A p_xy <= b, z band} plus sub-goal, as `HullConstraint` on the wire."""
+
+    agent_id: Id
+    normals: Vec2List
+    offsets: FloatList
+    z_min: Finite
+    z_max: Finite
+    subgoal: Vec3
+    tube_version: Count = 0
+    outside: bool = False
+    blocked: bool = False
+    is_final: bool = False
+    vertices: Vec2List = []
+
+    def __post_init__(self) -> None:
+        _shape(len(self.normals) == len(self.offsets), "normals and offsets differ in length")
+
+
+class Diag(Message, frozen=True):
+    """Per-step planner diagnostics (agent -> recorder)."""
+
+    agent_id: Id
+    assembly_ms: NonNeg = 0.0
+    solve_ms: NonNeg = 0.0
+    total_ms: NonNeg = 0.0
+    status: Name = ""
+    iterations: Count = 0
+    rung: Count = 0
+    active: Annotated[list[tuple[Id, Count]], _Max] = []  # (neighbour id, prediction step k)
+    live_rows: Count = 0
+    rejected_apts: Count = 0
+    neighbour_ages_ms: Annotated[dict[Id, NonNeg], _Max] = {}
+    rejected_msgs: SeqMap = {}
+
+
+class TubeState(Message, frozen=True):
+    """The deformed tube: centreline with per-vertex radius, altitude band, blocked sections."""
+
+    version: Count
+    centreline: Vec2List
+    radii: NonNegList
+    z_min: Finite
+    z_max: Finite
+    r_safe: NonNeg
+    blocked: Annotated[list[tuple[NonNeg, NonNeg]], _Max] = []  # arc-length intervals (s0, s1)
+
+    def __post_init__(self) -> None:
+        _shape(len(self.centreline) == len(self.radii), "centreline and radii differ in length")
+
+
+class ObstacleMsg(Message, frozen=True):
+    """A moving obstacle as the world sees it (world -> all)."""
+
+    obstacle_id: Id
+    shape: Literal["circle", "ellipse", "box"]
+    size: Vec2
+    height: NonNeg
+    heading: Finite
+    position: Vec2
+    velocity: Vec2 = (0.0, 0.0)
+
+
+class ClockTick(Message, frozen=True):
+    """Sim-clock tick t of one phase ("tube", then "agents"); `expect` (key -> last seq) lists
+    everything published before it, so a receiver knows when its inbox is complete."""
+
+    tick: Count
+    t_ns: Count
+    phase: Name = ""
+    expect: SeqMap = {}
+
+
+class Ack(Message, frozen=True):
+    """A process has handled `tick`; `published` is the last seq it sent per key."""
+
+    process: Name
+    tick: Count
+    phase: Name = ""
+    published: SeqMap = {}
+
+
+class Event(Message, frozen=True):
+    """Lifecycle and injected-fault events (any -> recorder)."""
+
+    source: Name
+    kind: Name
+    detail: Annotated[dict[Name, Scalar], _Max] = {}
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (
+        AgentState,
+        Command,
+        AptMsg,
+        HullMsg,
+        Diag,
+        TubeState,
+        ObstacleMsg,
+        ClockTick,
+        Ack,
+        Event,
+    )
+}
+
+_ENCODER = msgspec.json.Encoder()
+_DECODERS: dict[type, msgspec.json.Decoder] = {
+    cls: msgspec.json.Decoder(cls) for cls in MESSAGE_TYPES.values()
+}
+
+
+class _VersionOnly(msgspec.Struct):
+    """Lenient view of a payload used only to tell a version mismatch from a schema error."""
+
+    v: int = SCHEMA_VERSION
+
+
+_VERSION_DECODER = msgspec.json.Decoder(_VersionOnly)
+_NONFINITE_TOKEN = re.compile(rb"(?<![\w\"])-?(NaN|Infinity|inf|nan)(?![\w\"])")
+
+
+def _classify(err: msgspec.ValidationError) -> str:
+    """Map a msgspec validation message onto a DecodeError kind."""
+    text = str(err)
+    if "Number out of range" in text or "got `null`" in text:
+        # inf arrives as an overflowing literal (1e999); NaN/inf arrive as null from encoders that,
+        # like msgspec itself, write non-finite floats as null.
+        return "nonfinite"
+    if "of length <=" in text:
+        return "oversize"
+    if "of length" in text or text.startswith("shape:"):
+        return "shape"
+    return "schema"
+
+
+def _malformed(data: bytes, err: Exception) -> DecodeError:
+    """Not JSON at all. Overflowing numbers (1e999) and NaN/Infinity literals (as Python's json
+    writes them) are named nonfinite."""
+    nonfinite = "Number out of range" in str(err) or _NONFINITE_TOKEN.search(data)
+    return DecodeError("nonfinite" if nonfinite else "garbage", str(err))
+
+
+def _raise_if_malformed(data: bytes) -> None:
+    try:
+        msgspec.json.decode(data)
+    except msgspec.DecodeError as e:
+        raise _malformed(data, e) from None
+
+
+def _peek_version(data: bytes) -> int | None:
+    try:
+        return _VERSION_DECODER.decode(data).v
+    except msgspec.DecodeError:
+        return None
+
+
+def decode(kind: type[T], data: bytes) -> T:
+    """Decode and validate one payload as `kind`; raise DecodeError naming what is wrong."""
+    if len(data) > MAX_PAYLOAD:
+        raise DecodeError("oversize", f"{len(data)} bytes > {MAX_PAYLOAD}")
+    try:
+        msg = _DECODERS[kind].decode(data)
+    except msgspec.ValidationError as e:
+        # Typed decoding stops at the first wrong value, possibly before a syntax error further
+        # on: only a well-formed document is a schema problem rather than garbage.
+        _raise_if_malformed(data)
+        version = _peek_version(data)
+        if version is not None and version not in SUPPORTED_VERSIONS:
+            raise DecodeError("version", f"v={version}") from None
+        raise DecodeError(_classify(e), str(e)) from None
+    except msgspec.DecodeError as e:
+        raise _malformed(data, e) from None
+    if msg.v not in SUPPORTED_VERSIONS:
+        raise DecodeError("version", f"v={msg.v}")
+    return msg
+
+
+def encode(msg: Message) -> bytes:
+    """JSON bytes of `msg`, checked by the receiving decoder so nothing unreadable is sent."""
+    data = _ENCODER.encode(msg)
+    try:
+        decode(type(msg), data)
+    except DecodeError as e:
+        raise EncodeError(e.kind, f"{type(msg).__name__}: {e.detail}") from None
+    return data
+
+
+def json_schema(kind: type[Message]) -> dict[str, Any]:
+    """JSON Schema of a message type, embedded in the MCAP recording next to its channel."""
+    return msgspec.json.schema(kind)
+
+
+class Rejections:
+    """Decode-or-count for process shells: per-key rejection counters, one log line per kind.
+
+    `counts[key]` is the number of payloads rejected on that key (it feeds Diag.rejected_msgs);
+    `by_kind[(key, kind)]` breaks it down. `decode` returns None instead of raising.
+    """
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self.counts: dict[str, int] = {}
+        self.by_kind: dict[tuple[str, str], int] = {}
+        self._log = logger or log
+
+    def decode(self, key: str, kind: type[T], data: bytes) -> T | None:
+        try:
+            return decode(kind, data)
+        except DecodeError as e:
+            self._count(key, e.kind, e.detail)
+        except Exception as e:  # never let a payload crash the receiver
+            self._count(key, "garbage", repr(e))
+        return None
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def _count(self, key: str, kind: str, detail: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+        n = self.by_kind.get((key, kind), 0) + 1
+        self.by_kind[(key, kind)] = n
+        if n == 1:
+            self._log.warning("rejected %s message on %s: %s", kind, key, detail[:200])
+
+
+# Conversion helpers between wire structs and the numpy objects of the pure cores.
+
+
+def hull_to_msg(h: HullConstraint, agent_id: int, stamp_ns: int, seq: int) -> HullMsg:
+    """Wire form of a HullConstraint (its `stamp` in seconds is carried by `stamp_ns`)."""
+    return HullMsg(
+        stamp_ns=stamp_ns,
+        seq=seq,
+        agent_id=agent_id,
+        normals=np.asarray(h.A, dtype=float).reshape(-1, 2).tolist(),
+        offsets=np.asarray(h.b, dtype=float).reshape(-1).tolist(),
+        z_min=float(h.z_min),
+        z_max=float(h.z_max),
+        subgoal=tuple(np.asarray(h.subgoal, dtype=float).reshape(3).tolist()),
+        tube_version=int(h.tube_version),
+        outside=bool(h.outside),
+        blocked=bool(h.blocked),
+        is_final=bool(h.is_final),
+        vertices=np.asarray(h.vertices, dtype=float).reshape(-1, 2).tolist(),
+    )
+
+
+def hull_from_msg(m: HullMsg) -> HullConstraint:
+    """HullConstraint of a decoded HullMsg (arrays reshaped so an empty hull stays (0, 2))."""
+    return HullConstraint(
+        A=np.asarray(m.normals, dtype=float).reshape(-1, 2),
+        b=np.asarray(m.offsets, dtype=float).reshape(-1),
+        z_min=m.z_min,
+        z_max=m.z_max,
+        subgoal=np.asarray(m.subgoal, dtype=float),
+        tube_version=m.tube_version,
+        outside=m.outside,
+        blocked=m.blocked,
+        is_final=m.is_final,
+        stamp=m.stamp_ns * 1e-9,
+        vertices=np.asarray(m.vertices, dtype=float).reshape(-1, 2),
+    )
+
+
+def vec(a: np.ndarray | list[float] | tuple[float, ...]) -> tuple[float, ...]:
+    """A numpy vector as the tuple of Python floats a struct field expects."""
+    return tuple(np.asarray(a, dtype=float).reshape(-1).tolist())
+
+
+def state_arrays(m: AgentState) -> tuple[np.ndarray, np.ndarray]:
+    """(p, v) of an AgentState as float arrays of shape (3,)."""
+    return np.asarray(m.p, dtype=float), np.asarray(m.vel, dtype=float)
+
+
+def apt_points(m: AptMsg) -> np.ndarray:
+    """The APT points as a (K, 3) array (K may be 0)."""
+    return np.asarray(m.points, dtype=float).reshape(-1, 3)
+
+
+def apt_to_msg(
+    agent_id: int,
+    points: np.ndarray,
+    t0_ns: int,
+    h: float,
+    stamp_ns: int,
+    seq: int,
+    cooperative: bool = True,
+    margin: float = 0.0,
+) -> AptMsg:
+    """AptMsg from a (K, 3) array of predicted positions."""
+    return AptMsg(
+        stamp_ns=stamp_ns,
+        seq=seq,
+        agent_id=agent_id,
+        t0_ns=t0_ns,
+        h=float(h),
+        points=np.asarray(points, dtype=float).reshape(-1, 3).tolist(),
+        cooperative=cooperative,
+        margin=float(margin),
+    )

@@ -1,0 +1,262 @@
+"""What every process main shares: arguments, the bus, typed publish/receive, lockstep, exit.
+
+A process main is a short loop over events (after dora-rs's Python nodes): `node.pump()` gives the
+decoded messages that arrived, the main feeds them to its pure core and publishes what the core
+returns with `node.put()`. Everything else is here, once: the run id and endpoints from arguments
+or environment, one Zenoh session closed on every exit path, a liveliness token, per-key sequence
+numbers and stamps, validated decoding with per-key rejection counters, the sim-clock tick/ack
+protocol, and exit codes (0 done, 2 bad input, 3 runtime fault, 128+signal when stopped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm_runtime.bus import Bus, BusConfig, Publisher, Shutdown, Subscription, exit_on_signals
+from swarm_runtime.clock import Inbox
+from swarm_runtime.config.scenario import Scenario, ScenarioError, resolve
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import (
+    Ack,
+    ClockTick,
+    EncodeError,
+    Event,
+    Message,
+    Rejections,
+    encode,
+)
+
+log = logging.getLogger("swarm.node")
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_FAULT = 3
+
+ENV_RUN = "SWARM_RUN"
+ENV_CONNECT = "SWARM_CONNECT"
+ENV_SCENARIO = "SWARM_SCENARIO"
+ENV_CLOCK = "SWARM_CLOCK"
+
+
+class NodeError(RuntimeError):
+    """A runtime fault the node cannot recover from (exit code 3)."""
+
+
+@dataclass(frozen=True)
+class NodeArgs:
+    run: str
+    connect: tuple[str, ...]
+    scenario: Scenario
+    scenario_path: Path
+    clock: str  # "sim" | "wall"
+    lease_ms: int | None
+    extra: argparse.Namespace
+
+
+def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--run", default=os.environ.get(ENV_RUN), help="run id (env SWARM_RUN)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        help="Zenoh endpoint of the launcher, e.g. tcp/127.0.0.1:7447 (env SWARM_CONNECT)",
+    )
+    p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO), help="resolved TOML")
+    p.add_argument("--clock", choices=("sim", "wall"), default=os.environ.get(ENV_CLOCK, "sim"))
+    p.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease")
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> NodeArgs:
+    """Parse and validate; bad input prints one line and exits with code 2."""
+    a = parser.parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), format="%(name)s: %(message)s")
+    connect = tuple(a.connect or [e for e in os.environ.get(ENV_CONNECT, "").split(",") if e])
+    problems = []
+    if not a.run:
+        problems.append("--run (or SWARM_RUN) is required")
+    if not connect:
+        problems.append("--connect (or SWARM_CONNECT) is required")
+    if not a.scenario:
+        problems.append("--scenario (or SWARM_SCENARIO) is required")
+    if problems:
+        parser.exit(EXIT_BAD_INPUT, f"{parser.prog}: error: {'; '.join(problems)}\n")
+    try:
+        Keys(a.run)
+        scenario = resolve(Path(a.scenario))
+    except (ValueError, ScenarioError) as exc:
+        parser.exit(EXIT_BAD_INPUT, f"{parser.prog}: error: {exc}\n")
+    return NodeArgs(
+        run=a.run,
+        connect=connect,
+        scenario=scenario,
+        scenario_path=Path(a.scenario),
+        clock=a.clock,
+        lease_ms=a.lease_ms,
+        extra=a,
+    )
+
+
+@dataclass
+class Node:
+    """One process on the bus: typed publishing with seq/stamp, validated receiving, lockstep."""
+
+    name: str
+    bus: Bus
+    keys: Keys
+    inbox: Inbox = field(default_factory=Inbox)
+    rejections: Rejections = field(default_factory=Rejections)
+    published: dict[str, int] = field(default_factory=dict)
+    _pubs: dict[str, Publisher] = field(default_factory=dict)
+    _subs: list[tuple[Subscription, Callable[[str], type[Message] | None]]] = field(
+        default_factory=list
+    )
+    _event_seq: int = 0
+
+    # -- publishing ------------------------------------------------------------------------------
+
+    def next_seq(self, key: str) -> int:
+        return self.published.get(key, 0) + 1
+
+    def put(self, key: str, message: Message, *, block: bool = False) -> bool:
+        """Encode and publish; a message the encoder refuses is counted, never sent."""
+        try:
+            data = encode(message)
+        except EncodeError as exc:
+            self.rejections.counts[f"encode:{key}"] = (
+                self.rejections.counts.get(f"encode:{key}", 0) + 1
+            )
+            log.warning("%s: refused to send on %s: %s", self.name, key, exc)
+            return False
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.bus.publisher(key, block=block)
+        pub.put(data)
+        self.published[key] = message.seq
+        return True
+
+    def event(self, stamp_ns: int, kind: str, **detail: str | int | float | bool) -> None:
+        """Publish a lifecycle or fault event (never dropped: the recording must show it)."""
+        self._event_seq += 1
+        msg = Event(
+            stamp_ns=stamp_ns, seq=self._event_seq, source=self.name, kind=kind, detail=detail
+        )
+        self.put(self.keys.event(), msg, block=True)
+
+    # -- receiving -------------------------------------------------------------------------------
+
+    def subscribe(
+        self, key_expr: str, kind: type[Message] | Callable[[str], type[Message] | None]
+    ) -> None:
+        """Subscribe; `kind` is the message type, or a function of the key giving it."""
+        chooser = kind if not isinstance(kind, type) else (lambda _key, k=kind: k)
+        self._subs.append((self.bus.subscribe(key_expr, capacity=4096, fifo=True), chooser))
+
+    def pump(self, timeout: float = 0.0) -> list[tuple[str, Message]]:
+        """Decode everything waiting (waiting up to `timeout` for the first), file it in the inbox.
+
+        Malformed payloads are counted per key by `rejections` and dropped.
+        """
+        deadline = time.monotonic() + timeout
+        pause = 1e-4
+        while True:
+            out = self._drain()
+            if out or time.monotonic() >= deadline:
+                return out
+            time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+            pause = min(pause * 2, 2e-3)
+
+    def _drain(self) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        for sub, chooser in self._subs:
+            for key, data in sub.drain():
+                kind = chooser(key)
+                if kind is None:
+                    continue
+                msg = self.rejections.decode(key, kind, data)
+                if msg is None:
+                    continue
+                self.inbox.add(key, msg.seq, msg)
+                out.append((key, msg))
+        return out
+
+    # -- lockstep --------------------------------------------------------------------------------
+
+    def ack(self, tick: ClockTick) -> None:
+        key = self.keys.ack(self.name)
+        msg = Ack(
+            stamp_ns=tick.t_ns,
+            seq=self.next_seq(key),
+            process=self.name,
+            tick=tick.tick,
+            phase=tick.phase,
+            published=dict(self.published),
+        )
+        self.put(key, msg, block=True)
+
+    def complete(self, tick: ClockTick, keys: Iterable[str]) -> bool:
+        """True when every key of `keys` announced by the tick has arrived up to its seq."""
+        return not self.inbox.missing(tick.expect, keys)
+
+
+def run_node(
+    name: str,
+    args: NodeArgs,
+    body: Callable[[Node, NodeArgs], int],
+) -> int:
+    """Open the bus, declare liveliness, run `body`, close everything on every exit path."""
+    exit_on_signals()
+    keys = Keys(args.run)
+    config = BusConfig.member(args.connect, lease_ms=args.lease_ms)
+    try:
+        bus = Bus(config, name)
+    except Exception as exc:  # zenoh raises its own error type when no endpoint answers
+        print(f"{name}: cannot join the bus at {', '.join(args.connect)}: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    code = EXIT_FAULT
+    try:
+        node = Node(name=name, bus=bus, keys=keys)
+        code = body(node, args)
+    except Shutdown as stop:
+        code = int(stop.code) if isinstance(stop.code, int) else EXIT_OK
+    except NodeError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        code = EXIT_FAULT
+    finally:
+        bus.close()
+    return code
+
+
+def declare_alive(node: Node) -> None:
+    """Liveliness token, declared last: when others see it, our subscriptions exist."""
+    node.bus.liveliness_token(node.keys.alive(node.name))
+
+
+def merged(*maps: Mapping[str, int]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for m in maps:
+        for k, v in m.items():
+            out[k] = max(v, out.get(k, -1))
+    return out
+
+
+def wait_until(
+    node: Node, ready: Callable[[], bool], timeout: float, what: str, on: Callable[[Any], None]
+) -> None:
+    """Pump messages into `on` until `ready()`; NodeError after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline:
+            raise NodeError(f"timed out after {timeout:.0f} s waiting for {what}")
+        for item in node.pump(timeout=0.05):
+            on(item)

@@ -1,0 +1,208 @@
+"""The world process: plants, motion-capture noise, obstacles and, under the sim clock, the clock.
+
+    python -m swarm_runtime.world_node --run RUN --connect tcp/127.0.0.1:PORT --scenario FILE
+
+The scenario must be explicit (every agent's start and exit given), as the launcher writes it.
+Under `--clock sim` the world is the lockstep master (swarm_runtime.clock); under `--clock wall`
+it integrates in real time at `--rate` Hz and agents plan on their own timers.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from swarm_runtime.bus import LivelinessWatch
+from swarm_runtime.clock import Barrier, tick_ns, tick_s
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import Ack, ClockTick, Command
+from swarm_runtime.node import (
+    Node,
+    NodeArgs,
+    NodeError,
+    base_parser,
+    declare_alive,
+    merged,
+    parse_node_args,
+    run_node,
+)
+from swarm_runtime.world import (
+    World,
+    WorldSnapshot,
+    obstacle_msg,
+    state_msg,
+    world_from_scenario,
+)
+
+NAME = "world"
+START_TIMEOUT_S = 60.0
+STEP_TIMEOUT_S = 30.0  # a live member silent this long in one phase is a runtime fault
+
+
+def agent_name(i: int) -> str:
+    return f"agent-{i}"
+
+
+class WorldShell:
+    """Publishes the world's snapshot and latches the agents' commands."""
+
+    def __init__(self, node: Node, world: World) -> None:
+        self.node = node
+        self.world = world
+        self.keys = node.keys
+
+    def publish(self, snap: WorldSnapshot, stamp_ns: int) -> None:
+        k = self.keys
+        for o in snap.obstacles:
+            key = k.obstacle(o.obstacle_id)
+            self.node.put(key, obstacle_msg(o, snap.t, stamp_ns, self.node.next_seq(key)))
+        for i in sorted(snap.truth):
+            for key, x in ((k.truth(i), snap.truth[i]), (k.state(i), snap.measured[i])):
+                self.node.put(key, state_msg(i, x, stamp_ns, self.node.next_seq(key)), block=True)
+        for i in snap.newly_arrived:
+            self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
+
+    def latch_commands(self, upto: dict[str, int] | None = None) -> None:
+        """Take each agent's newest command (announced seq at most, under the sim clock)."""
+        for i in self.world.agent_ids:
+            key = self.keys.cmd(i)
+            cmd = self.node.inbox.latest(key, None if upto is None else upto.get(key))
+            if isinstance(cmd, Command):
+                self.world.set_command(i, np.asarray(cmd.u))
+
+
+def finish(node: Node, t_ns: int, snap: WorldSnapshot, agents: int) -> int:
+    """Say the run is over, then stay on the bus until the launcher stops us (SIGTERM), so that
+    the launcher never mistakes our exit for a crash and late subscribers still see the end."""
+    node.event(t_ns, "finished", t=snap.t, arrived=len(snap.arrived), agents=agents)
+    while True:
+        node.pump(timeout=0.1)
+
+
+def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
+    """The lockstep master loop (see swarm_runtime.clock)."""
+    s, k = args.scenario, node.keys
+    n = s.swarm.agents
+    agents = {agent_name(i) for i in range(n)}
+    tube_barrier, agent_barrier = Barrier({"tube"}), Barrier(set(agents))
+    alive = node.bus.watch_liveliness(k.all_alive())
+    node.subscribe(k.all_acks(), Ack)
+    node.subscribe(k.all_agents("cmd"), Command)
+    declare_alive(node)
+    members = {"tube", *agents, *args.extra.wait_for}
+    _wait_members(node, alive, members, k)
+    tick_key = k.clock()
+    world, h = shell.world, s.planner.h
+    snap = world.snapshot()
+    step = 0
+    while True:
+        t_ns = tick_ns(step, h)
+        shell.publish(snap, t_ns)
+        if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == n:
+            return finish(node, t_ns, snap, n)
+        for phase, barrier in (("tube", tube_barrier), ("agents", agent_barrier)):
+            _drop_dead(alive, barrier, k, node, t_ns)
+            barrier.start(step, phase)
+            expect = merged(node.published, tube_barrier.published, agent_barrier.published)
+            tick = ClockTick(
+                stamp_ns=t_ns, seq=node.next_seq(tick_key), tick=step, t_ns=t_ns, phase=phase,
+                expect=expect,
+            )  # fmt: skip
+            node.put(tick_key, tick, block=True)
+            _wait_barrier(node, alive, barrier, k, t_ns)
+        cmd_keys = [k.cmd(int(a.split("-")[1])) for a in agent_barrier.members]
+        deadline = time.monotonic() + STEP_TIMEOUT_S
+        while node.inbox.missing(agent_barrier.published, cmd_keys):
+            if time.monotonic() > deadline:
+                raise NodeError(f"step {step}: commands announced but not received")
+            node.pump(timeout=0.01)
+        shell.latch_commands(agent_barrier.published)
+        step += 1
+        snap = world.step(h, t_next=tick_s(step, h))
+
+
+def _wait_members(node: Node, alive: LivelinessWatch, members: set[str], k: Keys) -> None:
+    want = {k.alive(m) for m in members}
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not want <= alive.alive:
+        alive.poll()
+        if time.monotonic() > deadline:
+            missing = sorted(m for m in members if k.alive(m) not in alive.alive)
+            raise NodeError(f"processes did not join within {START_TIMEOUT_S:.0f} s: {missing}")
+        time.sleep(0.005)
+
+
+def _drop_dead(alive: LivelinessWatch, barrier: Barrier, k: Keys, node: Node, t_ns: int) -> None:
+    for ev in alive.poll():
+        if ev.kind != "left":
+            continue
+        name = ev.key.rsplit("/", 1)[-1]
+        if name in barrier.members:
+            barrier.remove(name)
+            node.event(t_ns, "process.left", process=name)
+    for name in list(barrier.members):
+        if k.alive(name) not in alive.alive:
+            barrier.remove(name)
+
+
+def _wait_barrier(node: Node, alive: LivelinessWatch, barrier: Barrier, k: Keys, t_ns: int) -> None:
+    deadline = time.monotonic() + STEP_TIMEOUT_S
+    while not barrier.complete:
+        for _key, msg in node.pump(timeout=0.01):
+            if isinstance(msg, Ack):
+                barrier.ack(msg.process, msg.tick, msg.phase, msg.published)
+        _drop_dead(alive, barrier, k, node, t_ns)
+        if time.monotonic() > deadline:
+            raise NodeError(
+                f"tick {barrier.tick} {barrier.phase}: no ack from {sorted(barrier.waiting_for)}"
+            )
+
+
+def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> int:
+    """Real time: integrate at rate_hz, publish every step, latch the newest commands."""
+    s, k = args.scenario, node.keys
+    node.subscribe(k.all_agents("cmd"), Command)
+    declare_alive(node)
+    world, dt = shell.world, 1.0 / rate_hz
+    snap = world.snapshot()
+    t0 = time.monotonic()
+    step = 0
+    while True:
+        t_ns = round(snap.t * 1e9)
+        shell.publish(snap, t_ns)
+        if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == s.swarm.agents:
+            return finish(node, t_ns, snap, s.swarm.agents)
+        step += 1
+        next_at = t0 + step * dt
+        while time.monotonic() < next_at:
+            node.pump(timeout=max(0.0, next_at - time.monotonic()))
+        shell.latch_commands()
+        snap = world.step(dt)
+
+
+def body(node: Node, args: NodeArgs) -> int:
+    try:
+        world = world_from_scenario(args.scenario)
+    except ValueError as exc:
+        raise NodeError(str(exc)) from exc
+    shell = WorldShell(node, world)
+    if args.clock == "sim":
+        return run_sim(node, args, shell)
+    return run_wall(node, args, shell, args.extra.rate)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = base_parser("python -m swarm_runtime.world_node", "The world process.")
+    parser.add_argument("--rate", type=float, default=50.0, help="wall clock: integration Hz")
+    parser.add_argument(
+        "--wait-for", action="append", default=[], help="also wait for this process to join"
+    )
+    args = parse_node_args(parser, argv)
+    return run_node(NAME, args, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

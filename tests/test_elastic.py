@@ -1,0 +1,158 @@
+"""Elastic reconstruction: the rules of DESIGN section 4, checked at every update."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import shapely
+
+from swarm_runtime.config.tube import ElasticConfig
+from swarm_runtime.obstacles import Obstacle
+from tube_service.elastic import ElasticTube
+from tube_service.tube import Tube, paper_dynamic_tube
+
+BAND = (0.5, 2.5)
+H = 0.2
+
+
+def _intrusion_covered(tube: Tube, ob: Obstacle, t: float, blocked) -> bool:
+    """Footprint + r'/2 is out of the effective tube, or its overlap lies in blocked sections."""
+    overlap = tube.polygon(True).intersection(ob.footprint(t).buffer(0.5 * tube.r_safe))
+    if overlap.area <= 1e-8:
+        return True
+    s = [tube.project(c) for c in shapely.get_coordinates(overlap)]
+    return all(any(a - 1e-6 <= x <= b + 1e-6 for a, b in blocked) for x in s)
+
+
+def _run(nominal: Tube, obstacles, t_end: float, cfg: ElasticConfig | None = None):
+    """Step the elastic tube and assert the per-update rules; return the per-step log."""
+    cfg = cfg or ElasticConfig()
+    el = ElasticTube(nominal, cfg)
+    prev = el.tube
+    log = []
+    for k in range(round(t_end / H)):
+        t = k * H
+        res = el.step(t, H, obstacles)
+        tube = res.tube
+        c = tube.centreline
+        assert np.array_equal(c[0], nominal.centreline[0])  # both ends fixed
+        assert np.array_equal(c[-1], nominal.centreline[-1])
+        assert np.array_equal(tube.radii, nominal.radii)  # R_tube unchanged
+        assert np.array_equal(tube.effective_radii, nominal.effective_radii)
+        move = np.hypot(*(c - prev.centreline).T)
+        assert move.max() <= cfg.v_shift * H + 1e-12  # no jumps
+        assert res.max_shift == pytest.approx(move.max(), abs=1e-12)
+        assert res.changed == (tube is not prev)
+        assert tube.version == prev.version + (1 if res.changed else 0)
+        for ob in obstacles:
+            assert _intrusion_covered(tube, ob, t, res.blocked)
+        log.append((t, res))
+        prev = tube
+    return el, log
+
+
+def test_obstacle_crossing_the_tube() -> None:
+    nominal = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, BAND, 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 6.0]]), velocity=(0.0, -0.3))
+    el, log = _run(nominal, [ob], 70.0)
+    offsets_seen = max(np.abs(res.tube.centreline[:, 1]).max() for _, res in log)
+    assert offsets_seen > 1.0  # it did bend out of the way
+    # waypoints away from the obstacle's path stay exactly nominal at every update
+    far = np.abs(nominal.centreline[:, 0] - 12.0) > 9.0
+    for _, res in log:
+        assert np.array_equal(res.tube.centreline[far], nominal.centreline[far])
+    # the tube never folds and the obstacle passes through it only while it is reported blocked
+    assert any(res.blocked for _, res in log)
+    # afterwards: exactly nominal again, within bounded time of the obstacle leaving
+    t_gone = next(t for t, _ in log if ob.position_at(t)[1] < -(1.0 + 1.5 + 0.4))
+    back = next(
+        t
+        for t, res in log
+        if t > t_gone and np.array_equal(res.tube.centreline, nominal.centreline)
+    )
+    assert back - t_gone < 15.0
+    assert all(not res.changed for t, res in log if t > back)
+    assert el.fold_rejections == 0
+
+
+def test_ellipse_crossing_a_curved_tube() -> None:
+    nominal = Tube.arc((0.0, 0.0), 8.0, -0.8, 0.8, 1.0, BAND, 0.4)
+    ob = Obstacle(
+        1,
+        "ellipse",
+        (0.6, 0.35),
+        3.0,
+        heading=0.4,
+        path=np.array([[12.0, 0.5]]),
+        velocity=(-0.3, 0.0),
+    )
+    _, log = _run(nominal, [ob], 80.0)
+    assert np.array_equal(log[-1][1].tube.centreline, nominal.centreline)
+
+
+def test_paper_scenario_is_cleared_without_blocking() -> None:
+    nominal, obstacles = paper_dynamic_tube()
+    el, log = _run(nominal, obstacles, 60.0)
+    assert all(not res.blocked for _, res in log)  # the geometry allows: the push is enough
+    assert max(np.abs(el.nominal.centreline - res.tube.centreline).max() for _, res in log) > 0.5
+    assert np.array_equal(log[-1][1].tube.centreline, nominal.centreline)
+
+
+def test_deformation_starts_at_the_threshold() -> None:
+    nominal = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, BAND, 0.4)
+    cfg = ElasticConfig(deform_threshold=1.5, predict_horizon=0.0)
+
+    def bent(gap: float) -> bool:
+        # a still circle whose edge is `gap` from the nominal tube wall (R = 1)
+        ob = Obstacle(0, "circle", (0.3, 0.3), 3.0, path=np.array([[6.0, 1.0 + 0.3 + gap]]))
+        return ElasticTube(nominal, cfg).step(0.0, H, [ob]).changed
+
+    assert not bent(1.6)
+    assert bent(1.4)
+
+
+def test_obstacle_below_the_band_is_ignored() -> None:
+    nominal = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, BAND, 0.4)
+    low = Obstacle(0, "box", (0.5, 0.5), 0.4, path=np.array([[6.0, 0.0]]))
+    res = ElasticTube(nominal, ElasticConfig()).step(0.0, H, [low])
+    assert not res.changed and not res.blocked
+
+
+def test_blocked_when_no_deformation_can_clear() -> None:
+    nominal = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, BAND, 0.4)
+    wall = Obstacle(0, "box", (0.5, 4.0), 3.0, path=np.array([[6.0, 0.0]]))  # wider than max_offset
+    _, log = _run(nominal, [wall], 6.0)
+    blocked = log[-1][1].blocked
+    assert blocked and blocked[0][0] < 6.0 < blocked[-1][1]
+    at_end = Obstacle(1, "circle", (0.3, 0.3), 3.0, path=np.array([[0.0, 0.3]]))  # fixed end
+    _, log = _run(nominal, [at_end], 6.0)
+    assert log[-1][1].blocked and log[-1][1].blocked[0][0] == 0.0
+
+
+def test_fast_obstacle_respects_v_shift_and_reports_lag() -> None:
+    nominal = Tube.straight((0.0, 0.0), (16.0, 0.0), 1.0, BAND, 0.4)
+    fast = Obstacle(0, "circle", (0.3, 0.3), 3.0, path=np.array([[8.0, 4.0]]), velocity=(0.0, -2.0))
+    _, log = _run(nominal, [fast], 10.0, ElasticConfig(predict_horizon=0.0))
+    assert any(res.blocked for _, res in log)
+
+
+def test_relaxation_is_monotone_and_bounded() -> None:
+    nominal = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, BAND, 0.4)
+    cfg = ElasticConfig()
+    el = ElasticTube(nominal, cfg)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[6.0, 1.0]]))
+    for k in range(30):
+        el.step(k * H, H, [ob])
+    peak = np.abs(el.offset).max()
+    assert peak > 0.4  # centreline pushed to y <= 1.0 - (0.4 + 0.8 + 0.2 + 0.05)
+    mags = []
+    for k in range(30, 130):
+        el.step(k * H, H, [])
+        mags.append(np.abs(el.offset).max())
+    assert all(b <= a for a, b in itertools.pairwise(mags))
+    assert mags[-1] == 0.0 and np.array_equal(el.tube.centreline, nominal.centreline)
+    # exponential spring plus snap: back within log(peak / snap) / rate (+ one step)
+    t_back = H * (1 + next(i for i, m in enumerate(mags) if m == 0.0))
+    assert t_back <= np.log(peak / cfg.snap_tolerance) / cfg.restore_rate + 2 * H

@@ -1,0 +1,427 @@
+"""The per-agent DMPC planner: cost, constraints, activation, ladder, and closed-loop behaviour."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import agents.planner as planner_mod
+from agents.apt import APT
+from agents.collision import fallback_normals, halfspaces, scaled_distance
+from agents.model import rollout
+from agents.planner import PlanInput, Planner, cost_matrices, cost_value, limit_facets
+from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.geometry import HullConstraint
+
+BACKENDS = ["daqp", "osqp"]
+# The paper's rule activates at exactly r'_min; a plan that changes by a few millimetres between
+# steps can then dip below it (seen: 0.3969 m for 0.4 m head-on). A small activation margin closes
+# that gap; the closed-loop tests use it and then demand the full r'_min.
+MARGIN = 0.05
+
+
+def box_hull(xmin, xmax, ymin, ymax, goal, z=(0.5, 1.5)) -> HullConstraint:
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    b = np.array([xmax, -xmin, ymax, -ymin])
+    return HullConstraint(A=A, b=b, z_min=z[0], z_max=z[1], subgoal=np.asarray(goal, float))
+
+
+def hold_apt(agent_id: int, p: np.ndarray, cfg: PlannerConfig, t0: float = -0.2) -> APT:
+    return APT(agent_id, t0, cfg.h, np.tile(np.asarray(p, float), (cfg.K, 1)))
+
+
+def closed_loop(cfg, starts, goals, hull_of, steps, x0=None):
+    """Synchronous loop: everyone plans on the others' previous APTs; the exact plant applies u."""
+    n = len(starts)
+    planners = [Planner(i, cfg) for i in range(n)]
+    x = x0 or [np.concatenate([np.asarray(s, float), np.zeros(3)]) for s in starts]
+    u = [np.zeros(3) for _ in range(n)]
+    apts = [hold_apt(i, x[i][:3], cfg) for i in range(n)]
+    d_min, worst_hull, rungs = np.inf, -np.inf, []
+    for step in range(steps):
+        t = step * cfg.h
+        outs = [
+            planners[i].step(
+                PlanInput(t, x[i], hull_of(i), [a for a in apts if a.agent_id != i], u[i])
+            )
+            for i in range(n)
+        ]
+        for i, out in enumerate(outs):
+            P, V = rollout(x[i], out.u[None], cfg.h)
+            x[i], u[i], apts[i] = np.concatenate([P[0], V[0]]), out.u, out.apt
+            rungs.append(out.diag.rung)
+            h = hull_of(i)
+            worst_hull = max(worst_hull, float(np.max(h.A @ x[i][:2] - h.b)))
+        for i in range(n):
+            for j in range(i + 1, n):
+                d_min = min(d_min, float(scaled_distance(x[i][:3], x[j][:3], cfg.theta_z)))
+    goal_err = max(float(np.linalg.norm(x[i][:3] - goals[i])) for i in range(n))
+    return d_min, worst_hull, goal_err, np.array(rungs), x
+
+
+# --------------------------------------------------------------------------------- cost
+
+
+def test_condensed_cost_matches_direct_evaluation() -> None:
+    cfg = PlannerConfig(w_stage=1.3, w_terminal=7.0, w_u=0.2, w_d=0.9, K=8, h=0.25)
+    from agents.model import prediction_matrices
+
+    pred = prediction_matrices(cfg.h, cfg.K)
+    H, F_z = cost_matrices(pred, cfg)
+    rng = np.random.default_rng(1)
+    x0, g, u_prev = rng.normal(size=6), rng.normal(size=3), rng.normal(size=3)
+    f = F_z @ np.concatenate([x0, g, u_prev])
+    offsets = []
+    for _ in range(20):
+        U = rng.normal(size=3 * cfg.K) * 3
+        offsets.append(cost_value(U, x0, g, u_prev, cfg) - (0.5 * U @ H @ U + f @ U))
+    np.testing.assert_allclose(offsets, offsets[0], atol=1e-8 * max(1.0, abs(offsets[0])))
+    assert np.all(np.linalg.eigvalsh(H) > 0)
+
+
+def test_each_cost_term_is_present() -> None:
+    """Dropping any weight changes the condensed cost: no term is silently missing."""
+    from agents.model import prediction_matrices
+
+    pred = prediction_matrices(0.2, 5)
+    base = PlannerConfig(K=5)
+    H0, F0 = cost_matrices(pred, base)
+    for field in ("w_stage", "w_terminal", "w_u", "w_d"):
+        cfg = PlannerConfig(K=5, **{field: 0.0})
+        H, F = cost_matrices(pred, cfg)
+        assert not (np.allclose(H, H0) and np.allclose(F, F0)), field
+
+
+# --------------------------------------------------------------------------------- constraints
+
+
+def check_plan(cfg: PlannerConfig, planner: Planner, out, x0, hull, neighbour: APT, t: float):
+    """Every imposed row, recomputed independently of the planner's matrices."""
+    tol_lim = 5e-4 if cfg.solver == "osqp" else 1e-7  # limits carry no back-off
+    D, rho = limit_facets(cfg.limit_shape, cfg.polytope_facets)
+    tv, tu = np.array(cfg.theta_v), np.array(cfg.theta_u)
+    assert np.all((out.velocities * tv) @ D.T <= cfg.v_max * rho + tol_lim)
+    assert np.all((out.inputs * tu) @ D.T <= cfg.a_max * rho + tol_lim)
+    P = out.positions
+    assert np.all(P @ np.c_[hull.A, np.zeros(len(hull.b))].T <= hull.b + 1e-7)
+    assert np.all((P[:, 2] >= hull.z_min - 1e-7) & (P[:, 2] <= hull.z_max + 1e-7))
+    # Collision rows: own APT on a first step is the constant-velocity rollout.
+    steps = np.arange(1, cfg.K + 1)[:, None] * cfg.h
+    own = x0[:3] + steps * x0[3:]
+    other = neighbour.at(t + steps[:, 0])
+    c, rhs = halfspaces(
+        own,
+        other[None],
+        cfg.r_safe,
+        cfg.theta_z,
+        np.array([True]),
+        np.zeros(1),
+        fallback_normals(0, [neighbour.agent_id]),
+    )
+    ((nid, k_risk),) = out.diag.active
+    assert nid == neighbour.agent_id
+    for k in range(k_risk - 1, cfg.K):
+        assert c[0, k] @ P[k] >= rhs[0, k] - 1e-7
+    np.testing.assert_allclose(out.positions, rollout(x0, out.inputs, cfg.h)[0], atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("shape", ["box", "polytope"])
+def test_solved_plan_satisfies_every_imposed_row(backend: str, shape: str) -> None:
+    cfg = PlannerConfig(solver=backend, limit_shape=shape)
+    planner = Planner(0, cfg)
+    x0 = np.array([0.0, 0.0, 1.0, 0.6, 0.0, 0.0])  # inside the polytope's speed limit too
+    hull = box_hull(-1, 6, -0.5, 0.5, [5.0, 0.3, 1.2], z=(0.8, 1.2))
+    # A neighbour flying at us along the same line: collision rows become active.
+    pts = np.array([[2.0 - 0.8 * 0.2 * k, 0.02, 1.0] for k in range(1, cfg.K + 1)])
+    neighbour = APT(1, 0.0, cfg.h, pts)
+    out = planner.step(PlanInput(0.0, x0, hull, [neighbour], np.zeros(3)))
+    assert out.diag.rung == 1, out.diag.status
+    assert out.diag.active and out.diag.active[0][1] > 1  # not every step: risk-aware
+    check_plan(cfg, planner, out, x0, hull, neighbour, 0.0)
+    assert out.diag.max_violation <= 1e-6 if backend == "daqp" else 5e-4
+    assert out.apt.t0 == 0.0 and out.apt.agent_id == 0
+    np.testing.assert_array_equal(out.apt.points, out.positions)
+    np.testing.assert_array_equal(out.u, out.inputs[0])
+
+
+def test_live_rows_count_only_finite_bounds() -> None:
+    cfg = PlannerConfig()
+    out = Planner(0, cfg).step(
+        PlanInput(
+            0.0,
+            np.array([0, 0, 1.0, 0, 0, 0]),
+            box_hull(-1, 1, -1, 1, [0.5, 0, 1]),
+            [],
+            np.zeros(3),
+        )
+    )
+    K = cfg.K
+    # velocity 3K + acceleration 3K + altitude 2K + 4 hull faces x K; no collision rows.
+    assert out.diag.live_rows == 3 * K + 3 * K + 2 * K + 4 * K
+    assert out.diag.active == () and out.diag.rejected_apts == 0
+
+
+# --------------------------------------------------------------------------------- activation
+
+
+def neighbours_at(distances, cfg, ids=None):
+    ids = ids or list(range(1, len(distances) + 1))
+    return [hold_apt(i, [d, 0.0, 1.0], cfg) for i, d in zip(ids, distances, strict=True)]
+
+
+def plan_once(cfg, neighbours):
+    x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    hull = box_hull(-10, 10, -10, 10, [0.0, 0.0, 1.0])
+    return Planner(0, cfg).step(PlanInput(0.0, x0, hull, neighbours, np.zeros(3)))
+
+
+def test_always_imposes_every_neighbour_in_range_at_every_step() -> None:
+    cfg = PlannerConfig(activation="always", comm_range=4.0)
+    out = plan_once(cfg, neighbours_at([1.0, 2.0, 3.5, 6.0], cfg))
+    assert sorted(out.diag.active) == [(1, 1), (2, 1), (3, 1)]
+    assert out.diag.rung == 1
+
+
+def test_risk_imposes_only_neighbours_predicted_inside_r_safe() -> None:
+    cfg = PlannerConfig(activation="risk")
+    out = plan_once(cfg, neighbours_at([1.0, 0.39, 2.0], cfg))
+    assert out.diag.active == ((2, 1),)
+    cfg = PlannerConfig(activation="risk", activation_margin=0.7)
+    out = plan_once(cfg, neighbours_at([1.0, 0.39, 2.0], cfg))
+    assert sorted(out.diag.active) == [(1, 1), (2, 1)]
+
+
+def test_beyond_max_neighbours_the_nearest_are_kept() -> None:
+    cfg = PlannerConfig(activation="always", max_neighbours=2)
+    out = plan_once(cfg, neighbours_at([3.0, 1.0, 2.0, 1.5], cfg, ids=[5, 6, 7, 8]))
+    assert sorted(i for i, _ in out.diag.active) == [6, 8]
+
+
+def test_r_safe_derived_when_not_set() -> None:
+    cfg = PlannerConfig(r_min_prime="derived")
+    assert math.isclose(cfg.r_safe, cfg.r_min + 2 * cfg.eps)
+    assert math.isclose(cfg.eps, 3 * cfg.sigma, rel_tol=1e-3)  # 3 sigma at delta = 0.0027
+    assert Planner(0, cfg).r_safe == cfg.r_safe
+
+
+# --------------------------------------------------------------------------------- allocation
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_problems_are_allocated_once(backend: str, monkeypatch) -> None:
+    calls = []
+    real = planner_mod.make_solver
+    monkeypatch.setattr(
+        planner_mod, "make_solver", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    cfg = PlannerConfig(solver=backend)
+    planner = Planner(0, cfg)
+    assert len(calls) == 2  # the hard problem and the slack problem, once
+    pattern = (planner.A_hard.indices.copy(), planner.A_hard.indptr.copy())
+    x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
+    for step in range(12):
+        nbrs = neighbours_at([0.3 + 0.2 * step, 0.5], cfg)  # active sets change every step
+        hull = box_hull(-5, 5 + step, -1, 1, [3.0, 0, 1])  # and so does the hull
+        planner.step(PlanInput(0.2 * step, x0, hull, nbrs, np.zeros(3)))
+    assert len(calls) == 2
+    np.testing.assert_array_equal(planner.A_hard.indices, pattern[0])
+    np.testing.assert_array_equal(planner.A_hard.indptr, pattern[1])
+
+
+# --------------------------------------------------------------------------------- closed loop
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_head_on_in_a_corridor(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    starts = [np.array([-4.0, 0.05, 1.0]), np.array([4.0, -0.05, 1.0])]
+    goals = [np.array([4.0, -0.05, 1.0]), np.array([-4.0, 0.05, 1.0])]
+    corridor = [box_hull(-6, 6, -0.8, 0.8, g) for g in goals]  # 1.6 m wide
+    d_min, worst_hull, goal_err, rungs, _ = closed_loop(
+        cfg, starts, goals, corridor.__getitem__, 120
+    )
+    assert d_min >= cfg.r_safe, d_min
+    assert worst_hull <= 1e-9
+    assert goal_err < 0.02
+    assert np.all(rungs == 1)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_four_agents_swap_corners(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    corners = [(-2, -2), (2, -2), (2, 2), (-2, 2)]
+    starts = [np.array([*c, 1.0]) for c in corners]
+    goals = [
+        np.array([*corners[(i + 2) % 4], 1.0]) + np.array([0.03 * i, 0.02, 0]) for i in range(4)
+    ]
+    hulls = [box_hull(-3, 3, -3, 3, g) for g in goals]
+    d_min, worst_hull, goal_err, rungs, _ = closed_loop(cfg, starts, goals, hulls.__getitem__, 120)
+    assert d_min >= cfg.r_safe, d_min
+    assert worst_hull <= 1e-9
+    assert goal_err < 0.02
+    assert np.all(rungs < 3)
+
+
+# --------------------------------------------------------------------------------- the ladder
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_overlapping_start_takes_the_ladder_and_recovers(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    starts = [np.array([0.0, -0.1, 1.0]), np.array([0.0, 0.1, 1.0])]  # 0.2 m: inside r'_min
+    goals = [np.array([0.0, -0.1, 1.0]), np.array([0.0, 0.1, 1.0])]
+    hulls = [box_hull(-2, 2, -1, 1, g) for g in goals]
+    cfg_run = cfg
+    planners = [Planner(i, cfg_run) for i in range(2)]
+    x = [np.concatenate([s, np.zeros(3)]) for s in starts]
+    apts = [hold_apt(i, s, cfg) for i, s in enumerate(starts)]
+    first = [
+        planners[i].step(PlanInput(0.0, x[i], hulls[i], [apts[1 - i]], np.zeros(3)))
+        for i in range(2)
+    ]
+    assert [o.diag.rung for o in first] == [2, 2]
+    _, _, _, rungs, xs = closed_loop(cfg, starts, goals, hulls.__getitem__, 40)
+    final = scaled_distance(xs[0][:3], xs[1][:3], cfg.theta_z)
+    assert final >= cfg.r_safe - 1e-6
+    assert np.all(rungs[-10:] == 1)  # back on the hard QP once separated
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_agent_outside_its_hull_comes_back(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend)
+    planner = Planner(0, cfg)
+    hull = box_hull(-2, 2, -0.5, 0.5, [1.0, 0.0, 1.0])
+    x = np.array([0.0, 0.9, 1.0, 0.0, 0.0, 0.0])  # 0.4 m outside the y <= 0.5 face
+    rungs = []
+    for step in range(30):
+        out = planner.step(PlanInput(0.2 * step, x, hull, [], np.zeros(3)))
+        rungs.append(out.diag.rung)
+        P, V = rollout(x, out.u[None], cfg.h)
+        x = np.concatenate([P[0], V[0]])
+    assert rungs[0] == 2
+    assert hull.contains(x[:3])
+    assert rungs[-1] == 1
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_over_budget_falls_to_a_braking_plan(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend, time_budget_ms=1e-6)
+    planner = Planner(0, cfg)
+    x0 = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    out = planner.step(PlanInput(0.0, x0, box_hull(-5, 5, -1, 1, [4, 0, 1]), [], np.zeros(3)))
+    assert out.diag.rung == 3 and "budget" in out.diag.status
+    # Braking along -v within the acceleration box; stopped by the end of the horizon.
+    assert np.all(np.abs(out.inputs) <= cfg.a_max + 1e-12)
+    np.testing.assert_allclose(out.velocities[-1], 0.0, atol=1e-9)
+    assert out.inputs[0][0] < 0
+    # Next step: the previous plan shifted by one step, still braking to a stop.
+    x1 = np.concatenate([out.positions[0], out.velocities[0]])
+    out2 = planner.step(PlanInput(0.2, x1, box_hull(-5, 5, -1, 1, [4, 0, 1]), [], out.u))
+    np.testing.assert_allclose(out2.inputs[: cfg.K - 1], out.inputs[1:], atol=1e-12)
+    np.testing.assert_allclose(out2.positions[: cfg.K - 1], out.positions[1:], atol=1e-9)
+    assert planner.counters["rung3"] == 2
+
+
+def garbage_inputs(cfg):
+    hull = box_hull(-5, 5, -1, 1, [4, 0, 1])
+    good = np.array([0.0, 0.0, 1.0, 0.3, 0.0, 0.0])
+    nan_apt = APT(1, 0.0, cfg.h, np.full((cfg.K, 3), np.nan))
+    empty = HullConstraint(
+        A=np.zeros((0, 2)), b=np.zeros(0), z_min=0.5, z_max=1.5, subgoal=np.array([1.0, 0, 1])
+    )
+    bad_hull = HullConstraint(
+        A=np.array([[np.nan, 1.0]]),
+        b=np.array([1.0]),
+        z_min=2.0,
+        z_max=1.0,
+        subgoal=np.array([np.nan, 0, 0]),
+    )
+    return [
+        ("nan state", PlanInput(0.0, good * np.nan, hull, [], np.zeros(3))),
+        ("nan apt", PlanInput(0.0, good, hull, [nan_apt], np.zeros(3))),
+        ("empty hull", PlanInput(0.0, good, empty, [], np.zeros(3))),
+        ("nan hull", PlanInput(0.0, good, bad_hull, [], np.zeros(3))),
+        ("wrong shape state", PlanInput(0.0, np.zeros(4), hull, [], np.zeros(3))),
+        ("None state", PlanInput(0.0, None, hull, [], np.zeros(3))),
+        ("nan time", PlanInput(float("nan"), good, hull, [], np.zeros(3))),
+        ("inf u_prev", PlanInput(0.0, good, hull, [], np.full(3, np.inf))),
+        ("neighbours not a list", PlanInput(0.0, good, hull, None, np.zeros(3))),
+        ("hull None", PlanInput(0.0, good, None, [], np.zeros(3))),
+        (
+            "wrong-shaped apt",
+            PlanInput(0.0, good, hull, [APT(2, 0.0, 0.2, np.zeros((3, 2)))], np.zeros(3)),
+        ),
+    ]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_garbage_never_raises(backend: str) -> None:
+    cfg = PlannerConfig(solver=backend)
+    for name, inp in garbage_inputs(cfg):
+        for warm in (False, True):
+            planner = Planner(0, cfg)
+            if warm:  # with a previous plan to fall back on
+                planner.step(
+                    PlanInput(
+                        -0.2,
+                        np.array([0, 0, 1.0, 0.3, 0, 0]),
+                        box_hull(-5, 5, -1, 1, [4, 0, 1]),
+                        [],
+                        np.zeros(3),
+                    )
+                )
+            out = planner.step(inp)
+            assert np.all(np.isfinite(out.u)), name
+            assert out.u.shape == (3,) and out.positions.shape == (cfg.K, 3), name
+            assert np.all(np.abs(out.u) <= cfg.a_max + 1e-3), name
+
+
+def test_rejected_apts_are_counted_and_unused() -> None:
+    cfg = PlannerConfig()
+    nan_apt = APT(1, 0.0, cfg.h, np.full((cfg.K, 3), np.nan))
+    close = hold_apt(2, [0.3, 0.0, 1.0], cfg)
+    out = plan_once(cfg, [nan_apt, close, APT(3, 0.0, 0.2, np.zeros((4, 2)))])
+    assert out.diag.rejected_apts == 2
+    assert out.diag.active == ((2, 1),)
+    assert out.diag.rung in (1, 2)
+
+
+def test_reset_forgets_the_previous_plan() -> None:
+    cfg = PlannerConfig(time_budget_ms=1e-6)  # rung 3 shows what the planner falls back on
+    planner = Planner(0, cfg)
+    x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
+    hull = box_hull(-5, 5, -1, 1, [4, 0, 1])
+    planner.step(PlanInput(0.0, x0, hull, [], np.zeros(3)))
+    planner.reset()
+    assert planner.counters["rung3"] == 0
+    out = planner.step(PlanInput(0.2, x0, hull, [], np.zeros(3)))
+    assert out.diag.rung == 3  # no previous plan: brake from now
+    assert out.inputs[0][0] < 0
+
+
+def test_hull_marked_outside_goes_straight_to_soft_tube_rows() -> None:
+    cfg = PlannerConfig()
+    hull = box_hull(-2, 2, -0.5, 0.5, [1.0, 0.0, 1.0])
+    outside = HullConstraint(
+        A=hull.A, b=hull.b, z_min=hull.z_min, z_max=hull.z_max, subgoal=hull.subgoal, outside=True
+    )
+    x0 = np.array([0.0, 0.9, 1.0, 0.0, 0.0, 0.0])
+    out = Planner(0, cfg).step(PlanInput(0.0, x0, outside, [], np.zeros(3)))
+    assert out.diag.rung == 2 and "outside" in out.diag.status
+    assert out.velocities[0][1] < 0  # heading back in
+
+
+def test_more_faces_than_allocated_keeps_the_nearest() -> None:
+    cfg = PlannerConfig()
+    planner = Planner(0, cfg, max_hull_faces=4)
+    angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    A = np.c_[np.cos(angles), np.sin(angles)]
+    b = np.full(8, 1.0)
+    b[0] = 0.3  # the +x face is the nearest: it must be kept
+    hull = HullConstraint(A=A, b=b, z_min=0.5, z_max=1.5, subgoal=np.array([2.0, 0, 1]))
+    out = planner.step(PlanInput(0.0, np.array([0, 0, 1.0, 0, 0, 0]), hull, [], np.zeros(3)))
+    assert out.diag.rung == 1 and "faces" in out.diag.status
+    assert np.all(out.positions[:, 0] <= 0.3 + 1e-7)

@@ -1,0 +1,72 @@
+"""TubeServiceCore: elastic tube plus per-agent hulls, stepped like the service does."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from swarm_runtime.config.tube import TubeConfig
+from tube_service.core import TubeServiceCore
+from tube_service.hull import AgentTask
+from tube_service.tube import Tube, paper_dynamic_tube
+
+H = 0.2
+
+
+def _agents(tube: Tube, n: int) -> tuple[np.ndarray, dict[int, AgentTask]]:
+    lanes = (-0.4, 0.0, 0.4)
+    s = np.linspace(0.5, tube.length - 4.0, n)
+    end = tube.centreline[-1]
+    return s, {i: AgentTask(lanes[i % 3], np.array([*end, 1.5])) for i in range(n)}
+
+
+def test_paper_scenario_hulls_follow_the_deforming_tube() -> None:
+    nominal, obstacles = paper_dynamic_tube()
+    s, tasks = _agents(nominal, 12)
+    core = TubeServiceCore(nominal, tasks, TubeConfig())
+    seen: dict[str, int] = {}
+    for k in range(round(40.0 / H)):
+        t = k * H
+        tube = core.tube
+        pos = {
+            i: np.array([*(tube.point_at(s[i]) + task.lane * tube.normal_at(s[i])), 1.5])
+            for i, task in tasks.items()
+        }
+        up = core.step(t, H, pos, obstacles)
+        assert set(up.hulls) == set(tasks)
+        if k == 0:
+            assert up.triggers == dict.fromkeys(tasks, "init")
+        eff = up.tube.polygon(True).buffer(1e-6)
+        for aid, why in up.triggers.items():
+            hull = up.hulls[aid]
+            seen[why] = seen.get(why, 0) + 1
+            assert hull.stamp == t and hull.tube_version == up.tube.version
+            assert eff.covers(shapely.Polygon(hull.vertices))
+            assert hull.contains(pos[aid]) or hull.outside
+        # a hull not rebuilt this step is at most `rebuild_shift` off the current tube
+        for aid, hull in up.hulls.items():
+            if aid not in up.triggers:
+                out = shapely.Polygon(hull.vertices).difference(up.tube.polygon(True))
+                assert out.area < 0.05 * shapely.Polygon(hull.vertices).area
+        s = np.minimum(s + 0.3 * H, up.tube.length - 0.1)
+    assert seen.get("obstacle", 0) > 0 and seen.get("task", 0) > 0 and seen.get("time", 0) > 0
+    assert not up.blocked
+
+
+def test_agent_without_task_gets_a_default_one() -> None:
+    tube = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, (0.5, 2.5), 0.4)
+    core = TubeServiceCore(tube, {}, TubeConfig())
+    up = core.step(0.0, H, {7: np.array([1.0, 0.2, 1.0])}, [])
+    assert up.triggers == {7: "init"} and core.default_tasks == 1
+    assert up.hulls[7].contains(np.array([1.0, 0.2, 1.0]))
+    assert not up.changed and up.tube is tube
+
+
+def test_stationary_agents_rebuild_on_time_only() -> None:
+    tube = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, (0.5, 2.5), 0.4)
+    core = TubeServiceCore(tube, {0: AgentTask(0.0, np.array([10.0, 0.0, 1.5]))}, TubeConfig())
+    whys = [
+        core.step(round(k * H, 9), H, {0: np.array([1.0, 0.0, 1.0])}, []).triggers
+        for k in range(11)
+    ]
+    assert [w.get(0) for w in whys if w] == ["init", "time", "time"]

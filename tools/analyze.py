@@ -1,0 +1,139 @@
+"""Metrics of a run from its messages alone: live during a launch, or offline from its log.
+
+`RunAnalyzer` takes (key, payload) pairs in any order, as the recorder and the launcher see them,
+and computes the same `Metrics` as the one-process simulation: true separation and tube clearance
+per tick (each tick's truth against the tube state in force at that tick), planned separation
+from the APTs' first points, solve figures from the diagnostics, arrivals from the world's events.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm_runtime.config.scenario import Scenario
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import (
+    AgentState,
+    AptMsg,
+    Diag,
+    Event,
+    ObstacleMsg,
+    Rejections,
+    TubeState,
+)
+from swarm_runtime.metrics import Metrics, MetricsAccumulator
+from tools.simulate import obstacle_distance, truth_clearance
+from tube_service.runner import obstacle_from_msg, tube_from_msg
+from tube_service.tube import Tube
+
+KINDS = {
+    "truth": AgentState,
+    "apt": AptMsg,
+    "diag": Diag,
+    "tube_state": TubeState,
+    "obstacle": ObstacleMsg,
+    "event": Event,
+}
+
+
+@dataclass
+class RunAnalyzer:
+    scenario: Scenario  # explicit, as the run used it
+    keys: Keys
+    rejections: Rejections = field(default_factory=Rejections)
+    truth: dict[int, dict[int, np.ndarray]] = field(default_factory=lambda: defaultdict(dict))
+    first_points: dict[int, dict[int, np.ndarray]] = field(
+        default_factory=lambda: defaultdict(dict)
+    )
+    diags: list[Diag] = field(default_factory=list)
+    tubes: list[TubeState] = field(default_factory=list)
+    obstacles: dict[int, dict[int, ObstacleMsg]] = field(default_factory=lambda: defaultdict(dict))
+    arrivals: dict[int, float] = field(default_factory=dict)
+    finished: Event | None = None
+    messages: int = 0
+
+    def feed(self, key: str, data: bytes) -> None:
+        try:
+            kind = self.keys.parse(key).kind
+        except ValueError:
+            return
+        cls = KINDS.get(kind)
+        if cls is None:
+            return
+        msg = self.rejections.decode(key, cls, data)
+        if msg is None:
+            return
+        self.messages += 1
+        if isinstance(msg, AgentState):
+            self.truth[msg.stamp_ns][msg.agent_id] = np.array([*msg.p, *msg.vel])
+        elif isinstance(msg, AptMsg) and msg.points:
+            self.first_points[msg.t0_ns][msg.agent_id] = np.asarray(msg.points[0])
+        elif isinstance(msg, Diag):
+            self.diags.append(msg)
+        elif isinstance(msg, TubeState):
+            self.tubes.append(msg)
+        elif isinstance(msg, ObstacleMsg):
+            self.obstacles[msg.stamp_ns][msg.obstacle_id] = msg
+        elif isinstance(msg, Event):
+            self._event(msg)
+
+    def _event(self, ev: Event) -> None:
+        if ev.source != "world":
+            return
+        if ev.kind == "arrived":
+            self.arrivals[int(ev.detail["agent"])] = float(ev.detail["t"])
+        elif ev.kind == "finished":
+            self.finished = ev
+
+    def finish(self) -> Metrics:
+        s, cfg = self.scenario, self.scenario.planner
+        acc = MetricsAccumulator(
+            scenario=s.name,
+            seed=s.run.seed,
+            activation=cfg.activation,
+            agent_ids=list(range(s.swarm.agents)),
+            r_min=cfg.r_min,
+            r_safe=cfg.r_safe,
+            theta_z=cfg.theta_z,
+        )
+        tubes = sorted(self.tubes, key=lambda m: (m.stamp_ns, m.seq))
+        tube_at = _TubeTimeline(tubes)
+        for t_ns in sorted(self.truth):
+            truth = self.truth[t_ns]
+            tube = tube_at(t_ns)
+            clearances = {i: truth_clearance(tube, x[:3]) for i, x in truth.items()} if tube else {}
+            t = t_ns * 1e-9
+            seen = [
+                obstacle_from_msg(m, t) for _, m in sorted(self.obstacles.get(t_ns, {}).items())
+            ]
+            acc.record_truth(truth, clearances, obstacle_distance(seen, truth, t))
+        for t0 in sorted(self.first_points):
+            acc.record_plans(self.first_points[t0])
+        for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
+            acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+        t_end = (
+            float(self.finished.detail["t"])
+            if self.finished is not None
+            else max(self.truth, default=0) * 1e-9
+        )
+        return acc.finish(self.arrivals, t_end)
+
+
+class _TubeTimeline:
+    """The tube in force at a time: the newest tube state stamped at or before it."""
+
+    def __init__(self, states: list[TubeState]) -> None:
+        self.stamps = [m.stamp_ns for m in states]
+        self.states = states
+        self._built: dict[int, Tube] = {}
+
+    def __call__(self, t_ns: int) -> Tube | None:
+        idx = int(np.searchsorted(self.stamps, t_ns, side="right")) - 1
+        if idx < 0:
+            return None
+        if idx not in self._built:
+            self._built[idx] = tube_from_msg(self.states[idx])
+        return self._built[idx]

@@ -1,0 +1,139 @@
+"""`swarm launch`: resolve the scenario, start every process, follow the run, print its table.
+
+The launcher (swarm_runtime.launcher) owns the processes; this module adds what a user sees: the
+explicit scenario written to the run folder, a live progress bar, the metrics computed from the
+bus traffic by the same analyzer `swarm analyze` uses, and the exit code
+(0 success, 1 failed mission, 2 bad input, 3 runtime fault).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn
+
+from swarm_runtime.config.scenario import Scenario, ScenarioError, to_toml
+from swarm_runtime.keys import Keys, new_run_id, validate_run_id
+from swarm_runtime.launcher import Launcher, LaunchOutcome, LaunchPlan
+from swarm_runtime.launcher import Progress as RunProgress
+from swarm_runtime.metrics import Metrics
+from tools.analyze import RunAnalyzer
+from tools.report import metrics_table
+from tube_service.layout import explicit_scenario
+
+EXIT_OK, EXIT_MISSION, EXIT_BAD_INPUT, EXIT_FAULT = 0, 1, 2, 3
+
+
+def prepare(
+    s: Scenario, run_id: str | None, root: Path = Path("runs")
+) -> tuple[str, Path, Scenario]:
+    """Run id, run folder with the explicit scenario in it, and that scenario."""
+    run = validate_run_id(run_id) if run_id else new_run_id()
+    explicit = explicit_scenario(s)
+    folder = root / run
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "scenario.toml").write_text(to_toml(explicit))
+    return run, folder, explicit
+
+
+def summary_json(m: Metrics, outcome: LaunchOutcome, log: Path | None) -> dict[str, object]:
+    out = msgspec.to_builtins(m)
+    out.update(
+        ended=outcome.reason,
+        died=outcome.died,
+        wall_s=round(outcome.wall_s, 3),
+        startup_s=round(outcome.startup_s, 3),
+        realtime_factor=round(m.t_end_s / max(outcome.wall_s - outcome.startup_s, 1e-9), 3),
+        log=str(log) if log else None,
+    )
+    return out
+
+
+def launch_run(
+    s: Scenario,
+    *,
+    clock: str,
+    record: bool,
+    out: str | None,
+    listen: str,
+    run_id: str | None,
+    timeout: float,
+    as_json: bool,
+    console: Console,
+    errors: Console,
+) -> int:
+    try:
+        run, folder, explicit = prepare(s, run_id)
+    except (ScenarioError, ValueError) as exc:
+        errors.print(f"[red]error:[/] {exc}", highlight=False)
+        return EXIT_BAD_INPUT
+    log = (Path(out) if out else Path("runs") / f"{run}.mcap") if record else None
+    if log is not None and log.exists():
+        errors.print(f"[red]error:[/] {log} exists; choose another --out", highlight=False)
+        return EXIT_BAD_INPUT
+    plan = LaunchPlan(
+        run_id=run,
+        scenario_path=folder / "scenario.toml",
+        agents=explicit.swarm.agents,
+        clock=clock,
+        listen=listen,
+        record=log,
+        timeout_s=timeout,
+        command_line=shlex.join(sys.argv),
+        log_dir=folder / "logs",
+    )
+    analyzer = RunAnalyzer(explicit, Keys(run))
+    outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)
+    metrics = analyzer.finish()
+    if as_json:
+        print(msgspec.json.encode(summary_json(metrics, outcome, log)).decode())
+    else:
+        console.print(metrics_table(metrics, title=f"{explicit.name}  run {run}  clock {clock}"))
+        _report(outcome, metrics, log, folder, console)
+    if outcome.reason in ("child-died", "start-failed", "timeout"):
+        return EXIT_FAULT
+    if outcome.reason == "interrupted":
+        return 130
+    return EXIT_OK if metrics.success else EXIT_MISSION
+
+
+def _run_with_progress(
+    plan: LaunchPlan, analyzer: RunAnalyzer, s: Scenario, console: Console, quiet: bool
+) -> LaunchOutcome:
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("t {task.fields[sim]:6.1f} s  arrived {task.fields[arrived]}/{task.fields[n]}"),
+        TextColumn("rtf {task.fields[rtf]:5.1f}"),
+    )
+    started = time.monotonic()
+    with Progress(*columns, console=console, transient=True, disable=quiet) as bar:
+        task = bar.add_task(
+            s.name, total=s.run.duration, sim=0.0, arrived=0, n=s.swarm.agents, rtf=0.0
+        )
+
+        def on_progress(p: RunProgress) -> None:
+            rtf = p.sim_time_s / max(time.monotonic() - started, 1e-9)
+            bar.update(task, completed=p.sim_time_s, sim=p.sim_time_s, arrived=p.arrived, rtf=rtf)
+
+        return Launcher(plan, on_message=analyzer.feed, on_progress=on_progress).run()
+
+
+def _report(
+    outcome: LaunchOutcome, m: Metrics, log: Path | None, folder: Path, console: Console
+) -> None:
+    console.print(
+        f"ended: {outcome.reason}   wall {outcome.wall_s:.1f} s "
+        f"(start-up {outcome.startup_s:.1f} s)"
+    )
+    for name, code in sorted(outcome.died.items()):
+        console.print(
+            f"[red]process {name} died[/] with exit code {code}; see {folder}/logs/{name}.log"
+        )
+    if log is not None:
+        console.print(f"log: {log}")

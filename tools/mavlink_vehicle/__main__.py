@@ -1,0 +1,85 @@
+"""The point-mass vehicle process.
+
+    python -m tools.mavlink_vehicle --url udpin:127.0.0.1:14540 --id 1 [--autopilot px4|ardupilot]
+        [--v-max 1 --a-max 2] [--start x,y,z]
+
+--start is in the project frame (ENU, z up), converted once by agents.vehicles.frames, so a
+launcher can start vehicle i where scenario agent i starts. The vehicle's local NED origin is the
+project origin. SIGINT/SIGTERM end it cleanly; --duration ends it after that many seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from types import FrameType
+
+from agents.vehicles.frames import enu_to_ned
+from agents.vehicles.mavlink_bridge import open_mavlink2
+from tools.mavlink_vehicle.protocol import MavlinkVehicle
+from tools.mavlink_vehicle.vehicle import Autopilot, VehicleCore, VehicleParams
+
+
+def _vector(text: str) -> tuple[float, float, float]:
+    parts = [float(v) for v in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("expected x,y,z")
+    return parts[0], parts[1], parts[2]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m tools.mavlink_vehicle", description=__doc__)
+    ap.add_argument("--url", default="udpin:127.0.0.1:14540", help="pymavlink connection URL")
+    ap.add_argument("--id", type=int, default=1, help="MAVLink system id (1..255)")
+    ap.add_argument("--autopilot", choices=[a.value for a in Autopilot], default="px4")
+    ap.add_argument("--v-max", type=float, default=1.0, help="speed limit (m/s)")
+    ap.add_argument("--a-max", type=float, default=2.0, help="acceleration limit (m/s^2)")
+    ap.add_argument("--kp", type=float, default=1.5, help="position gain (1/s)")
+    ap.add_argument("--kv", type=float, default=6.0, help="velocity gain (1/s)")
+    ap.add_argument("--limit-shape", choices=["box", "norm"], default="box")
+    ap.add_argument("--setpoint-timeout", type=float, default=0.5, help="offboard loss (s)")
+    ap.add_argument("--start", type=_vector, default=(0.0, 0.0, 0.0), help="x,y,z (ENU, m)")
+    ap.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    args = ap.parse_args(argv)
+    if not 1 <= args.id <= 255:
+        ap.error("--id must be in 1..255")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    params = VehicleParams(
+        v_max=args.v_max,
+        a_max=args.a_max,
+        kp=args.kp,
+        kv=args.kv,
+        limit_shape=args.limit_shape,
+        setpoint_timeout=args.setpoint_timeout,
+    )
+    core = VehicleCore(Autopilot(args.autopilot), params, tuple(enu_to_ned(args.start)))
+    conn = open_mavlink2(args.url, source_system=args.id, source_component=1)
+    boot = time.monotonic()
+    vehicle = MavlinkVehicle(conn, core, system_id=args.id, boot_time=boot)
+    stopping = False
+
+    def _stop(_sig: int, _frame: FrameType | None) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    end = boot + args.duration if args.duration is not None else float("inf")
+    print(
+        f"mavlink vehicle {args.id} ({args.autopilot}) on {args.url}", file=sys.stderr, flush=True
+    )
+    try:
+        vehicle.serve(time.monotonic, lambda: stopping or time.monotonic() >= end)
+    finally:
+        conn.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

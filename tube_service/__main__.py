@@ -1,0 +1,123 @@
+"""The tube service process: the elastic tube and every agent's local hull.
+
+    python -m tube_service --run RUN --connect ENDPOINT --scenario FILE [--clock sim|wall]
+
+Under the sim clock it acts in the "tube" phase of every tick; under the wall clock it updates
+every planning step h on its own timer with the newest states and obstacles it has.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+from swarm_runtime.clock import step_ns
+from swarm_runtime.messages import AgentState, ClockTick, Message, ObstacleMsg
+from swarm_runtime.node import (
+    EXIT_OK,
+    Node,
+    NodeArgs,
+    base_parser,
+    declare_alive,
+    parse_node_args,
+    run_node,
+)
+from tube_service.core import TubeServiceCore
+from tube_service.layout import build_layout
+from tube_service.runner import TubeRunner
+
+NAME = "tube"
+
+
+def _kind(key: str) -> type[Message] | None:
+    if key.endswith("/state"):
+        return AgentState
+    if "/obstacle/" in key:
+        return ObstacleMsg
+    return None
+
+
+class TubeShell:
+    def __init__(self, node: Node, args: NodeArgs) -> None:
+        layout = build_layout(args.scenario)
+        self.node, self.keys = node, node.keys
+        self.agents = sorted(layout.tasks)
+        self.obstacle_ids = sorted(o.id for o in args.scenario.obstacles)
+        self.runner = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, args.scenario.tube))
+        self.h = args.scenario.planner.h
+
+    def input_keys(self) -> list[str]:
+        k = self.keys
+        return [k.state(i) for i in self.agents] + [k.obstacle(o) for o in self.obstacle_ids]
+
+    def step(self, t_ns: int, upto: dict[str, int] | None) -> None:
+        k, inbox = self.keys, self.node.inbox
+        states = {}
+        for i in self.agents:
+            m = inbox.latest(k.state(i), None if upto is None else upto.get(k.state(i)))
+            if m is not None:
+                states[i] = m
+        obstacles = [
+            m
+            for o in self.obstacle_ids
+            if (m := inbox.latest(k.obstacle(o), None if upto is None else upto.get(k.obstacle(o))))
+            is not None
+        ]
+        out = self.runner.step(t_ns, self.h, states, obstacles)
+        for i, hull in out.hulls.items():
+            self.node.put(k.hull(i), hull, block=True)
+        if out.tube_state is not None:
+            self.node.put(k.tube_state(), out.tube_state, block=True)
+        for i, trigger in out.update.triggers.items():
+            if trigger == "obstacle":
+                self.node.event(t_ns, "hull.rebuilt", agent=i, trigger=trigger)
+
+
+def run_sim(node: Node, shell: TubeShell) -> int:
+    last_tick = -1
+    pending: ClockTick | None = None
+    keys = shell.input_keys()
+    while True:
+        for _key, msg in node.pump(timeout=0.05):
+            if isinstance(msg, ClockTick) and msg.phase == "tube" and msg.tick > last_tick:
+                pending = msg
+        if pending is not None and node.complete(pending, keys):
+            shell.step(pending.t_ns, pending.expect)
+            node.ack(pending)
+            last_tick, pending = pending.tick, None
+
+
+def run_wall(node: Node, shell: TubeShell) -> int:
+    period = step_ns(shell.h) * 1e-9
+    t0 = time.monotonic()
+    n = 0
+    while True:
+        n += 1
+        next_at = t0 + n * period
+        while time.monotonic() < next_at:
+            node.pump(timeout=max(0.0, next_at - time.monotonic()))
+        state = node.inbox.latest(node.keys.state(shell.agents[0])) if shell.agents else None
+        if isinstance(state, AgentState):  # run time from the world's newest stamp
+            shell.step(state.stamp_ns, None)
+    return EXIT_OK
+
+
+def body(node: Node, args: NodeArgs) -> int:
+    shell = TubeShell(node, args)
+    k = node.keys
+    node.subscribe(k.all_agents("state"), _kind)
+    node.subscribe(k.all_obstacles(), _kind)
+    if args.clock == "sim":
+        node.subscribe(k.clock(), ClockTick)
+    declare_alive(node)
+    return run_sim(node, shell) if args.clock == "sim" else run_wall(node, shell)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = base_parser("python -m tube_service", "The tube service process.")
+    return run_node(NAME, parse_node_args(parser, argv), body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""The tube service as a pure core: obstacles and agent positions in, tube and hulls out.
+
+The service process and the one-process simulation are thin shells over `TubeServiceCore.step`.
+Per step: the elastic tube deforms around the obstacles; then every agent's HullManager decides
+whether its hull must be rebuilt. The core supplies the obstacle trigger: the tube near the agent
+moved (more than `rebuild_shift` within the agent's reach) or the blocked sections changed, or an
+obstacle's predicted path (now to now + predict_horizon) newly comes within its bounding radius
+plus r'_min/2 of the agent's hull.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from swarm_runtime.config.tube import TubeConfig
+from swarm_runtime.geometry import HullConstraint
+from swarm_runtime.obstacles import Obstacle
+from tube_service.elastic import ElasticTube
+from tube_service.hull import AgentTask, HullManager
+from tube_service.tube import Tube
+
+
+@dataclass(frozen=True, eq=False)
+class TubeUpdate:
+    t: float
+    tube: Tube
+    changed: bool
+    blocked: tuple[tuple[float, float], ...]
+    hulls: dict[int, HullConstraint]  # current hull of every agent
+    triggers: dict[int, str]  # agents whose hull was rebuilt this step, and why
+
+
+class TubeServiceCore:
+    """Elastic tube plus one HullManager per agent."""
+
+    def __init__(self, nominal: Tube, tasks: Mapping[int, AgentTask], cfg: TubeConfig) -> None:
+        self.cfg = cfg
+        self.elastic = ElasticTube(nominal, cfg.elastic)
+        self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in tasks.items()}
+        self.default_tasks = 0  # agents that reported a position without a task
+        self._built_on: dict[int, tuple[Tube, tuple[tuple[float, float], ...]]] = {}
+        self._hull_poly: dict[int, tuple[HullConstraint, shapely.Polygon]] = {}
+        self._intruders: dict[int, frozenset[int]] = {}
+
+    @property
+    def tube(self) -> Tube:
+        return self.elastic.tube
+
+    def _manager(self, aid: int) -> HullManager:
+        """The agent's manager; an agent without a task gets lane 0 and the tube end as exit."""
+        mgr = self.managers.get(aid)
+        if mgr is None:
+            nom = self.elastic.nominal
+            z = 0.5 * (nom.z_min + nom.z_max)
+            task = AgentTask(0.0, np.array([*nom.centreline[-1], z]))
+            mgr = self.managers[aid] = HullManager(aid, task, self.cfg.hull)
+            self.default_tasks += 1
+        return mgr
+
+    def _tube_moved_near(
+        self, aid: int, p_xy: np.ndarray, tube: Tube, blocked: tuple[tuple[float, float], ...]
+    ) -> bool:
+        """The tube within the agent's reach moved since its hull was built, or blocking changed."""
+        built = self._built_on.get(aid)
+        if built is None:
+            return False
+        old, old_blocked = built
+        if old_blocked != blocked:
+            return True
+        if old is tube:
+            return False
+        reach = self.cfg.hull.r_fov + self.cfg.hull.look_behind + float(np.max(tube.radii))
+        near = np.hypot(*(old.centreline - p_xy).T) <= reach
+        shift = np.hypot(*(tube.centreline[near] - old.centreline[near]).T)
+        return bool(shift.size and shift.max() > self.cfg.hull.rebuild_shift)
+
+    def _new_intruder(
+        self, aid: int, hull: HullConstraint | None, t: float, obstacles: Sequence[Obstacle]
+    ) -> bool:
+        """An obstacle's predicted path newly enters the safety margin around the agent's hull."""
+        if hull is None:
+            return False
+        cached = self._hull_poly.get(aid)
+        if cached is None or cached[0] is not hull:
+            cached = (hull, shapely.Polygon(hull.vertices))
+            self._hull_poly[aid] = cached
+        poly = cached[1]
+        horizon = self.cfg.elastic.predict_horizon
+        margin = 0.5 * self.elastic.nominal.r_safe
+        now = set()
+        for ob in obstacles:
+            a, b = ob.position_at(t), ob.position_at(t + horizon)
+            path = shapely.LineString([a, b]) if np.any(a != b) else shapely.Point(a)
+            if shapely.distance(poly, path) <= ob.bounding_radius() + margin:
+                now.add(ob.obstacle_id)
+        before = self._intruders.get(aid, frozenset())
+        self._intruders[aid] = frozenset(now)
+        return bool(now - before)
+
+    def step(
+        self,
+        t: float,
+        dt: float,
+        agent_positions: Mapping[int, np.ndarray],
+        obstacles: Sequence[Obstacle],
+    ) -> TubeUpdate:
+        """Deform the tube for time t and refresh the hulls of the agents that need it."""
+        res = self.elastic.step(t, dt, obstacles)
+        triggers: dict[int, str] = {}
+        for aid, p in agent_positions.items():
+            p = np.asarray(p, dtype=float)
+            mgr = self._manager(aid)
+            moved = self._tube_moved_near(aid, p[:2], res.tube, res.blocked)
+            intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
+            _, trigger = mgr.update(t, p, res.tube, moved or intruder, res.blocked)
+            if trigger is not None:
+                triggers[aid] = trigger
+                self._built_on[aid] = (res.tube, res.blocked)
+        hulls = {aid: m.hull for aid, m in self.managers.items() if m.hull is not None}
+        return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, triggers)

@@ -1,0 +1,283 @@
+"""Elastic tube reconstruction around intruding obstacles (paper section 3.3, DESIGN section 4).
+
+Each waypoint l_i of the centreline moves only along its NOMINAL normal n_i, by a lateral offset
+o_i; the deformed centreline is l_i + o_i n_i and R_tube is untouched. Per update:
+
+1. Target offsets from the obstacles (evaluated at the nominal waypoints, so the target is a
+   function of where the obstacles are, not of the tube's own state, and relaxing back to
+   nominal is exact):
+   - potential (the paper's): for a waypoint within delta_safe of obstacle O_j,
+     U = gamma / (d~ + zeta), d~ = d / delta_safe, d the distance to O_j's centre, and
+     f = -grad U = gamma / (delta_safe (d~ + zeta)^2) along (l_i - c_j) / d. Its component along
+     n_i, times `compliance` (m^2), is a gentle early bend that begins as soon as the obstacle
+     comes within `deform_threshold` of the nominal tube: delta_safe for waypoint i is
+     deform_threshold + R_i + the obstacle's bounding radius.
+   - clearance floor (the gain the paper does not publish, made explicit): the smallest
+     offset that keeps the deformed centreline out of footprint (+) disk(R_tube + r'_min/2 +
+     clearance_margin), read off where the nominal cross-section line of waypoint i crosses
+     that inflated footprint, at the obstacle's current and predicted (t + predict_horizon)
+     positions. Each obstacle pushes the tube to one side (away from its centre at first, then
+     remembered while that side stays feasible within `max_offset`).
+   The target is max(potential, floor) per side.
+2. Shape: a slope limit (cone dilation, <= max_slope m per m, so the bend stays wider than the
+   tube), a max filter over 2m+1 waypoints, then the paper's Gaussian smoothing over 2m+1
+   waypoints. Dilations only raise and the Gaussian averages values that are each >= the floor,
+   so the smoothed target still clears the floor. Tapered to zero at both ends (ends fixed).
+3. Motion: towards a larger push at up to v_shift (no jumps); back towards a smaller target by
+   the restoring spring o <- target + (o - target) exp(-restore_rate dt), also capped at
+   v_shift, snapping to the target within snap_tolerance (bounded return time).
+4. Check: every quadrangle of the deformed effective tube is tested (shapely) against each
+   obstacle's footprint + r'_min/2; the arc-length sections that still intersect are reported
+   `blocked` (obstacle too wide or too fast for v_shift, beyond max_offset, at a fixed end, or
+   obstacles pushing from both sides).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from scipy.ndimage import maximum_filter1d
+
+from swarm_runtime.config.tube import ElasticConfig
+from swarm_runtime.obstacles import Obstacle
+from tube_service.tube import Tube, TubeGeometryError
+
+_AREA_TOL = 1e-8  # m^2: an overlap smaller than this is touching, not intrusion
+
+
+@dataclass(frozen=True, eq=False)
+class ElasticResult:
+    tube: Tube  # deformed (version increments when the shape changed)
+    changed: bool
+    max_shift: float  # largest waypoint move this update (<= v_shift * dt)
+    blocked: tuple[tuple[float, float], ...]  # arc-length intervals (of `tube`) still intruded
+
+
+def _resample(nominal: Tube, spacing: float) -> Tube:
+    """The nominal tube at about `spacing` between waypoints if it is much coarser."""
+    seg = np.diff(nominal.cum_length)
+    if float(np.max(seg)) <= 1.5 * spacing:
+        return nominal
+    return Tube.polyline(
+        nominal.centreline, nominal.radii, (nominal.z_min, nominal.z_max), nominal.r_safe, spacing
+    )
+
+
+def _crossings(
+    verts: np.ndarray, origin: np.ndarray, tang: np.ndarray, norm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each line origin_i + eta n_i crosses a convex polygon: (hit, eta_lo, eta_hi)."""
+    rel = verts[None, :, :] - origin[:, None, :]  # (m, k, 2)
+    w = np.einsum("mkj,mj->mk", rel, tang)
+    eta = np.einsum("mkj,mj->mk", rel, norm)
+    w1, eta1 = np.roll(w, -1, axis=1), np.roll(eta, -1, axis=1)
+    cross = (w * w1 <= 0.0) & (w != w1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(cross, w / (w - w1), 0.0)
+    ex = eta + f * (eta1 - eta)
+    lo = np.where(cross, ex, np.inf).min(axis=1)
+    hi = np.where(cross, ex, -np.inf).max(axis=1)
+    return cross.any(axis=1), lo, hi
+
+
+def _merge(intervals: list[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
+    out: list[list[float]] = []
+    for a, b in sorted(intervals):
+        if out and a <= out[-1][1] + 1e-9:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return tuple((float(a), float(b)) for a, b in out)
+
+
+class ElasticTube:
+    """Owns the nominal tube and its deformed copy; `step` advances the deformation."""
+
+    def __init__(self, nominal: Tube, cfg: ElasticConfig) -> None:
+        self.cfg = cfg
+        self.nominal = _resample(nominal, cfg.waypoint_spacing)
+        nom = self.nominal
+        self._base = nom.centreline
+        self._tang = nom.tangents
+        self._norm = nom.normals
+        self._rt = nom.effective_radii
+        self._s = nom.cum_length
+        self.offset = np.zeros(nom.n)
+        self.tube = nom
+        self.fold_rejections = 0  # updates refused because the bent tube would fold
+        self._side: dict[int, float] = {}  # push side remembered per obstacle
+        self._inflated: dict[int, tuple[Obstacle, np.ndarray]] = {}
+        m = cfg.smoothing_half_width
+        j = np.arange(-m, m + 1, dtype=float)
+        self._kernel = np.exp(-0.5 * (j / cfg.smoothing_sigma) ** 2)
+        self._norm_w = np.convolve(np.ones(nom.n), self._kernel, mode="same")
+        self._taper = cfg.max_slope * np.minimum(self._s, self._s[-1] - self._s)
+
+    # --- targets ------------------------------------------------------------------------------
+
+    def _inflated_vertices(self, ob: Obstacle) -> np.ndarray:
+        """Footprint (+) disk(max R_tube + r'_min/2 + margin), centred at the origin."""
+        cached = self._inflated.get(ob.obstacle_id)
+        if cached is not None and cached[0] is ob:
+            return cached[1]
+        grow = float(np.max(self._rt)) + 0.5 * self.nominal.r_safe + self.cfg.clearance_margin
+        poly = shapely.Polygon(ob.local_vertices).buffer(grow, quad_segs=8)
+        verts = np.asarray(poly.exterior.coords)[:-1]
+        self._inflated[ob.obstacle_id] = (ob, verts)
+        return verts
+
+    def _floor(self, ob: Obstacle, t: float, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets needed at waypoints idx to clear ob on the + side and on the - side, at its
+        current and predicted positions."""
+        local = self._inflated_vertices(ob)
+        pos = np.zeros(idx.size)
+        neg = np.zeros(idx.size)
+        times = (t, t + self.cfg.predict_horizon) if self.cfg.predict_horizon > 0 else (t,)
+        for tk in times:
+            hit, lo, hi = _crossings(
+                local + ob.position_at(tk), self._base[idx], self._tang[idx], self._norm[idx]
+            )
+            pos = np.maximum(pos, np.where(hit, np.maximum(hi, 0.0), 0.0))
+            neg = np.maximum(neg, np.where(hit, np.maximum(-lo, 0.0), 0.0))
+        return pos, neg
+
+    def _choose_side(self, ob: Obstacle, need_pos: float, need_neg: float, eta_c: float) -> float:
+        """+1 or -1: the remembered side while feasible, else the cheaper feasible one."""
+        limit = self.cfg.max_offset
+        prev = self._side.get(ob.obstacle_id)
+        need = {1.0: need_pos, -1.0: need_neg}
+        if prev is not None and need[prev] <= limit:
+            return prev
+        away = -1.0 if eta_c > 0 else 1.0
+        if need_pos == need_neg:
+            return away
+        return 1.0 if need_pos < need_neg else -1.0
+
+    def _targets(self, t: float, obstacles: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+        """Raw per-waypoint push demands on the + side and the - side (before shaping)."""
+        cfg = self.cfg
+        n = self.nominal.n
+        dem_pos, dem_neg = np.zeros(n), np.zeros(n)
+        seen = set()
+        for ob in obstacles:
+            if ob.height <= self.nominal.z_min:
+                continue  # below the altitude band: it does not intrude
+            c = ob.position_at(t)
+            rel = self._base - c
+            d = np.hypot(rel[:, 0], rel[:, 1])
+            bound = ob.bounding_radius()
+            delta = cfg.deform_threshold + self.nominal.radii + bound
+            reach = (
+                np.max(self._rt) + 0.5 * self.nominal.r_safe + cfg.clearance_margin + bound
+            ) + float(np.linalg.norm(ob.velocity_at(t))) * cfg.predict_horizon
+            idx = np.flatnonzero((d <= delta) | (d <= reach))
+            if idx.size == 0:
+                continue
+            seen.add(ob.obstacle_id)
+            f_pos, f_neg = self._floor(ob, t, idx)
+            eta_c = float(-(rel[idx] * self._norm[idx]).sum(axis=1)[np.argmin(d[idx])])
+            side = self._choose_side(
+                ob, float(f_pos.max(initial=0.0)), float(f_neg.max(initial=0.0)), eta_c
+            )
+            self._side[ob.obstacle_id] = side
+            pot = self._potential(rel[idx], d[idx], delta[idx], self._norm[idx], side)
+            demand = np.maximum(np.where(side > 0, f_pos, f_neg), pot)
+            if side > 0:
+                dem_pos[idx] = np.maximum(dem_pos[idx], demand)
+            else:
+                dem_neg[idx] = np.maximum(dem_neg[idx], demand)
+        for oid in [k for k in self._side if k not in seen]:
+            del self._side[oid]  # gone: choose afresh if it comes back
+        return dem_pos, dem_neg
+
+    def _potential(
+        self, rel: np.ndarray, d: np.ndarray, delta: np.ndarray, norm: np.ndarray, side: float
+    ) -> np.ndarray:
+        """compliance * (f . n) on the chosen side, f = -grad gamma / (d/delta + zeta)."""
+        cfg = self.cfg
+        active = d <= delta
+        dn = np.where(active, d / delta, 1.0)
+        mag = cfg.gamma / (delta * (dn + cfg.zeta) ** 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lateral = np.where(d > 0, (rel * norm).sum(axis=1) / d, 0.0)
+        return np.where(active, cfg.compliance * np.maximum(side * mag * lateral, 0.0), 0.0)
+
+    def _shape(self, demand: np.ndarray) -> np.ndarray:
+        """Slope-limit, max-filter, Gaussian-smooth, cap and taper one side's demand."""
+        if not np.any(demand > 0.0):
+            return np.zeros_like(demand)
+        cfg = self.cfg
+        j = np.flatnonzero(demand > 0.0)
+        cone = demand[j][None, :] - cfg.max_slope * np.abs(self._s[:, None] - self._s[j][None, :])
+        y = np.maximum(cone.max(axis=1), 0.0)
+        y = maximum_filter1d(y, 2 * cfg.smoothing_half_width + 1, mode="constant", cval=0.0)
+        y = np.convolve(y, self._kernel, mode="same") / self._norm_w
+        y = np.minimum(np.minimum(y, cfg.max_offset), self._taper)
+        y[0] = y[-1] = 0.0
+        return y
+
+    # --- motion -------------------------------------------------------------------------------
+
+    def _move(self, target: np.ndarray, dt: float) -> np.ndarray:
+        """Rate-limited move of the offsets towards the target (push fast, relax by spring)."""
+        cfg = self.cfg
+        o = self.offset
+        pushing = (target * o >= 0.0) & (np.abs(target) > np.abs(o))
+        relaxed = target + (o - target) * math.exp(-cfg.restore_rate * dt)
+        step = np.where(pushing, target - o, relaxed - o)
+        cap = cfg.v_shift * dt
+        new = o + np.clip(step, -cap, cap)
+        snap = ~pushing & (np.abs(new - target) < cfg.snap_tolerance)
+        new = np.where(snap & (np.abs(target - o) <= cap), target, new)
+        new[0] = new[-1] = 0.0
+        return new
+
+    def _blocked(self, tube: Tube, t: float, obstacles: Sequence[Obstacle]) -> list[tuple]:
+        """Arc-length sections of `tube` whose effective quadrangles meet footprint + r'_min/2."""
+        out: list[tuple[float, float]] = []
+        half = 0.5 * tube.r_safe
+        reach_base = float(np.max(tube.radii)) + half + float(np.max(np.diff(tube.cum_length)))
+        cum = tube.cum_length
+        for ob in obstacles:
+            if ob.height <= tube.z_min:
+                continue
+            c = ob.position_at(t)
+            d = np.hypot(*(tube.centreline - c).T)
+            near = np.flatnonzero(d <= reach_base + ob.bounding_radius())
+            if near.size == 0:
+                continue
+            segs = np.unique(np.clip(np.concatenate([near - 1, near]), 0, tube.n - 2))
+            quads = shapely.polygons(tube.quads(True)[segs])
+            keep = ob.footprint(t).buffer(half, quad_segs=8)
+            shapely.prepare(keep)
+            hit = shapely.intersects(keep, quads)
+            if not np.any(hit):
+                continue
+            area = shapely.area(shapely.intersection(keep, quads[hit]))
+            for i in segs[hit][area > _AREA_TOL]:
+                out.append((float(cum[i]), float(cum[i + 1])))
+        return out
+
+    def step(self, t: float, dt: float, obstacles: Sequence[Obstacle]) -> ElasticResult:
+        """Advance the deformation by one update of length dt at run time t."""
+        if dt <= 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        dem_pos, dem_neg = self._targets(t, obstacles)
+        target = self._shape(dem_pos) - self._shape(dem_neg)
+        new = self._move(target, dt)
+        changed = not np.array_equal(new, self.offset)
+        max_shift = float(np.max(np.abs(new - self.offset))) if changed else 0.0
+        if changed:
+            try:
+                shape = self._base + new[:, None] * self._norm
+                self.tube = self.nominal.with_centreline(shape, self.tube.version + 1)
+                self.offset = new
+            except TubeGeometryError:
+                self.fold_rejections += 1
+                changed, max_shift = False, 0.0
+        blocked = _merge(self._blocked(self.tube, t, obstacles))
+        return ElasticResult(self.tube, changed, max_shift, blocked)

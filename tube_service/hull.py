@@ -1,0 +1,468 @@
+"""Local convex hulls of the tube (paper section 3.3, "linearisation within local sub-tubes").
+
+For an agent at p: sample effective cross-sections of the tube around p (from `look_behind`
+behind to the field of view ahead), clip them to the field-of-view disk, take their convex hull
+and CHECK it lies in the effective tube; if not (the inner side of a bend), shrink the extent by
+bisection until it does. The smallest candidate, a slice of the quadrangle that holds the agent,
+is always inside. Then drop vertices down to `max_vertices` (for a convex polygon this only
+shrinks it), never dropping one whose removal would exclude the agent.
+
+An agent outside the effective tube gets the hull around the nearest point inside it, flagged
+`outside` (the planner softens its tube rows); the hull is never empty.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from swarm_runtime.config.tube import HullConfig
+from swarm_runtime.geometry import HullConstraint
+from tube_service.tube import Tube
+
+_MIN_SLICE = 0.05  # stations: half-width of the always-valid slice around the agent
+_EDGE_EPS = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class AgentTask:
+    """What an agent does in the tube: its lane and where it leaves."""
+
+    lane: float  # signed lateral offset of the agent's lane from the centreline (m)
+    exit_slot: np.ndarray  # (3,) the agent's final goal, past/at the tube end
+
+    def __post_init__(self) -> None:
+        slot = np.asarray(self.exit_slot, dtype=float).reshape(-1)
+        if slot.shape != (3,) or not np.all(np.isfinite(slot)):
+            raise ValueError(f"exit_slot must be 3 finite values, got {self.exit_slot!r}")
+        object.__setattr__(self, "exit_slot", slot)
+
+
+# --- sub-goal ---------------------------------------------------------------------------------
+
+
+def subgoal_point(tube: Tube, s_goal: float, task: AgentTask, cfg: HullConfig) -> np.ndarray:
+    """The point at arc length s_goal offset to the agent's lane, kept inside the effective tube."""
+    u = np.array([tube.station(s_goal)])
+    right, left = tube.chain_section(u)
+    right, left = right[0], left[0]
+    width = float(np.linalg.norm(left - right))
+    inset = min(cfg.goal_inset / width, 0.5) if width > 0 else 0.5
+    lam = float(np.clip(0.5 + task.lane / width, inset, 1.0 - inset)) if width > 0 else 0.5
+    z = float(np.clip(task.exit_slot[2], tube.z_min, tube.z_max))
+    xy = right + lam * (left - right)
+    return np.array([xy[0], xy[1], z])
+
+
+# --- geometry helpers -------------------------------------------------------------------------
+
+
+def locate(tube: Tube, p_xy: np.ndarray) -> float | None:
+    """Station u whose (chain-interpolated) cross-section passes through p, or None if p is
+    outside the effective tube.
+
+    In quadrangle i the sections are R(f) -> L(f) with R, L linear in f; p lies on one when
+    cross(L(f) - R(f), p - R(f)) = 0, a quadratic in f.
+    """
+    left, right = tube._chains
+    i0 = min(int(tube.station(tube.project(p_xy))), tube.n - 2)
+    for i in sorted(range(max(0, i0 - 2), min(tube.n - 1, i0 + 3)), key=lambda j: abs(j - i0)):
+        f = _section_param(right[i], right[i + 1], left[i], left[i + 1], p_xy)
+        if f is not None:
+            return i + f
+    return None
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _section_param(
+    r0: np.ndarray, r1: np.ndarray, l0: np.ndarray, l1: np.ndarray, p: np.ndarray
+) -> float | None:
+    """f in [0, 1] such that p lies on the segment R(f) -> L(f) of one quadrangle, or None."""
+    a, c, dr = p - r0, l0 - r0, r1 - r0
+    e = (l1 - l0) - dr
+    qa, qb, qc = -_cross(e, dr), _cross(e, a) - _cross(c, dr), _cross(c, a)
+    if abs(qa) < 1e-12:
+        roots = [-qc / qb] if abs(qb) > 1e-15 else []
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc < 0.0:
+            return None
+        sq = math.sqrt(disc)
+        roots = [(-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)]
+    for f in roots:
+        if -1e-9 <= f <= 1.0 + 1e-9:
+            f = min(max(f, 0.0), 1.0)
+            d = c + f * e
+            dd = float(d @ d)
+            lam = float((a - f * dr) @ d) / dd if dd > 0 else -1.0
+            if -1e-9 <= lam <= 1.0 + 1e-9:
+                return f
+    return None
+
+
+def _anchor(tube: Tube, p_xy: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """A point inside the effective tube to build around, its station, and whether p is inside.
+
+    Inside: p itself. Outside: on the cross-section through the tube point nearest to p, p's
+    lateral position clipped just inside the boundary (the "nearest valid region").
+    """
+    u = locate(tube, p_xy)
+    if u is not None:
+        return p_xy, u, True
+    near = shapely.shortest_line(tube.polygon(True), shapely.Point(p_xy)).coords[0]
+    u = locate(tube, np.asarray(near))
+    if u is None:  # rounding put the boundary point a hair outside: use its projection
+        u = tube.station(tube.project(np.asarray(near)))
+    right, left = tube.chain_section(np.array([u]))
+    right, left = right[0], left[0]
+    d = left - right
+    dd = float(d @ d)
+    eps = min(0.05 / math.sqrt(dd), 0.25)
+    lam = float(np.clip((p_xy - right) @ d / dd, eps, 1.0 - eps))
+    return right + lam * d, u, False
+
+
+def _clip_to_disk(
+    right: np.ndarray, left: np.ndarray, centre: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Clip segments right[k] -> left[k] to the disk; returns clipped ends and a 'kept' mask."""
+    d = left - right
+    f = right - centre
+    a = np.einsum("ij,ij->i", d, d)
+    b = 2.0 * np.einsum("ij,ij->i", f, d)
+    c = np.einsum("ij,ij->i", f, f) - radius * radius
+    disc = b * b - 4.0 * a * c
+    root = np.sqrt(np.maximum(disc, 0.0))
+    lo = np.maximum((-b - root) / (2.0 * a), 0.0)
+    hi = np.minimum((-b + root) / (2.0 * a), 1.0)
+    keep = (disc > 0.0) & (hi > lo)
+    return right + lo[:, None] * d, right + hi[:, None] * d, keep
+
+
+def _sections(
+    tube: Tube, u_lo: float, u_hi: float, u_anchor: float, spacing_u: float
+) -> np.ndarray:
+    """Stations from u_lo to u_hi at about spacing_u, including the anchor's own station."""
+    k = max(1, math.ceil((u_hi - u_lo) / spacing_u - 1e-9))
+    u = np.linspace(u_lo, u_hi, k + 1)
+    return np.unique(np.concatenate([u, [u_anchor]]))
+
+
+def _candidate(
+    tube: Tube,
+    u: np.ndarray,
+    anchor: np.ndarray,
+    u_anchor: float,
+    disk_centre: np.ndarray,
+    r_fov: float,
+) -> np.ndarray | None:
+    """Convex hull vertices (counter-clockwise, open) of the sections at u clipped to the disk,
+    cut on the inner side of bends.
+
+    Only the sections contiguous with the anchor's one are used, so a tube that leaves and
+    re-enters the field of view does not add a far, disconnected piece.
+    """
+    right, left = tube.chain_section(u)
+    r_c, l_c, keep = _clip_to_disk(right, left, disk_centre, r_fov)
+    ia = int(np.argmin(np.abs(u - u_anchor)))
+    if not keep[ia]:
+        return None
+    lo = ia
+    while lo > 0 and keep[lo - 1]:
+        lo -= 1
+    hi = ia
+    while hi < u.size - 1 and keep[hi + 1]:
+        hi += 1
+    if hi == lo:
+        return None
+    pts = np.concatenate([r_c[lo : hi + 1], l_c[lo : hi + 1]])
+    hull = shapely.convex_hull(shapely.multipoints(pts))
+    if not isinstance(hull, shapely.Polygon) or hull.area <= 0.0:
+        return None
+    ring = np.asarray(hull.exterior.coords)[:-1]
+    if not shapely.is_ccw(hull.exterior):
+        ring = ring[::-1]
+    left_all, right_all = tube._chains
+    inner = slice(math.ceil(u[lo]), math.floor(u[hi]) + 1)  # waypoints between the end sections
+    for side, ends, chain_all in ((-1.0, right, right_all), (1.0, left, left_all)):
+        chain = np.concatenate([ends[lo : lo + 1], chain_all[inner], ends[hi : hi + 1]])
+        if not _bridged(ring, chain):
+            continue
+        n, c = _support_cut(chain, side)
+        if float(n @ anchor) > c + 1e-12:
+            return None  # the cut would leave the agent out: let the caller shrink the range
+        ring = _clip_halfplane(ring, n, c)
+        if ring.shape[0] < 3:
+            return None
+    return ring
+
+
+def _bridged(ring: np.ndarray, chain: np.ndarray) -> bool:
+    """Some boundary vertex lies strictly inside the hull: the hull bridges over a concave part
+    of that boundary (the inner side of a bend) and so leaves the tube."""
+    e = np.roll(ring, -1, axis=0) - ring
+    n = np.column_stack([e[:, 1], -e[:, 0]]) / np.linalg.norm(e, axis=1)[:, None]
+    slack = np.einsum("ij,ij->i", n, ring)[:, None] - n @ chain.T  # (edges, chain points)
+    return bool(np.any(np.min(slack, axis=0) > 1e-7))
+
+
+def _support_cut(chain: np.ndarray, side: float) -> tuple[np.ndarray, float]:
+    """Half-plane n.x <= c that keeps every vertex of a boundary chain on or beyond its line.
+
+    The line is parallel to the chain's chord and pushed to the chain's innermost vertex, so the
+    part of the hull on the tube's side of it cannot reach past the boundary polyline. Side -1
+    is the right boundary (outward is to its right), +1 the left.
+    """
+    d = chain[-1] - chain[0]
+    if math.hypot(d[0], d[1]) < 1e-12:
+        d = chain[1] - chain[0]
+    n = side * np.array([-d[1], d[0]]) / math.hypot(d[0], d[1])
+    return n, float(np.min(chain @ n))
+
+
+def _clip_halfplane(ring: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
+    """Sutherland-Hodgman: the convex polygon `ring` intersected with {x : n.x <= c}."""
+    s = ring @ n - c
+    out = []
+    k = ring.shape[0]
+    for i in range(k):
+        j = (i + 1) % k
+        if s[i] <= 0.0:
+            out.append(ring[i])
+        if (s[i] < 0.0 < s[j]) or (s[j] < 0.0 < s[i]):
+            f = s[i] / (s[i] - s[j])
+            out.append(ring[i] + f * (ring[j] - ring[i]))
+    return np.array(out) if out else np.zeros((0, 2))
+
+
+def _min_slice(tube: Tube, u_anchor: float) -> np.ndarray:
+    """The slice of the anchor's quadrangle within _MIN_SLICE stations: convex, inside, holds it."""
+    i = min(math.floor(u_anchor), tube.n - 2)
+    u0 = max(float(i), u_anchor - _MIN_SLICE)
+    u1 = min(float(i + 1), u_anchor + _MIN_SLICE)
+    right, left = tube.chain_section(np.array([u0, u1]))
+    return np.array([right[0], right[1], left[1], left[0]])
+
+
+def simplify(verts: np.ndarray, max_vertices: int, keep: Sequence[np.ndarray]) -> np.ndarray:
+    """Drop vertices of a convex ccw polygon until at most max_vertices remain.
+
+    Removing vertex v cuts the ear (prev, v, next): the polygon only shrinks and stays convex.
+    The ear of least area goes first; an ear whose removal would exclude keep[0] (the agent) is
+    never cut; keep[1:] (the sub-goal) are kept while some other ear can be cut instead.
+    Ranks are updated incrementally (only the two neighbours of a cut vertex change).
+    """
+    pts = [(float(v[0]), float(v[1])) for v in verts]
+    must = (float(keep[0][0]), float(keep[0][1]))
+    soft = [
+        (float(q[0]), float(q[1]))
+        for q in keep[1:]
+        if all(_left_of(pts[i - 1], pts[i], (float(q[0]), float(q[1]))) for i in range(len(pts)))
+    ]  # only points already inside can be lost
+
+    def rank(i: int) -> tuple[float, float]:
+        k = len(pts)
+        a, v, b = pts[i - 1], pts[i], pts[(i + 1) % k]
+        if not _left_of(a, b, must):
+            return (math.inf, math.inf)
+        lost = float(sum(not _left_of(a, b, q) for q in soft))
+        return (lost, abs((v[0] - a[0]) * (b[1] - a[1]) - (v[1] - a[1]) * (b[0] - a[0])))
+
+    ranks = [rank(i) for i in range(len(pts))]
+    while len(pts) > max_vertices:
+        best = min(range(len(pts)), key=ranks.__getitem__)
+        if ranks[best][0] == math.inf:  # cannot happen for a convex polygon holding keep[0]
+            break
+        pts.pop(best)
+        ranks.pop(best)
+        k = len(pts)
+        for i in ((best - 1) % k, best % k):
+            ranks[i] = rank(i)
+    return np.array(pts)
+
+
+def _left_of(a: tuple[float, float], b: tuple[float, float], p: tuple[float, float]) -> bool:
+    """p is left of (or on, within 1e-9 m) the directed line a -> b."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return dx * (p[1] - a[1]) - dy * (p[0] - a[0]) >= -1e-9 * math.hypot(dx, dy)
+
+
+def halfspaces(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals A and offsets b of a ccw convex polygon: inside is A x <= b."""
+    e = np.roll(verts, -1, axis=0) - verts
+    length = np.linalg.norm(e, axis=1)
+    ok = length > _EDGE_EPS
+    n = np.column_stack([e[ok, 1], -e[ok, 0]]) / length[ok, None]
+    return n, np.einsum("ij,ij->i", n, verts[ok])
+
+
+# --- the hull ---------------------------------------------------------------------------------
+
+
+def _blocked_ahead(
+    blocked: Sequence[tuple[float, float]], s_a: float
+) -> tuple[float, float] | None:
+    """The first blocked interval that ends ahead of arc length s_a."""
+    ahead = [iv for iv in blocked if iv[1] > s_a]
+    return min(ahead, key=lambda iv: iv[0]) if ahead else None
+
+
+def build_hull(
+    tube: Tube,
+    p: np.ndarray,
+    task: AgentTask,
+    s_goal: float,
+    cfg: HullConfig,
+    t: float,
+    blocked: Sequence[tuple[float, float]] = (),
+) -> HullConstraint:
+    """The agent's local convex region of the effective tube and its sub-goal.
+
+    `s_goal` is the sub-goal's arc length on `tube`; at (or past) the tube end the sub-goal is the
+    exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal, which is
+    then placed `block_standoff` before it so the agent holds.
+    """
+    p = np.asarray(p, dtype=float)
+    p_xy = p[:2]
+    anchor, u_a, inside = _anchor(tube, p_xy)
+    s_a = tube.s_at_station(u_a)
+
+    block = _blocked_ahead(blocked, s_a)
+    s_end = tube.length
+    is_blocked = False
+    if block is not None and block[0] - s_a < cfg.r_fov + cfg.subgoal_lookahead:
+        is_blocked = True
+        if block[0] > s_a:
+            s_end = block[0]
+            s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
+    is_final = s_goal >= tube.length - 1e-9 and s_end >= tube.length
+    goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
+
+    centre = p_xy if np.linalg.norm(p_xy - anchor) < 0.5 * cfg.r_fov else anchor
+    verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg)
+    verts = simplify(verts, cfg.max_vertices, [anchor, goal[:2]])
+    A, b = halfspaces(verts)
+    return HullConstraint(
+        A=A,
+        b=b,
+        z_min=tube.z_min,
+        z_max=tube.z_max,
+        subgoal=goal,
+        tube_version=tube.version,
+        outside=not inside,
+        blocked=is_blocked,
+        is_final=is_final,
+        stamp=float(t),
+        vertices=verts,
+    )
+
+
+def _fit(
+    tube: Tube,
+    anchor: np.ndarray,
+    u_a: float,
+    s_a: float,
+    s_end: float,
+    centre: np.ndarray,
+    cfg: HullConfig,
+) -> np.ndarray:
+    """The largest candidate (bisection on the extent) that lies inside the effective tube."""
+    u_back = tube.station(s_a - cfg.look_behind)
+    u_fwd = max(tube.station(min(s_a + cfg.r_fov, s_end)), u_a)
+    spacing_u = cfg.section_spacing / max(tube.length / (tube.n - 1), 1e-9)
+
+    def attempt(lam: float) -> np.ndarray | None:
+        lo = u_a - max(lam * (u_a - u_back), _MIN_SLICE)
+        hi = u_a + max(lam * (u_fwd - u_a), _MIN_SLICE)
+        lo, hi = max(lo, 0.0), min(hi, float(tube.n - 1))
+        u = _sections(tube, lo, hi, u_a, spacing_u)
+        verts = _candidate(tube, u, anchor, u_a, centre, cfg.r_fov)
+        if verts is None or not tube.covers(shapely.Polygon(verts)):
+            return None
+        return verts
+
+    best = attempt(1.0)
+    if best is not None:
+        return best
+    lo_lam, hi_lam = 0.0, 1.0
+    for _ in range(cfg.bisection_steps):
+        mid = 0.5 * (lo_lam + hi_lam)
+        verts = attempt(mid)
+        if verts is None:
+            hi_lam = mid
+        else:
+            best, lo_lam = verts, mid
+    return best if best is not None else _min_slice(tube, u_a)
+
+
+# --- per-agent manager ------------------------------------------------------------------------
+
+
+class HullManager:
+    """One agent's hull: decides when to rebuild it and moves its sub-goal forward monotonically.
+
+    The sub-goal is tracked as a tube station (fractional waypoint index), which the elastic
+    deformation keeps attached to the same place along the tube; its arc length never decreases
+    on a fixed tube.
+    """
+
+    def __init__(self, agent_id: int, task: AgentTask, cfg: HullConfig) -> None:
+        self.agent_id = agent_id
+        self.task = task
+        self.cfg = cfg
+        self.hull: HullConstraint | None = None
+        self.goal_station: float | None = None
+        self.builds = 0
+
+    def _advance(self, tube: Tube, s_p: float) -> None:
+        s_new = min(s_p + self.cfg.subgoal_lookahead, tube.length)
+        u_new = tube.station(s_new)
+        self.goal_station = u_new if self.goal_station is None else max(self.goal_station, u_new)
+
+    def _reached(self, tube: Tube, p_xy: np.ndarray, s_p: float) -> bool:
+        """The task trigger: near the tracked sub-goal (or already past it along the tube)."""
+        assert self.goal_station is not None
+        s_goal = tube.s_at_station(self.goal_station)
+        if s_goal >= tube.length - 1e-9:
+            return False  # the final sub-goal (exit slot) never advances
+        goal = subgoal_point(tube, s_goal, self.task, self.cfg)
+        near = float(np.linalg.norm(p_xy - goal[:2])) < self.cfg.subgoal_tolerance
+        return near or s_p >= s_goal
+
+    def update(
+        self,
+        t: float,
+        p: np.ndarray,
+        tube: Tube,
+        obstacles_changed_near: bool,
+        blocked: Sequence[tuple[float, float]] = (),
+    ) -> tuple[HullConstraint, str | None]:
+        """The current hull and the trigger that rebuilt it this call ("init", "task",
+        "obstacle", "time"), or None if the previous hull still holds."""
+        p = np.asarray(p, dtype=float)
+        s_p = tube.project(p[:2])
+        trigger: str | None = None
+        if self.hull is None or self.goal_station is None:
+            self._advance(tube, s_p)
+            trigger = "init"
+        elif self._reached(tube, p[:2], s_p):
+            self._advance(tube, s_p)
+            trigger = "task"
+        elif obstacles_changed_near:
+            trigger = "obstacle"
+        elif t - self.hull.stamp >= self.cfg.t_max - 1e-9:
+            trigger = "time"
+        if trigger is not None:
+            assert self.goal_station is not None
+            s_goal = tube.s_at_station(self.goal_station)
+            self.hull = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked)
+            self.builds += 1
+        assert self.hull is not None
+        return self.hull, trigger
