@@ -28,7 +28,7 @@ from scipy.spatial import HalfspaceIntersection
 
 from agents.apt import APT, check_apt, evaluate_apts
 from agents.collision import fallback_normals, halfspaces, risk_activation, scaled_distance
-from agents.model import Prediction, prediction_matrices, rollout
+from agents.model import Prediction, double_integrator, prediction_matrices, rollout
 from agents.qp import QPResult, QPSettings, QPSolver, SoftRows, make_solver
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.geometry import HullConstraint
@@ -742,8 +742,6 @@ class Planner:
 
     def _braking_plan(self, x0: np.ndarray, prefix: np.ndarray) -> np.ndarray:
         """The longest prefix of the shifted plan after which braking still stops within K."""
-        from agents.model import double_integrator
-
         A, B = double_integrator(self.h)
         for j in range(prefix.shape[0], -1, -1):
             x = x0.copy()
