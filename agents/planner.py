@@ -295,7 +295,11 @@ class Planner:
             np.zeros(rows[2].size + rows[3].size, bool),
         ]
         rows_all = np.concatenate(rows)
+        # Separation matters more than the tube's inner margin (the effective tube already keeps
+        # r'_min/2 from the wall): when both cannot hold, the tube gives way first.
         weight = np.full(rows_all.size, cfg.slack_weight)
+        is_coll = np.isin(rows_all, np.arange(self._coll.start, self._coll.stop))
+        weight[is_coll] *= cfg.collision_slack_factor
         soft = SoftRows(rows_all, np.concatenate(lower), weight)
         self.slack: QPSolver = make_solver(cfg.solver, P, q, self.A_hard, l1, u1, settings, soft)
 

@@ -45,6 +45,7 @@ from swarm_runtime.node import (
     run_node,
 )
 from swarm_runtime.recording import LogWriter
+from swarm_runtime.scene import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 
 NAME = "recorder"
 
@@ -90,13 +91,22 @@ def run_metadata(args: NodeArgs) -> dict[str, dict[str, str]]:
 
 
 class Recording:
-    """Validates and writes samples; counts what it refuses."""
+    """Validates and writes samples; counts what it refuses. With a `scene` builder it also
+    writes the Foxglove scene on `swarm/<run>/scene` every SCENE_PERIOD_NS of run time (by the
+    messages' stamps), drawn from the messages recorded so far."""
 
-    def __init__(self, writer: LogWriter, keys: Keys) -> None:
+    def __init__(self, writer: LogWriter, keys: Keys, scene: SceneBuilder | None = None) -> None:
         self.writer = writer
         self.keys = keys
         self.rejected: dict[str, int] = {}
         self._schemas = {cls: json_schema(cls) for cls in set(KIND_TYPES.values())}
+        self.scene = scene
+        self.scene_key = f"{keys.prefix}/scene"
+        self._scene_clock = SceneClock()
+        self._scene_schema = scene_schema()
+        self._last_stamp: int | None = None
+        self._last_received = 0
+        self.scene_errors = 0
 
     def add(self, key: str, data: bytes, received_ns: int) -> None:
         kind = message_type(self.keys, key)
@@ -109,8 +119,37 @@ class Recording:
             )
         except (DecodeError, ValueError):
             self.rejected[key] = self.rejected.get(key, 0) + 1
+            return
+        if self.scene is not None:
+            try:
+                self._scene_step(key, msg, received_ns)
+            except Exception as exc:  # a drawing bug must never cost the recording itself
+                self.scene_errors += 1
+                if self.scene_errors == 1:
+                    print(f"{NAME}: scene not drawn: {exc!r}", file=sys.stderr)
+
+    def _scene_step(self, key: str, msg: Message, received_ns: int) -> None:
+        assert self.scene is not None
+        # The scene at T is drawn before the first message stamped after T is taken in.
+        due = self._scene_clock.due(msg.stamp_ns)
+        if due is not None:
+            self._write_scene(due, received_ns)
+        self.scene.feed(self.keys.parse(key).kind, msg)
+        self._last_stamp = max(msg.stamp_ns, self._last_stamp or 0)
+        self._last_received = received_ns
+
+    def _write_scene(self, t_ns: int, received_ns: int) -> None:
+        assert self.scene is not None
+        data = self.scene.encode(t_ns)
+        self.writer.write(
+            self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, received_ns, t_ns
+        )
 
     def close(self) -> None:
+        if self.scene is not None and self._last_stamp is not None:
+            last = self._scene_clock.last_ns
+            if last is None or last < self._last_stamp:  # the final picture of the run
+                self._write_scene(self._last_stamp, self._last_received)
         if self.rejected:
             self.writer.add_metadata(
                 "rejected", {k: str(v) for k, v in sorted(self.rejected.items())}
@@ -126,7 +165,8 @@ def body(node: Node, args: NodeArgs) -> int:
     except (OSError, ValueError) as exc:
         print(f"{NAME}: cannot write {out}: {exc}", file=sys.stderr)
         return EXIT_FAULT
-    recording = Recording(writer, node.keys)
+    planner = args.scenario.planner
+    recording = Recording(writer, node.keys, SceneBuilder(planner.r_safe, planner.theta_z))
     sub = node.bus.subscribe(node.keys.all(), capacity=1 << 16, fifo=True)
     declare_alive(node)
     try:

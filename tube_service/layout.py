@@ -61,21 +61,25 @@ def _row_slots(tube: Tube, s: float, spacing: float, altitude: float) -> list[np
     return [np.array([*(centre + o * normal), altitude]) for o in offsets]
 
 
-def _grid(
+def _rows(
     tube: Tube, n: int, s0: float, step: float, spacing: float, alt: float
-) -> list[np.ndarray]:
-    """n slots in rows starting at arc length s0 and moving by `step` per row."""
-    slots: list[np.ndarray] = []
+) -> list[list[np.ndarray]]:
+    """Rows of slots from arc length s0, moving by `step` per row, until n slots are placed."""
+    rows: list[list[np.ndarray]] = []
     s = s0
-    while len(slots) < n:
+    while sum(len(r) for r in rows) < n:
         if not 0.0 <= s <= tube.length:
             raise ScenarioError(
                 f"swarm: {n} agents do not fit in the tube at spacing {spacing} m; "
                 "use fewer agents, a smaller swarm.spacing or a longer tube"
             )
-        slots.extend(_row_slots(tube, s, spacing, alt))
+        rows.append(_row_slots(tube, s, spacing, alt))
         s += step
-    return slots[:n]
+    return rows
+
+
+def _flatten(rows: list[list[np.ndarray]], n: int) -> list[np.ndarray]:
+    return [slot for row in rows for slot in row][:n]
 
 
 def lateral_offset(tube: Tube, p: np.ndarray) -> float:
@@ -88,10 +92,13 @@ def build_layout(scenario: Scenario) -> Layout:
     sw = scenario.swarm
     altitude = sw.altitude if sw.altitude is not None else 0.5 * (tube.z_min + tube.z_max)
     n = sw.agents
-    # Starts fill rows from the entrance forwards; reversed, the front row comes first and is paired
-    # with the exit rows filled from the far end backwards.
-    starts = _grid(tube, n, sw.start_s, sw.spacing, sw.spacing, altitude)[::-1]
-    exits = _grid(tube, n, tube.length - sw.exit_margin, -sw.spacing, sw.spacing, altitude)
+    # Start rows fill from the entrance forwards; taken front row first (each row in its lateral
+    # order), they pair with the exit rows filled from the far end backwards, so that nobody has
+    # to overtake or cross a neighbour to reach its slot.
+    starts = _flatten(_rows(tube, n, sw.start_s, sw.spacing, sw.spacing, altitude)[::-1], n)
+    exits = _flatten(
+        _rows(tube, n, tube.length - sw.exit_margin, -sw.spacing, sw.spacing, altitude), n
+    )
     start_of = {i: starts[i] for i in range(n)}
     exit_of = {i: exits[i] for i in range(n)}
     for spec in scenario.agents:

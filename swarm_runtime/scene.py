@@ -1,0 +1,370 @@
+"""The Foxglove scene of a run: tube, hulls, agents, APTs and obstacles as a `foxglove.SceneUpdate`.
+
+Pure (no Zenoh, no tube_service): `SceneBuilder` keeps the newest message of every kind it is fed
+and `scene(t_ns)` turns them into one SceneUpdate dict in Foxglove's JSON encoding, so that a log
+opened in Foxglove's 3D panel shows the flight. The recorder calls it every `SCENE_PERIOD_NS` of
+run time and writes the result on `swarm/<run>/scene` with schema name `SCENE_SCHEMA_NAME`.
+
+What is drawn (frame "world", z up):
+
+- the tube: the wall (radius R) and the effective boundary (R_tube = max(R - r'_min/2, r'_min/2),
+  where agent centres may be) of the current, possibly deformed, tube as line strips, the
+  effective region as a translucent floor of triangles at z_min, and the nominal (first seen,
+  undeformed) wall in grey;
+- each agent's local hull as a line loop of its vertices at the middle of its altitude band;
+- each agent as its safety ellipsoid: a sphere of diameter r'_min horizontally and
+  theta_z * r'_min vertically (two agents touch exactly when their ellipsoidal distance is r'_min);
+- each agent's APT as a line strip;
+- obstacles as cylinders (circle, ellipse) or cubes (box) of their footprint and height,
+  extrapolated at their reported velocity to the scene time.
+
+Every update first deletes all entities older than itself, so a scene is complete on its own (an
+agent or obstacle that stops reporting disappears) and seeking in Foxglove shows the right one.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from swarm_runtime.messages import AgentState, AptMsg, HullMsg, Message, ObstacleMsg, TubeState
+
+SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
+SCENE_PERIOD_NS = 200_000_000  # 5 Hz of run time
+FRAME_ID = "world"
+FLOOR_ALPHA = 0.12
+
+Json = dict[str, Any]
+Color = tuple[float, float, float, float]
+
+WALL: Color = (0.15, 0.35, 0.85, 1.0)
+EFFECTIVE: Color = (0.15, 0.35, 0.85, 0.55)
+NOMINAL: Color = (0.55, 0.55, 0.55, 0.6)
+HULL: Color = (0.1, 0.65, 0.3, 0.9)
+OBSTACLE: Color = (0.85, 0.2, 0.15, 0.75)
+_PALETTE: tuple[Color, ...] = (
+    (0.12, 0.47, 0.71, 0.8),
+    (1.0, 0.5, 0.05, 0.8),
+    (0.17, 0.63, 0.17, 0.8),
+    (0.84, 0.15, 0.16, 0.8),
+    (0.58, 0.4, 0.74, 0.8),
+    (0.55, 0.34, 0.29, 0.8),
+    (0.89, 0.47, 0.76, 0.8),
+    (0.5, 0.5, 0.5, 0.8),
+    (0.74, 0.74, 0.13, 0.8),
+    (0.09, 0.75, 0.81, 0.8),
+)
+
+
+def agent_color(i: int) -> Color:
+    return _PALETTE[i % len(_PALETTE)]
+
+
+# -- geometry (numpy; the same frames as tube_service.tube, which swarm_runtime cannot import) ---
+
+
+def waypoint_normals(centreline: np.ndarray) -> np.ndarray:
+    """Unit left normals (n, 2) at the waypoints: at inner waypoints the bisector of the adjacent
+    segments' normals, as the tube core defines its cross-sections. Degenerate segments (which
+    a valid TubeState never has) borrow their neighbour's direction instead of dividing by 0."""
+    c = np.asarray(centreline, dtype=float).reshape(-1, 2)
+    if len(c) < 2:
+        return np.tile([0.0, 1.0], (len(c), 1))
+    seg = np.diff(c, axis=0)
+    seg /= np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
+    tang = np.empty_like(c)
+    tang[0], tang[-1] = seg[0], seg[-1]
+    tang[1:-1] = seg[:-1] + seg[1:]
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
+    return np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+
+
+def effective_radii(radii: np.ndarray, r_safe: float) -> np.ndarray:
+    """R_tube,i = max(R_i - r'_min/2, r'_min/2) (DESIGN 4)."""
+    half = 0.5 * r_safe
+    return np.maximum(np.asarray(radii, dtype=float) - half, half)
+
+
+def tube_walls(centreline: np.ndarray, half_widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) boundary polylines (n, 2): the centreline offset by +- half_widths."""
+    c = np.asarray(centreline, dtype=float).reshape(-1, 2)
+    off = waypoint_normals(c) * np.asarray(half_widths, dtype=float).reshape(-1, 1)
+    return c + off, c - off
+
+
+def boundaries(m: TubeState) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The wall (radius R) and the effective boundary (R_tube) of a tube state."""
+    c = np.asarray(m.centreline, dtype=float).reshape(-1, 2)
+    return {
+        "wall": tube_walls(c, np.asarray(m.radii, dtype=float)),
+        "effective": tube_walls(c, effective_radii(np.asarray(m.radii), m.r_safe)),
+    }
+
+
+# -- Foxglove JSON helpers --------------------------------------------------------------------
+
+
+def _time(t_ns: int) -> Json:
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def _color(c: Color) -> Json:
+    return {"r": c[0], "g": c[1], "b": c[2], "a": c[3]}
+
+
+def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0) -> Json:
+    return {
+        "position": {"x": x, "y": y, "z": z},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)},
+    }
+
+
+def _points(xy: np.ndarray, z: float | np.ndarray) -> list[Json]:
+    xyz = np.column_stack([xy, np.broadcast_to(z, (len(xy),))]) if len(xy) else xy
+    return [{"x": p[0], "y": p[1], "z": p[2]} for p in np.asarray(xyz).tolist()]
+
+
+LINE_STRIP, LINE_LOOP = 0, 1
+
+
+def _line(kind: int, points: list[Json], color: Color, thickness: float = 0.02) -> Json:
+    return {
+        "type": kind,
+        "pose": _pose(),
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": points,
+        "color": _color(color),
+        "colors": [],
+        "indices": [],
+    }
+
+
+def _entity(t_ns: int, eid: str, **primitives: list[Json]) -> Json:
+    entity: Json = {
+        "timestamp": _time(t_ns),
+        "frame_id": FRAME_ID,
+        "id": eid,
+        "lifetime": {"sec": 0, "nsec": 0},  # kept until the next update deletes it
+        "frame_locked": False,
+        "metadata": [],
+    }
+    for name in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts"):
+        entity[name] = primitives.get(name, [])
+    entity["models"] = []
+    return entity
+
+
+def _floor(left: np.ndarray, right: np.ndarray, z: float, color: Color) -> Json:
+    """The region between two boundary polylines as a triangle list (two per quadrangle)."""
+    a, b, c, d = left[:-1], right[:-1], right[1:], left[1:]
+    tri = np.stack([a, b, c, a, c, d], axis=1).reshape(-1, 2)
+    return {"pose": _pose(), "points": _points(tri, z), "color": _color(color), "colors": [],
+            "indices": []}  # fmt: skip
+
+
+# -- the builder ------------------------------------------------------------------------------
+
+
+class SceneBuilder:
+    """Keeps the newest tube state, agent states, hulls, APTs and obstacles; draws them.
+
+    `r_safe` is r'_min and `theta_z` the vertical scale of the safety ellipsoid (PlannerConfig).
+    Feed it decoded messages with the key kind they came on ("truth" wins over "state" for the
+    agent's position); `scene(t_ns)` is a pure function of what was fed.
+    """
+
+    def __init__(self, r_safe: float, theta_z: float) -> None:
+        self.r_safe = float(r_safe)
+        self.theta_z = float(theta_z)
+        self.tube: TubeState | None = None
+        self.nominal: TubeState | None = None  # the first tube state: the undeformed tube
+        self.truth: dict[int, AgentState] = {}
+        self.state: dict[int, AgentState] = {}
+        self.hulls: dict[int, HullMsg] = {}
+        self.apts: dict[int, AptMsg] = {}
+        self.obstacles: dict[int, ObstacleMsg] = {}
+        # The tube's primitives, cached with the (tube, nominal) messages they were drawn from.
+        self._walls: tuple[TubeState, TubeState, list[dict[str, list[Json]]]] | None = None
+
+    def feed(self, kind: str, msg: Message) -> None:
+        """Take one message that came on a key of `kind` (keys.ParsedKey.kind)."""
+        if isinstance(msg, TubeState):
+            if self.nominal is None or msg.version < self.nominal.version:
+                self.nominal = msg
+            if self.tube is None or (msg.stamp_ns, msg.seq) >= (self.tube.stamp_ns, self.tube.seq):
+                self.tube = msg
+        elif isinstance(msg, AgentState):
+            store = self.truth if kind == "truth" else self.state
+            _keep_newest(store, msg.agent_id, msg)
+        elif isinstance(msg, HullMsg):
+            _keep_newest(self.hulls, msg.agent_id, msg)
+        elif isinstance(msg, AptMsg):
+            _keep_newest(self.apts, msg.agent_id, msg)
+        elif isinstance(msg, ObstacleMsg):
+            _keep_newest(self.obstacles, msg.obstacle_id, msg)
+
+    def scene(self, t_ns: int) -> Json:
+        """The SceneUpdate at run time t_ns (a dict ready for JSON)."""
+        entities = [*self._tube_entities(t_ns), *self._agent_entities(t_ns)]
+        entities += [self._obstacle(t_ns, o) for _, o in sorted(self.obstacles.items())]
+        deletions = [{"timestamp": _time(t_ns), "type": 1, "id": ""}]  # ALL older than t_ns
+        return {"deletions": deletions, "entities": entities}
+
+    def encode(self, t_ns: int) -> bytes:
+        return msgspec.json.encode(self.scene(t_ns))
+
+    # -- entities ------------------------------------------------------------------------------
+
+    def _tube_entities(self, t_ns: int) -> list[Json]:
+        if self.tube is None:
+            return []
+        nominal = self.nominal or self.tube
+        w = self._walls
+        if w is None or w[0] is not self.tube or w[1] is not nominal:  # only when it changed
+            w = self._walls = (self.tube, nominal, self._tube_primitives(self.tube, nominal))
+        tube, nom = w[2]
+        return [_entity(t_ns, "tube", **tube), _entity(t_ns, "tube/nominal", **nom)]
+
+    def _tube_primitives(self, tube: TubeState, nominal: TubeState) -> list[dict[str, list[Json]]]:
+        z = 0.5 * (tube.z_min + tube.z_max)
+        walls = boundaries(tube)
+        lines = [_line(LINE_STRIP, _points(side, z), WALL, 0.03) for side in walls["wall"]]
+        lines += [_line(LINE_STRIP, _points(side, z), EFFECTIVE) for side in walls["effective"]]
+        floor = _floor(*walls["effective"], tube.z_min, (*EFFECTIVE[:3], FLOOR_ALPHA))
+        nz = 0.5 * (nominal.z_min + nominal.z_max)
+        nominal_walls = boundaries(nominal)["wall"]
+        nom = [_line(LINE_STRIP, _points(s, nz), NOMINAL, 0.015) for s in nominal_walls]
+        return [{"lines": lines, "triangles": [floor]}, {"lines": nom}]
+
+    def _agent_entities(self, t_ns: int) -> list[Json]:
+        out = []
+        for i in sorted(set(self.truth) | set(self.state) | set(self.hulls) | set(self.apts)):
+            prims: dict[str, list[Json]] = {"spheres": [], "lines": []}
+            pos = self.truth.get(i) or self.state.get(i)
+            if pos is not None:
+                d = self.r_safe
+                prims["spheres"].append({
+                    "pose": _pose(*pos.p),
+                    "size": {"x": d, "y": d, "z": self.theta_z * d},
+                    "color": _color(agent_color(i)),
+                })  # fmt: skip
+            apt = self.apts.get(i)
+            if apt is not None and apt.points:
+                pts = [{"x": p[0], "y": p[1], "z": p[2]} for p in apt.points]
+                prims["lines"].append(_line(LINE_STRIP, pts, agent_color(i), 0.015))
+            hull = self.hulls.get(i)
+            if hull is not None and hull.vertices:
+                z = 0.5 * (hull.z_min + hull.z_max)
+                loop = _points(np.asarray(hull.vertices, dtype=float), z)
+                prims["lines"].append(_line(LINE_LOOP, loop, HULL, 0.02))
+            out.append(_entity(t_ns, f"agent/{i}", **prims))
+        return out
+
+    def _obstacle(self, t_ns: int, o: ObstacleMsg) -> Json:
+        dt = max(t_ns - o.stamp_ns, 0) * 1e-9
+        x, y = o.position[0] + o.velocity[0] * dt, o.position[1] + o.velocity[1] * dt
+        prim = {
+            "pose": _pose(x, y, 0.5 * o.height, o.heading),
+            "size": {"x": 2 * o.size[0], "y": 2 * o.size[1], "z": o.height},
+            "color": _color(OBSTACLE),
+        }
+        if o.shape == "box":
+            return _entity(t_ns, f"obstacle/{o.obstacle_id}", cubes=[prim])
+        prim.update(bottom_scale=1.0, top_scale=1.0)
+        return _entity(t_ns, f"obstacle/{o.obstacle_id}", cylinders=[prim])
+
+
+def _keep_newest(store: dict[int, Any], key: int, msg: Message) -> None:
+    old = store.get(key)
+    if old is None or (msg.stamp_ns, msg.seq) >= (old.stamp_ns, old.seq):
+        store[key] = msg
+
+
+class SceneClock:
+    """When to draw: one scene per `period_ns` of run time, by message stamps.
+
+    `due(stamp_ns)` returns the scene times (multiples of the period) that a message stamped
+    `stamp_ns` closes: every boundary strictly before the stamp, so the scene at T contains every
+    message stamped <= T that arrived before the first message stamped later. A jump in stamps
+    (a quiet bus) gives at most one scene, at the last boundary passed, not a burst.
+    """
+
+    def __init__(self, period_ns: int = SCENE_PERIOD_NS) -> None:
+        if period_ns <= 0:
+            raise ValueError("period_ns must be > 0")
+        self.period_ns = period_ns
+        self.next_ns = 0
+        self.last_ns: int | None = None
+
+    def due(self, stamp_ns: int) -> int | None:
+        if stamp_ns <= self.next_ns:
+            return None
+        t = ((stamp_ns - 1) // self.period_ns) * self.period_ns  # last boundary < stamp
+        self.next_ns = t + self.period_ns
+        self.last_ns = t
+        return t
+
+
+# -- the JSON schema (Foxglove's foxglove.SceneUpdate, the fields written here) ---------------
+
+
+def _obj(props: dict[str, Json], title: str | None = None) -> Json:
+    out: Json = {"type": "object", "properties": props, "required": sorted(props)}
+    if title:
+        out["title"] = title
+    return out
+
+
+def _array(items: Json) -> Json:
+    return {"type": "array", "items": items}
+
+
+def scene_schema() -> Json:
+    """JSON Schema of foxglove.SceneUpdate for the primitives this module writes (arrows, texts
+    and models are declared as arrays and always written empty)."""
+    num, integer = {"type": "number"}, {"type": "integer"}
+    vec3 = _obj({"x": num, "y": num, "z": num}, "foxglove.Vector3")
+    point3 = _obj({"x": num, "y": num, "z": num}, "foxglove.Point3")
+    quat = _obj({"x": num, "y": num, "z": num, "w": num}, "foxglove.Quaternion")
+    pose = _obj({"position": vec3, "orientation": quat}, "foxglove.Pose")
+    color = _obj({"r": num, "g": num, "b": num, "a": num}, "foxglove.Color")
+    time_ = _obj({"sec": {"type": "integer", "minimum": 0}, "nsec": integer}, "time")
+    duration = _obj({"sec": integer, "nsec": integer}, "duration")
+    shaped = {"pose": pose, "size": vec3, "color": color}
+    line = _obj(
+        {"type": {"type": "integer", "enum": [0, 1, 2]}, "pose": pose, "thickness": num,
+         "scale_invariant": {"type": "boolean"}, "points": _array(point3), "color": color,
+         "colors": _array(color), "indices": _array(integer)},
+        "foxglove.LinePrimitive",
+    )  # fmt: skip
+    triangles = _obj(
+        {"pose": pose, "points": _array(point3), "color": color, "colors": _array(color),
+         "indices": _array(integer)},
+        "foxglove.TriangleListPrimitive",
+    )  # fmt: skip
+    cylinder = _obj({**shaped, "bottom_scale": num, "top_scale": num}, "foxglove.CylinderPrimitive")
+    entity = _obj(
+        {
+            "timestamp": time_, "frame_id": {"type": "string"}, "id": {"type": "string"},
+            "lifetime": duration, "frame_locked": {"type": "boolean"},
+            "metadata": _array(_obj({"key": {"type": "string"}, "value": {"type": "string"}})),
+            "arrows": _array({"type": "object"}), "texts": _array({"type": "object"}),
+            "models": _array({"type": "object"}),
+            "cubes": _array(_obj(shaped, "foxglove.CubePrimitive")),
+            "spheres": _array(_obj(shaped, "foxglove.SpherePrimitive")),
+            "cylinders": _array(cylinder), "lines": _array(line), "triangles": _array(triangles),
+        },
+        "foxglove.SceneEntity",
+    )  # fmt: skip
+    deletion = _obj(
+        {"timestamp": time_, "type": {"type": "integer", "enum": [0, 1]}, "id": {"type": "string"}},
+        "foxglove.SceneEntityDeletion",
+    )
+    schema = _obj({"deletions": _array(deletion), "entities": _array(entity)})
+    schema["title"] = SCENE_SCHEMA_NAME
+    schema["description"] = "An update to the entities displayed in a 3D scene"
+    return schema

@@ -1,0 +1,181 @@
+"""`swarm replay`: put a recorded run back on Zenoh, byte for byte, with its recorded timing.
+
+The timing is the recorder's: message i is sent (log_time_i - log_time_0) / rate after the first
+one (rate 0: as fast as possible), so a subscriber sees what the recorder saw, in its order. With
+`--run NEW` every key `swarm/<old>/...` becomes `swarm/<new>/...`, so a replay can run beside a
+live run, or feed a fresh recorder or analyzer, without the two mixing.
+
+The schedule (`schedule`) and the sending loop (`replay`, which takes any `publish(key, data)`)
+are plain Python and tested without a bus; `replay_on_bus` adds the Zenoh session. Publishers
+block rather than drop when a link is congested: a replay that loses messages would not be one.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import TextIO
+
+from swarm_runtime.bus import Bus, BusConfig, Publisher
+from swarm_runtime.keys import ROOT, validate_run_id
+from tools.logs import LogMessage, LogReader
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    rate: float = 1.0  # 1 = recorded speed, 2 = twice as fast, 0 = as fast as possible
+    loop: bool = False
+    start_offset_s: float = 0.0  # skip the first S seconds of log time
+    topics: Sequence[str] | None = None  # glob patterns on the recorded keys; None = all
+    run: str | None = None  # rewrite keys to this run id
+
+    def __post_init__(self) -> None:
+        if not self.rate >= 0:  # also refuses NaN
+            raise ValueError(f"--rate must be >= 0, got {self.rate}")
+        if not self.start_offset_s >= 0:
+            raise ValueError(f"--start-offset must be >= 0, got {self.start_offset_s}")
+        if self.run is not None:
+            validate_run_id(self.run)
+
+
+@dataclass
+class ReplayStats:
+    sent: int = 0
+    loops: int = 0
+    keys: int = 0
+    wall_s: float = 0.0
+    max_lag_ms: float = 0.0  # how late the worst message went out against its schedule
+
+
+def rewrite_key(key: str, run: str | None) -> str:
+    """`swarm/<old>/rest` -> `swarm/<run>/rest` (unchanged without a run or for foreign keys)."""
+    if run is None:
+        return key
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT:
+        return key
+    return f"{ROOT}/{run}/{parts[2]}"
+
+
+def schedule(
+    messages: Iterable[LogMessage], rate: float, start_offset_s: float = 0.0
+) -> Iterator[tuple[float, LogMessage]]:
+    """(seconds after the replay's start at which to send, message), skipping the first
+    `start_offset_s` seconds of log time. Times are from log_time deltas divided by `rate`."""
+    first: int | None = None
+    skip_until: int | None = None
+    for m in messages:
+        if skip_until is None:
+            skip_until = m.log_time_ns + round(start_offset_s * 1e9)
+        if m.log_time_ns < skip_until:
+            continue
+        if first is None:
+            first = m.log_time_ns
+        yield (0.0 if rate == 0 else (m.log_time_ns - first) * 1e-9 / rate), m
+
+
+def replay(
+    reader: LogReader,
+    publish: Callable[[str, bytes], None],
+    options: ReplayOptions,
+    *,
+    before_first: Callable[[str], None] | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    max_loops: int | None = None,
+) -> ReplayStats:
+    """Send the log's messages through `publish(key, data)` on schedule; loop if asked (until
+    interrupted, or `max_loops` passes for tests). `before_first(key)` runs once before the first
+    message is sent (to wait for a subscriber); the schedule starts after it returns."""
+    stats = ReplayStats()
+    keys: set[str] = set()
+    started = clock()
+    while True:
+        t0 = clock()
+        for at, m in schedule(
+            reader.messages(options.topics), options.rate, options.start_offset_s
+        ):
+            key = rewrite_key(m.key, options.run)
+            if before_first is not None:
+                before_first(key)
+                before_first = None
+                t0 = clock() - at
+            wait = t0 + at - clock()
+            if wait > 0:
+                sleep(wait)
+            else:
+                stats.max_lag_ms = max(stats.max_lag_ms, -wait * 1e3)
+            publish(key, m.data)
+            keys.add(key)
+            stats.sent += 1
+        stats.loops += 1
+        if not options.loop or (max_loops is not None and stats.loops >= max_loops):
+            break
+        if stats.sent == 0:  # nothing matches: looping would spin
+            break
+    stats.keys = len(keys)
+    stats.wall_s = clock() - started
+    return stats
+
+
+def bus_config(connect: Sequence[str], listen: Sequence[str]) -> BusConfig:
+    """A client of `connect` if given, else a hub listening on `listen` (default: any free
+    loopback port)."""
+    if connect and listen:
+        raise ValueError("give either --connect or --listen, not both")
+    if connect:
+        return BusConfig.member(connect)
+    return BusConfig.hub(listen or ("tcp/127.0.0.1:0",))
+
+
+def _has_subscriber(pub: Publisher) -> bool:
+    """Whether Zenoh knows a subscriber matching this publisher (bus.Publisher does not expose
+    the matching status yet, hence the private attribute)."""
+    try:
+        return bool(pub._pub.matching_status.matching)
+    except Exception:  # an older zenoh without matching status: do not wait
+        return True
+
+
+def wait_for_subscriber(pub: Publisher, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not _has_subscriber(pub):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def replay_on_bus(
+    reader: LogReader,
+    options: ReplayOptions,
+    config: BusConfig,
+    *,
+    wait_s: float = 5.0,
+    out: TextIO = sys.stdout,
+    err: TextIO = sys.stderr,
+) -> ReplayStats:
+    """Open a Bus, print its endpoint when it listens, wait up to `wait_s` for a subscriber of
+    the first key, then replay."""
+    with Bus(config, "replay") as bus:
+        if config.listen:
+            for endpoint in bus.locators():
+                print(endpoint, file=out, flush=True)
+        pubs: dict[str, Publisher] = {}
+
+        def publisher(key: str) -> Publisher:
+            pub = pubs.get(key)
+            if pub is None:
+                pub = pubs[key] = bus.publisher(key, block=True)
+            return pub
+
+        def wait(key: str) -> None:
+            if wait_s > 0 and not wait_for_subscriber(publisher(key), wait_s):
+                print(f"replay: no subscriber after {wait_s:g} s; sending anyway", file=err)
+
+        def publish(key: str, data: bytes) -> None:
+            publisher(key).put(data)
+
+        return replay(reader, publish, options, before_first=wait)
