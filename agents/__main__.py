@@ -17,6 +17,7 @@ from agents.runner import AgentRunner, deterministic
 from swarm_runtime.clock import step_ns
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
 from swarm_runtime.node import (
+    EXIT_BAD_INPUT,
     EXIT_OK,
     Node,
     NodeArgs,
@@ -90,6 +91,9 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
 
 def body(node: Node, args: NodeArgs) -> int:
     i = args.extra.id
+    if not 0 <= i < args.scenario.swarm.agents:
+        print(f"agents: --id must be in 0..{args.scenario.swarm.agents - 1}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     shell = AgentShell(node, args, i)
     k = node.keys
     node.subscribe(k.state(i), AgentState)
@@ -110,9 +114,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
     parser.add_argument("--phase", type=float, default=None, help="wall clock: timer offset (s)")
     args = parse_node_args(parser, argv)
-    if not 0 <= args.extra.id < args.scenario.swarm.agents:
-        print(f"agents: --id must be in 0..{args.scenario.swarm.agents - 1}", file=sys.stderr)
-        return 2
     return run_node(f"agent-{args.extra.id}", args, body)
 
 

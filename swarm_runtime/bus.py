@@ -280,6 +280,7 @@ class Bus:
         self._subs: list[Subscription] = []
         self._watches: list[LivelinessWatch] = []
         self._tokens: list[zenoh.LivelinessToken] = []
+        self._queryables: list[zenoh.Queryable] = []
         self._locators: list[str] | None = None
         self._session = zenoh.open(config.zenoh_config())
         # Close at interpreter exit even if the owner forgot: a declared subscriber left at
@@ -337,6 +338,24 @@ class Bus:
         self._subs.append(s)
         return s
 
+    def serve(self, key: str, data: bytes) -> None:
+        """Answer every query on `key` with `data` (e.g. the launcher serving the scenario to a
+        process that joins by hand). The reply is a constant, so the callback stays trivial."""
+        self._check_open()
+
+        def reply(query: zenoh.Query) -> None:
+            query.reply(key, data)
+
+        self._queryables.append(self._session.declare_queryable(key, reply))
+
+    def fetch(self, key: str, timeout: float = 5.0) -> bytes | None:
+        """The first reply to a query on `key`, or None if nobody answered within `timeout`."""
+        self._check_open()
+        for reply in self._session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
     def liveliness_token(self, key: str) -> None:
         """Declare a liveliness token (undeclared on close; vanishes if the process dies)."""
         self._check_open()
@@ -376,8 +395,9 @@ class Bus:
             self._closed = True
         for item in (*self._subs, *self._watches, *self._pubs):
             item.close()
-        for tok in self._tokens:
+        for tok in (*self._tokens, *self._queryables):
             _quiet(tok.undeclare)
+        self._queryables.clear()
         self._subs.clear()
         self._watches.clear()
         self._pubs.clear()

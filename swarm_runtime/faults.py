@@ -55,7 +55,7 @@ from swarm_runtime.config.faults import (
 )
 
 RNG_NAME = "blake2b-256(seed, src, dst, kind, seq) -> 4 x u64, v1"
-_CHECKPOINT = 1024  # Gilbert-Elliott checkpoint spacing (seqs)
+_CHECKPOINT = 256  # Gilbert-Elliott checkpoint spacing (seqs)
 _MEMO = 4096  # reorder=False: answers remembered per (link, kind)
 _TO_UNIT = 2.0**-53
 
@@ -128,7 +128,7 @@ class _Stream:
 
 class FaultModel:
     """Seeded, reproducible faults of one run; every process builds its own from the same
-    config and run seed and they all agree."""
+    config and run seed and they all agree. Not thread-safe: one receiver loop calls it."""
 
     def __init__(self, config: FaultConfig, run_seed: int) -> None:
         self.config = config

@@ -102,6 +102,10 @@ class Keys:
     def event(self) -> str:
         return f"{self.prefix}/event"
 
+    def scenario(self) -> str:
+        """Queryable: the run's explicit scenario TOML, served by the launcher."""
+        return f"{self.prefix}/scenario"
+
     def alive(self, process: str) -> str:
         """Liveliness token of one process."""
         return f"{self.prefix}/alive/{validate_name(process)}"

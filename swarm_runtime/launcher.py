@@ -11,6 +11,7 @@ It imports no agent or tube internals: processes are started by module name.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -42,15 +43,15 @@ class LaunchPlan:
     scenario_path: Path  # explicit, resolved scenario (every agent's start and exit)
     agents: int
     clock: str = "sim"
-    listen: str = "tcp/127.0.0.1:0"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     record: Path | None = None
     timeout_s: float = 600.0  # wall-clock limit of the whole run
     lease_ms: int = 1000
     command_line: str = ""
     faults: str = ""
-    agent_ids: tuple[int, ...] | None = None  # None: all; others may join by hand
+    external_agents: tuple[int, ...] = ()  # not spawned: they join by hand (`swarm agent`)
     extra_world_args: tuple[str, ...] = ()
-    log_dir: Path | None = None  # children's stderr; None: inherit
+    run_dir: Path | None = None  # launch.json (endpoints, pids) and logs/ (children's stderr)
 
     def common(self, endpoint: str) -> list[str]:
         return [
@@ -71,8 +72,7 @@ class LaunchPlan:
             )  # fmt: skip
             world_extra += ["--wait-for", "recorder"]
         specs.append(ProcessSpec("tube", [py, "-m", "tube_service", *common]))
-        ids = range(self.agents) if self.agent_ids is None else self.agent_ids
-        for i in ids:
+        for i in (i for i in range(self.agents) if i not in self.external_agents):
             specs.append(ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i)]))
         specs.append(
             ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])
@@ -113,6 +113,7 @@ class Launcher:
         self.on_progress = on_progress
         self.children: dict[str, subprocess.Popen[bytes]] = {}
         self.endpoint = ""
+        self.endpoints: list[str] = []
         self.expected_exit: set[str] = set()
         self._log_files: list[object] = []
 
@@ -121,12 +122,15 @@ class Launcher:
         t0 = time.monotonic()
         outcome = LaunchOutcome(reason="start-failed")
         try:
-            with Bus(
-                BusConfig.hub([self.plan.listen], lease_ms=self.plan.lease_ms), "launcher"
-            ) as bus:
-                self.endpoint = bus.locators()[0]
+            hub = BusConfig.hub(self.plan.listen, lease_ms=self.plan.lease_ms)
+            with Bus(hub, "launcher") as bus:
+                self.endpoints = bus.locators()
+                self.endpoint = self.endpoints[0]
+                bus.serve(self.keys.scenario(), self.plan.scenario_path.read_bytes())
+                bus.liveliness_token(self.keys.alive("launcher"))
                 sub = bus.subscribe(self.keys.all(), capacity=1 << 16, fifo=True)
                 self._spawn_all()
+                self._write_launch_file()
                 outcome = self._watch(sub, t0)
         except Shutdown:
             outcome = LaunchOutcome(reason="interrupted")
@@ -139,6 +143,18 @@ class Launcher:
 
     # -- processes -------------------------------------------------------------------------------
 
+    def _write_launch_file(self) -> None:
+        """launch.json in the run folder: where to join the run, and who is running."""
+        if self.plan.run_dir is None:
+            return
+        info = {
+            "run": self.plan.run_id,
+            "endpoints": self.endpoints,
+            "pids": {name: proc.pid for name, proc in self.children.items()},
+            "launcher_pid": os.getpid(),
+        }
+        (self.plan.run_dir / "launch.json").write_text(json.dumps(info, indent=2))
+
     def _spawn_all(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         for spec in self.plan.processes(self.endpoint):
@@ -146,9 +162,10 @@ class Launcher:
 
     def spawn(self, spec: ProcessSpec, env: dict[str, str] | None = None) -> None:
         stderr = None
-        if self.plan.log_dir is not None:
-            self.plan.log_dir.mkdir(parents=True, exist_ok=True)
-            stderr = open(self.plan.log_dir / f"{spec.name}.log", "wb")  # noqa: SIM115
+        if self.plan.run_dir is not None:
+            logs = self.plan.run_dir / "logs"
+            logs.mkdir(parents=True, exist_ok=True)
+            stderr = open(logs / f"{spec.name}.log", "wb")  # noqa: SIM115
             self._log_files.append(stderr)
         self.children[spec.name] = subprocess.Popen(  # spawned (posix_spawn/vfork+exec), no fork
             spec.argv, env=env or dict(os.environ), stdin=subprocess.DEVNULL, stderr=stderr

@@ -16,13 +16,21 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from swarm_runtime.bus import Bus, BusConfig, Publisher, Shutdown, Subscription, exit_on_signals
+from swarm_runtime.bus import (
+    Bus,
+    BusConfig,
+    LivelinessWatch,
+    Publisher,
+    Shutdown,
+    Subscription,
+    exit_on_signals,
+)
 from swarm_runtime.clock import Inbox
-from swarm_runtime.config.scenario import Scenario, ScenarioError, resolve
+from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     Ack,
@@ -44,6 +52,7 @@ ENV_RUN = "SWARM_RUN"
 ENV_CONNECT = "SWARM_CONNECT"
 ENV_SCENARIO = "SWARM_SCENARIO"
 ENV_CLOCK = "SWARM_CLOCK"
+FETCH_TIMEOUT_S = 10.0
 
 
 class NodeError(RuntimeError):
@@ -54,11 +63,17 @@ class NodeError(RuntimeError):
 class NodeArgs:
     run: str
     connect: tuple[str, ...]
-    scenario: Scenario
-    scenario_path: Path
+    scenario_or_none: Scenario | None  # explicit (every agent's start and exit); None: fetch it
+    scenario_text: str  # its TOML, as recorded
     clock: str  # "sim" | "wall"
     lease_ms: int | None
     extra: argparse.Namespace
+
+    @property
+    def scenario(self) -> Scenario:
+        if self.scenario_or_none is None:
+            raise NodeError("the scenario is not known yet")
+        return self.scenario_or_none
 
 
 def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -87,20 +102,21 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None)
         problems.append("--run (or SWARM_RUN) is required")
     if not connect:
         problems.append("--connect (or SWARM_CONNECT) is required")
-    if not a.scenario:
-        problems.append("--scenario (or SWARM_SCENARIO) is required")
     if problems:
         parser.exit(EXIT_BAD_INPUT, f"{parser.prog}: error: {'; '.join(problems)}\n")
+    text = ""
     try:
         Keys(a.run)
-        scenario = resolve(Path(a.scenario))
-    except (ValueError, ScenarioError) as exc:
+        if a.scenario:  # otherwise fetched from the launcher once on the bus (run_node)
+            text = Path(a.scenario).read_text()
+            scenario_from_text(text, a.scenario)
+    except (OSError, ValueError, ScenarioError) as exc:
         parser.exit(EXIT_BAD_INPUT, f"{parser.prog}: error: {exc}\n")
     return NodeArgs(
         run=a.run,
         connect=connect,
-        scenario=scenario,
-        scenario_path=Path(a.scenario),
+        scenario_or_none=scenario_from_text(text, a.scenario) if text else None,
+        scenario_text=text,
         clock=a.clock,
         lease_ms=a.lease_ms,
         extra=a,
@@ -122,6 +138,8 @@ class Node:
         default_factory=list
     )
     _event_seq: int = 0
+    _launcher: LivelinessWatch | None = None
+    _launcher_seen: bool = False
 
     # -- publishing ------------------------------------------------------------------------------
 
@@ -176,7 +194,22 @@ class Node:
             time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
             pause = min(pause * 2, 2e-3)
 
+    def watch_launcher(self) -> None:
+        """Exit (code 0) when the run's launcher goes away: it ended the run, or it died and
+        nobody else will stop us (no orphans, even after a SIGKILLed launcher)."""
+        self._launcher = self.bus.watch_liveliness(self.keys.alive("launcher"))
+
+    def check_launcher(self) -> None:
+        if self._launcher is None:
+            return
+        for ev in self._launcher.poll():
+            if ev.kind == "joined":
+                self._launcher_seen = True
+            elif self._launcher_seen:
+                raise Shutdown(EXIT_OK)
+
     def _drain(self) -> list[tuple[str, Message]]:
+        self.check_launcher()
         out: list[tuple[str, Message]] = []
         for sub, chooser in self._subs:
             for key, data in sub.drain():
@@ -226,6 +259,8 @@ def run_node(
     code = EXIT_FAULT
     try:
         node = Node(name=name, bus=bus, keys=keys)
+        if not args.scenario_text:
+            args = _fetch_scenario(bus, keys, args)
         code = body(node, args)
     except Shutdown as stop:
         code = int(stop.code) if isinstance(stop.code, int) else EXIT_OK
@@ -237,8 +272,23 @@ def run_node(
     return code
 
 
+def scenario_from_text(text: str, label: str) -> Scenario:
+    return from_tree(label, parse_toml(label, text))
+
+
+def _fetch_scenario(bus: Bus, keys: Keys, args: NodeArgs) -> NodeArgs:
+    """A process started by hand asks the launcher for the run's scenario."""
+    data = bus.fetch(keys.scenario(), timeout=FETCH_TIMEOUT_S)
+    if data is None:
+        raise NodeError(f"no launcher of run {keys.run_id} answered with its scenario")
+    text = data.decode()
+    scenario = scenario_from_text(text, keys.scenario())
+    return replace(args, scenario_or_none=scenario, scenario_text=text)
+
+
 def declare_alive(node: Node) -> None:
     """Liveliness token, declared last: when others see it, our subscriptions exist."""
+    node.watch_launcher()
     node.bus.liveliness_token(node.keys.alive(node.name))
 
 

@@ -77,7 +77,7 @@ def run_metadata(args: NodeArgs) -> dict[str, dict[str, str]]:
     return {
         "scenario": {
             "name": s.name,
-            "toml": args.scenario_path.read_text(),
+            "toml": args.scenario_text,
         },
         "run": {
             "run_id": args.run,
@@ -176,6 +176,7 @@ def body(node: Node, args: NodeArgs) -> int:
             for key, data in batch:
                 recording.add(key, data, now)
             if not batch:
+                node.check_launcher()
                 writer.maybe_flush()
                 time.sleep(0.002)
     finally:

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import random
 import subprocess
 import sys
-import itertools
-import tomllib
 
 import msgspec
 import numpy as np
 import pytest
+import tomllib
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -58,7 +58,7 @@ BURSTY = dict(
     burst=GilbertElliott(p_good_to_bad=0.05, p_bad_to_good=0.3, drop_in_good=0.01),
 )
 
-# --- determinism --------------------------------------------------------------------------------
+# --- determinism ----------------------------------------------------------------------------------
 
 
 def test_two_instances_agree_and_seeds_differ() -> None:
@@ -144,7 +144,7 @@ def test_a_subprocess_agrees_bit_for_bit() -> None:
     assert any(t is None for t in here) and any(t is not None for t in here)
 
 
-# --- rates and bounds ------------------------------------------------------------------------------
+# --- rates and bounds -----------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("p", [0.02, 0.1, 0.5])
@@ -252,7 +252,7 @@ def test_bad_seq_is_rejected() -> None:
         model().delivery(A, B, "apt", -1, 0.0)
 
 
-# --- link and kind patterns ------------------------------------------------------------------------
+# --- link and kind patterns -----------------------------------------------------------------------
 
 
 def test_link_patterns_and_kinds() -> None:
@@ -286,7 +286,7 @@ def test_split_link_pattern() -> None:
             split_link_pattern(bad)
 
 
-# --- partitions ----------------------------------------------------------------------------------
+# --- partitions -----------------------------------------------------------------------------------
 
 
 def partitioned_model(*partitions: Partition, **link: object) -> FaultModel:
@@ -327,7 +327,7 @@ def test_partition_cuts_messages_in_flight() -> None:
     assert m.delivery(A, B, "apt", 2, 11.0) == pytest.approx(11.5)
 
 
-# --- process events ------------------------------------------------------------------------------
+# --- process events -------------------------------------------------------------------------------
 
 
 def test_events_between_is_half_open_and_sorted() -> None:
@@ -340,8 +340,8 @@ def test_events_between_is_half_open_and_sorted() -> None:
     assert [e.at for e in m.events_between(0.0, 10.0)] == [1.0, 3.0, 5.0]
     assert m.events_between(1.0, 3.0) == [events[1]]
     assert m.events_between(3.0, 5.0) == [events[2]]
-    windows = np.arange(0.0, 10.0, 0.1)
-    seen = [e for t in windows for e in m.events_between(float(t), float(t) + 0.1)]
+    edges = [k / 10 for k in range(101)]  # consecutive windows share their edges exactly
+    seen = [e for t0, t1 in itertools.pairwise(edges) for e in m.events_between(t0, t1)]
     assert sorted(e.at for e in seen) == [1.0, 3.0, 5.0]  # each exactly once
     assert events[0].ends_at == 6.5 and events[2].ends_at == 3.0
     assert events[1].applies_to("agent-7") and not events[1].applies_to("tube")
@@ -394,7 +394,7 @@ def test_flags_override_a_scenario() -> None:
     assert scenario.overridden_by(FaultConfig(seed=9)).seed == 9
 
 
-# --- config validation ---------------------------------------------------------------------------
+# --- config validation ----------------------------------------------------------------------------
 
 SCENARIO_TOML = """
 [faults]
@@ -459,7 +459,7 @@ def test_toml_table_decodes_and_describe_round_trips() -> None:
         ({"events": [{"at": 1, "process": "agent-1", "action": "kill", "duration": 2}]},
          "$.events[0]", "restart"),
         ({"events": [{"at": 1, "process": "agent-1", "action": "crash"}]}, "$.events[0].action",
-         "kill"),
+         "crash"),
         ({"events": [{"at": -1, "process": "agent-1", "action": "kill"}]}, "$.events[0].at",
          ">= 0.0"),
     ],
@@ -487,7 +487,7 @@ def test_structs_built_in_code_are_validated_too() -> None:
         ProcessEvent(at=0.0, process="agent 1", action="kill")
 
 
-# --- statistics ----------------------------------------------------------------------------------
+# --- statistics -----------------------------------------------------------------------------------
 
 
 def test_fault_stats_count_what_the_model_did() -> None:

@@ -151,9 +151,13 @@ def launch(
     ] = None,
     out: Annotated[str | None, typer.Option(help="MCAP log (default runs/<run>.mcap).")] = None,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not record.")] = False,
-    listen: Annotated[str, typer.Option(help="Zenoh endpoint the launcher listens on.")] = (
-        "tcp/127.0.0.1:0"
-    ),
+    listen: Annotated[
+        list[str] | None, typer.Option(help="Zenoh endpoint to listen on (repeatable).")
+    ] = None,
+    external_agent: Annotated[
+        list[int] | None,
+        typer.Option(help="Agent id not to spawn: it joins by hand with `swarm agent`."),
+    ] = None,
     run_id: Annotated[str | None, typer.Option("--run", help="Run id (default: new).")] = None,
     timeout: Annotated[float, typer.Option(help="Wall-clock limit of the run (s).")] = 600.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
@@ -177,7 +181,8 @@ def launch(
         clock=clock.value,
         record=not no_record,
         out=out,
-        listen=listen,
+        listen=tuple(listen or ["tcp/127.0.0.1:0"]),
+        external_agents=tuple(external_agent or ()),
         run_id=run_id,
         timeout=timeout,
         as_json=as_json,
@@ -188,9 +193,33 @@ def launch(
 
 
 @app.command()
+def agent(
+    connect: Annotated[list[str], typer.Option(help="Zenoh endpoint of the launch to join.")],
+    run_id: Annotated[str, typer.Option("--run", help="Run id of the launch.")],
+    agent_id: Annotated[int, typer.Option("--id", help="Agent id (0-based).")],
+    clock: Annotated[Clock, typer.Option(help="The launch's clock.")] = Clock.sim,
+    scenario: Annotated[
+        str | None, typer.Option(help="Explicit scenario file (default: ask the launcher).")
+    ] = None,
+) -> None:
+    """Run one agent process by hand and join a running launch (e.g. from another host)."""
+    from agents.__main__ import main as agent_main
+
+    argv = ["--run", run_id, "--id", str(agent_id), "--clock", clock.value]
+    for endpoint in connect:
+        argv += ["--connect", endpoint]
+    if scenario:
+        argv += ["--scenario", scenario]
+    raise typer.Exit(agent_main(argv))
+
+
+@app.command()
 def demo() -> None:
     """Launch the default scenario end to end and print its table (what `make demo` does)."""
     launch()
+
+
+__import__("tools.log_commands").log_commands.register(app)  # info, replay, analyze, plot
 
 
 def main() -> None:

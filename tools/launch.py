@@ -60,7 +60,8 @@ def launch_run(
     clock: str,
     record: bool,
     out: str | None,
-    listen: str,
+    listen: tuple[str, ...],
+    external_agents: tuple[int, ...] = (),
     run_id: str | None,
     timeout: float,
     as_json: bool,
@@ -85,7 +86,8 @@ def launch_run(
         record=log,
         timeout_s=timeout,
         command_line=shlex.join(sys.argv),
-        log_dir=folder / "logs",
+        external_agents=tuple(external_agents),
+        run_dir=folder,
     )
     analyzer = RunAnalyzer(explicit, Keys(run))
     outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)

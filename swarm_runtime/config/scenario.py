@@ -180,7 +180,7 @@ def _read_source(source: str | Path) -> tuple[str, str]:
     )
 
 
-def _parse_toml(label: str, text: str) -> dict[str, Any]:
+def parse_toml(label: str, text: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -218,7 +218,7 @@ def resolve(source: str | Path, overrides: dict[str, Any] | list[str] | None = N
     `overrides` is either a list of `dotted.key=value` strings or a dict of dotted keys to values.
     """
     label, text = _read_source(source)
-    tree = _parse_toml(label, text)
+    tree = parse_toml(label, text)
     items: list[tuple[list[str], Any]] = []
     if isinstance(overrides, dict):
         items = [(k.split("."), v) for k, v in overrides.items() if v is not None]
