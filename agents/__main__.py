@@ -13,6 +13,8 @@ import sys
 import time
 from collections.abc import Sequence
 
+import msgspec
+
 from agents.runner import AgentRunner, deterministic
 from swarm_runtime.clock import step_ns
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
@@ -54,7 +56,8 @@ class AgentShell:
         out = self.runner.step(t_ns, state, hull, apts)
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
-        self.node.put(k.diag(self.id), out.diag)
+        rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
+        self.node.put(k.diag(self.id), msgspec.structs.replace(out.diag, rejected_msgs=rejected))
         return True
 
 

@@ -233,7 +233,7 @@ class Node:
             process=self.name,
             tick=tick.tick,
             phase=tick.phase,
-            published=dict(self.published),
+            published=dict(sorted(self.published.items())),
         )
         self.put(key, msg, block=True)
 
@@ -293,11 +293,12 @@ def declare_alive(node: Node) -> None:
 
 
 def merged(*maps: Mapping[str, int]) -> dict[str, int]:
+    """Key-wise maximum, sorted by key: the bytes must not depend on who answered first."""
     out: dict[str, int] = {}
     for m in maps:
         for k, v in m.items():
             out[k] = max(v, out.get(k, -1))
-    return out
+    return dict(sorted(out.items()))
 
 
 def wait_until(

@@ -47,15 +47,18 @@ class World:
     sigma: float = 0.0  # position noise standard deviation (m)
     seed: int = 0
     arrival_tolerance: float = 0.15
+    a_max: float = float("inf")  # braking authority when a command expires
     t: float = 0.0
     _x: dict[int, np.ndarray] = field(init=False)
     _u: dict[int, np.ndarray] = field(init=False)
+    _valid_until: dict[int, float] = field(init=False)
     _rng: dict[int, np.random.Generator] = field(init=False)
     _arrived_at: dict[int, float] = field(init=False)
 
     def __post_init__(self) -> None:
         self._x = {i: np.asarray(x, dtype=float).copy() for i, x in self.initial.items()}
         self._u = {i: np.zeros(3) for i in self._x}
+        self._valid_until = {i: float("inf") for i in self._x}
         self._rng = {i: np.random.default_rng([self.seed, i]) for i in self._x}
         self._arrived_at = {}
         self._check_arrivals()
@@ -68,11 +71,19 @@ class World:
     def arrival_times(self) -> dict[int, float]:
         return dict(self._arrived_at)
 
-    def set_command(self, agent_id: int, u: np.ndarray) -> None:
-        """Latch a command; it is held (zero-order) until the next one. Non-finite is refused."""
+    def set_command(self, agent_id: int, u: np.ndarray, valid_until: float = float("inf")) -> None:
+        """Latch a command; it is held (zero-order) until the next one or until `valid_until`,
+        after which the vehicle brakes to a hover (its flight controller's failsafe).
+        Non-finite commands are refused."""
         u = np.asarray(u, dtype=float)
         if u.shape == (3,) and np.all(np.isfinite(u)):
             self._u[agent_id] = u.copy()
+            self._valid_until[agent_id] = valid_until
+
+    def _input(self, i: int, x: np.ndarray, dt: float) -> np.ndarray:
+        if self.t < self._valid_until[i] - 1e-12:
+            return self._u[i]
+        return np.clip(-x[3:] / dt, -self.a_max, self.a_max)  # brake, never overshoot
 
     def step(
         self,
@@ -85,7 +96,7 @@ class World:
         for i, u in (commands or {}).items():
             self.set_command(i, u)
         for i, x in self._x.items():
-            self._x[i] = exact_step(x, self._u[i], dt)
+            self._x[i] = exact_step(x, self._input(i, x, dt), dt)
         self.t = self.t + dt if t_next is None else t_next
         return self.snapshot(self._check_arrivals())
 
@@ -151,6 +162,7 @@ def world_from_scenario(s: Scenario) -> World:
         sigma=s.planner.sigma if s.run.noise else 0.0,
         seed=s.run.seed,
         arrival_tolerance=s.run.arrival_tolerance,
+        a_max=s.planner.a_max,
     )
 
 

@@ -71,7 +71,7 @@ class WorldShell:
             key = self.keys.cmd(i)
             cmd = self.node.inbox.latest(key, None if upto is None else upto.get(key))
             if isinstance(cmd, Command):
-                self.world.set_command(i, np.asarray(cmd.u))
+                self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
 
 
 def finish(node: Node, t_ns: int, snap: WorldSnapshot, agents: int) -> int:
