@@ -20,7 +20,6 @@ from swarm_runtime.clock import step_ns
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
-    EXIT_OK,
     Node,
     NodeArgs,
     base_parser,
@@ -37,6 +36,7 @@ class AgentShell:
         self.node, self.keys, self.id = node, node.keys, agent_id
         self.runner = AgentRunner(agent_id, config)
         self.others = [j for j in range(s.swarm.agents) if j != agent_id]
+        self.deadlines_missed = 0
 
     def input_keys(self) -> list[str]:
         k = self.keys
@@ -57,8 +57,14 @@ class AgentShell:
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
         rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
-        self.node.put(k.diag(self.id), msgspec.structs.replace(out.diag, rejected_msgs=rejected))
+        diag = msgspec.structs.replace(
+            out.diag, rejected_msgs=rejected, deadlines_missed=self.deadlines_missed
+        )
+        self.node.put(k.diag(self.id), diag)
         return True
+
+
+FRESH_STATE_WAIT_S = 0.05  # wall clock: longest wait for a new measurement before planning
 
 
 def run_sim(node: Node, shell: AgentShell) -> int:
@@ -76,20 +82,29 @@ def run_sim(node: Node, shell: AgentShell) -> int:
 
 
 def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
-    """Plan every h; run time is the newest state's stamp plus the time since it arrived."""
+    """Plan every h on this process's own timer. When the timer fires the agent waits for the
+    next fresh measurement (as a flight stack waits for the next motion-capture frame) and plans
+    from it at once (its stamp is the plan's run time), with the newest hull and neighbour APTs,
+    evaluated by time. A step that ends after the next deadline is a missed deadline; the timer
+    then skips ahead instead of bunching steps."""
     period = step_ns(h) * 1e-9
-    t0 = time.monotonic() + phase
-    n = 0
+    key = shell.keys.state(shell.id)
+    next_at = time.monotonic() + phase
     while True:
-        next_at = t0 + n * period
-        n += 1
         while time.monotonic() < next_at:
             node.pump(timeout=max(0.0, next_at - time.monotonic()))
         node.pump()
-        state = node.inbox.latest(shell.keys.state(shell.id))
+        seen = node.inbox.last_seq(key) or 0
+        fresh_by = time.monotonic() + FRESH_STATE_WAIT_S
+        while (node.inbox.last_seq(key) or 0) <= seen and time.monotonic() < fresh_by:
+            node.pump(timeout=fresh_by - time.monotonic())
+        state = node.inbox.latest(key)
         if isinstance(state, AgentState):
             shell.step(state.stamp_ns, None)
-    return EXIT_OK
+        next_at += period
+        if time.monotonic() > next_at:
+            shell.deadlines_missed += 1
+            next_at = time.monotonic() + period
 
 
 def body(node: Node, args: NodeArgs) -> int:

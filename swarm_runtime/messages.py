@@ -151,6 +151,7 @@ class Diag(Message, frozen=True):
     rejected_apts: Count = 0
     neighbour_ages_ms: Annotated[dict[Id, NonNeg], _Max] = {}
     rejected_msgs: SeqMap = {}
+    deadlines_missed: Count = 0  # wall clock: planning steps that overran the next deadline
 
 
 class TubeState(Message, frozen=True):

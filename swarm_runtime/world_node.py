@@ -170,17 +170,53 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
     snap = world.snapshot()
     t0 = time.monotonic()
     step = 0
+    latency = LatencyMeter()
     while True:
         t_ns = round(snap.t * 1e9)
+        latency.published(t_ns)
         shell.publish(snap, t_ns)
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == s.swarm.agents:
+            node.event(t_ns, "latency", **latency.summary())
             return finish(node, t_ns, snap, s.swarm.agents)
         step += 1
         next_at = t0 + step * dt
         while time.monotonic() < next_at:
-            node.pump(timeout=max(0.0, next_at - time.monotonic()))
+            for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
+                if isinstance(msg, Command):
+                    latency.command(msg.stamp_ns)
         shell.latch_commands()
         snap = world.step(dt)
+
+
+class LatencyMeter:
+    """State-to-command latency: from publishing the state stamped t to receiving the first
+    command planned from it (a command carries the stamp of the state it was planned from)."""
+
+    def __init__(self, keep: int = 512) -> None:
+        self._sent: dict[int, float] = {}
+        self._keep = keep
+        self.samples_ms: list[float] = []
+
+    def published(self, stamp_ns: int) -> None:
+        self._sent[stamp_ns] = time.monotonic()
+        if len(self._sent) > self._keep:
+            self._sent.pop(next(iter(self._sent)))
+
+    def command(self, stamp_ns: int) -> None:
+        sent = self._sent.get(stamp_ns)
+        if sent is not None:
+            self.samples_ms.append((time.monotonic() - sent) * 1e3)
+
+    def summary(self) -> dict[str, float]:
+        if not self.samples_ms:
+            return {"n": 0}
+        a = np.array(self.samples_ms)
+        return {
+            "n": int(a.size),
+            "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()),
+        }
 
 
 def body(node: Node, args: NodeArgs) -> int:

@@ -53,7 +53,16 @@ class RunAnalyzer:
     obstacles: dict[int, dict[int, ObstacleMsg]] = field(default_factory=lambda: defaultdict(dict))
     arrivals: dict[int, float] = field(default_factory=dict)
     finished: Event | None = None
+    latency: dict[str, str | int | float | bool] | None = None  # wall clock: state -> command
     messages: int = 0
+
+    @property
+    def deadlines_missed(self) -> int:
+        """Planning deadlines missed, all agents (each agent's diag counts cumulatively)."""
+        last: dict[int, int] = {}
+        for d in self.diags:
+            last[d.agent_id] = max(last.get(d.agent_id, 0), d.deadlines_missed)
+        return sum(last.values())
 
     def feed(self, key: str, data: bytes) -> None:
         try:
@@ -87,6 +96,8 @@ class RunAnalyzer:
             self.arrivals[int(ev.detail["agent"])] = float(ev.detail["t"])
         elif ev.kind == "finished":
             self.finished = ev
+        elif ev.kind == "latency":
+            self.latency = dict(ev.detail)
 
     def finish(self) -> Metrics:
         s, cfg = self.scenario, self.scenario.planner

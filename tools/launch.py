@@ -41,9 +41,13 @@ def prepare(
     return run, folder, explicit
 
 
-def summary_json(m: Metrics, outcome: LaunchOutcome, log: Path | None) -> dict[str, object]:
+def summary_json(
+    m: Metrics, outcome: LaunchOutcome, log: Path | None, analyzer: RunAnalyzer
+) -> dict[str, object]:
     out = msgspec.to_builtins(m)
     out.update(
+        state_to_cmd=analyzer.latency,
+        deadlines_missed=analyzer.deadlines_missed,
         ended=outcome.reason,
         died=outcome.died,
         wall_s=round(outcome.wall_s, 3),
@@ -93,7 +97,7 @@ def launch_run(
     outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)
     metrics = analyzer.finish()
     if as_json:
-        print(msgspec.json.encode(summary_json(metrics, outcome, log)).decode())
+        print(msgspec.json.encode(summary_json(metrics, outcome, log, analyzer)).decode())
     else:
         console.print(metrics_table(metrics, title=f"{explicit.name}  run {run}  clock {clock}"))
         _report(outcome, metrics, log, folder, console)

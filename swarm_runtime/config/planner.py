@@ -41,6 +41,25 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # Collision constraint activation: the paper's risk rule or the always-on BVC baseline.
     activation: Literal["risk", "always"] = "risk"
     activation_margin: float = 0.0  # added to r'_min in the activation test (0 = the paper)
+    # Rows of an active neighbour are imposed from step max(1, k_risk - risk_lead); 0 is the
+    # paper (from k_risk). Not the paper's default: rows before k_risk are absent, so the new
+    # plans may cross there, and the next step finds the conflict at k_risk = 1 or 2, too late
+    # to resolve within a_max (the infeasible hard QPs behind the slack fallbacks). Rows before
+    # k_risk are satisfied by the shifted APTs (they are apart there), so imposing them costs
+    # no feasibility.
+    risk_lead: int = 15
+    # Direction of the separating half-spaces: "per_step" is the paper's (Chen et al.) p_bar_i,k -
+    # p_bar_j,k at every step; "held" keeps, on steps where the APTs overlap, the direction of
+    # the last step where they were apart (see agents.collision.held_directions). Not the
+    # paper's default: APTs that pass through each other flip the per-step direction within the
+    # horizon, which no plan can satisfy.
+    normals: Literal["per_step", "held"] = "held"
+    # Held directions are turned by this much (rad) so that a symmetric pair does not lock
+    # side by side (both turn alike: the halves stay complementary). 0 with "per_step".
+    normal_twist: float = 0.2
+    # Horizontal collision normals: True, False (the paper), or "auto": when the hull's altitude
+    # band is lower than theta_z r'_min, where no vertical separation fits.
+    planar_normals: bool | Literal["auto"] = "auto"
     comm_range: float = 5.0  # neighbours farther than this are ignored (m)
     max_neighbours: int = 12  # collision rows allocated once for this many neighbours
     # Solver.
@@ -56,6 +75,17 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
     constraint_backoff: float = 1e-3
+    # Tube rows (hull faces and altitude band) are tightened by this much (m), "eps" for the
+    # uncertainty margin eps (3 sigma). The paper tightens only the inter-agent distance
+    # (r'_min = r_min + 2 eps); without this the true centre of an agent planning along the
+    # boundary from a noisy measurement is outside the effective tube about half of the time.
+    # 0 is the paper. The altitude band keeps at least 1 mm of room.
+    tube_margin: float | Literal["eps"] = "eps"
+    altitude_margin_share: float = 0.25  # the band is tightened by at most this share of its height
+    # Collision rows from step 2 on keep this much (m) more than r'_min/2: at the next step they
+    # are the step-1 rows, which the new, noisy measurement must still be able to satisfy (an
+    # infeasible step 1 sends the step to the slack QP and the planned distance below r'_min).
+    collision_buffer: float = 0.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -71,11 +101,13 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.polytope_facets >= 4, "polytope_facets must be >= 4"),
             (min(self.w_stage, self.w_terminal, self.w_u, self.w_d) >= 0, "weights >= 0"),
             (self.activation_margin >= 0, "activation_margin must be >= 0"),
+            (self.risk_lead >= 0, "risk_lead must be >= 0"),
             (self.comm_range > 0, "comm_range must be > 0"),
             (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
             (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
             (self.slack_weight > 0 and self.collision_slack_factor >= 1, "slack weights"),
             (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
+            (self.tube_margin == "eps" or self.tube_margin >= 0, "tube_margin must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:

@@ -1,0 +1,122 @@
+"""Runtime benchmark: whole multi-process launches, timed from outside.
+
+    python -m tools.bench runtime [--json] [--agents 12,25,50] [--wall-agents 12] [--skip-wall]
+
+For each swarm size: `swarm launch paper-dynamic-12 --agents N --clock sim` (the tube is long
+enough for 50 agents' start and exit grids at 0.55 m spacing) with wall time including and
+excluding start-up, real-time factor, total CPU of every process (getrusage of the waited-for
+process tree), and the peak of the summed resident memory of all processes (sampled from /proc).
+Then one wall-clock launch: state-to-command latency p50/p99 and missed planning deadlines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+
+def _rss_kb(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError):
+        pass
+    return 0
+
+
+def launch(agents: int, clock: str, folder: Path, duration: float | None = None) -> dict:
+    run = f"bench-{clock}-{agents}"
+    cmd = [sys.executable, "-m", "tools.cli", "launch", "paper-dynamic-12", "--agents",
+           str(agents), "--clock", clock, "--no-record", "--json", "--run", run]  # fmt: skip
+    if duration is not None:
+        cmd += ["--stop-after", str(duration)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    launch_file = folder / "runs" / run / "launch.json"
+    peak_kb = 0
+    pids: list[int] = []
+    try:
+        while proc.poll() is None:
+            if not pids and launch_file.exists():
+                try:
+                    info = json.loads(launch_file.read_text())
+                    pids = [info["launcher_pid"], *info["pids"].values()]
+                except (json.JSONDecodeError, KeyError):
+                    pids = []
+            if pids:
+                peak_kb = max(peak_kb, sum(_rss_kb(p) for p in pids))
+            time.sleep(0.2)
+        out = proc.stdout.read() if proc.stdout else b""
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    wall = time.monotonic() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {
+        "agents": agents,
+        "clock": clock,
+        "ended": summary["ended"],
+        "arrived": summary["arrived"],
+        "collisions": summary["collisions"],
+        "t_run_s": summary["t_end_s"],
+        "wall_s": round(wall, 2),
+        "wall_after_startup_s": round(wall - summary["startup_s"], 2),
+        "startup_s": summary["startup_s"],
+        "realtime_factor": summary["realtime_factor"],
+        "cpu_s": round(cpu, 2),
+        "cpu_cores": round(cpu / wall, 2),
+        "rss_peak_mb": round(peak_kb / 1024, 1),
+        "state_to_cmd": summary.get("state_to_cmd"),
+        "deadlines_missed": summary.get("deadlines_missed"),
+        "solve_mean_ms": round(summary["solve_mean_ms"], 3),
+    }
+
+
+def run(as_json: bool, argv: list[str]) -> dict:
+    p = argparse.ArgumentParser(prog="python -m tools.bench runtime")
+    p.add_argument("--agents", default="12,25,50")
+    p.add_argument("--wall-agents", type=int, default=12)
+    p.add_argument("--wall-duration", type=float, default=30.0)
+    p.add_argument("--skip-wall", action="store_true")
+    a = p.parse_args(argv)
+    results: dict = {"machine": f"{os.cpu_count()} cores", "sim": [], "wall": None}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(x) for x in a.agents.split(",")):
+            results["sim"].append(launch(n, "sim", Path(tmp)))
+        if not a.skip_wall:
+            results["wall"] = launch(a.wall_agents, "wall", Path(tmp), a.wall_duration)
+    if not as_json:
+        _print(results)
+    return results
+
+
+def _print(results: dict) -> None:
+    table = Table(title="swarm launch paper-dynamic-12 (sim clock unless stated)")
+    cols = ["agents", "clock", "ended", "arrived", "wall_s", "startup_s", "realtime_factor",
+            "cpu_cores", "rss_peak_mb", "solve_mean_ms"]  # fmt: skip
+    for c in cols:
+        table.add_column(c)
+    rows = [*results["sim"], *([results["wall"]] if results["wall"] else [])]
+    for r in rows:
+        table.add_row(*(str(r[c]) for c in cols))
+    Console().print(table)
+    if results["wall"]:
+        w = results["wall"]
+        Console().print(f"wall clock: state->command {w['state_to_cmd']}, "
+                        f"deadlines missed {w['deadlines_missed']}")  # fmt: skip
