@@ -34,7 +34,8 @@ class AgentShell:
         s = args.scenario
         config = deterministic(s.planner) if args.clock == "sim" else s.planner
         self.node, self.keys, self.id = node, node.keys, agent_id
-        self.runner = AgentRunner(agent_id, config)
+        self.runner = AgentRunner(agent_id, config, s.agent)
+        self.state_timeout_ns = round(s.agent.state_timeout * 1e9)
         self.others = [j for j in range(s.swarm.agents) if j != agent_id]
         self.deadlines_missed = 0
 
@@ -42,18 +43,22 @@ class AgentShell:
         k = self.keys
         return [k.state(self.id), k.hull(self.id)] + [k.apt(j) for j in self.others]
 
-    def step(self, t_ns: int, upto: dict[str, int] | None) -> bool:
-        """Plan and publish; False if the inputs a plan needs (state, hull) are not there yet."""
-        k, inbox = self.keys, self.node.inbox
+    def step(self, now_ns: int, upto: dict[str, int] | None) -> bool:
+        """Plan and publish with what may be seen at run time now_ns (announced, delivered);
+        False if it cannot: no hull yet, or no fresh measurement of its own state (then the last
+        command expires and the vehicle brakes: a braking hold, never flying blind)."""
+        k, inbox, now = self.keys, self.node.inbox, now_ns * 1e-9
 
         def newest(key: str) -> Message | None:
-            return inbox.latest(key, None if upto is None else upto.get(key))
+            return inbox.latest(key, None if upto is None else upto.get(key), now)
 
         state, hull = newest(k.state(self.id)), newest(k.hull(self.id))
         if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
             return False
+        if now_ns - state.stamp_ns > self.state_timeout_ns:
+            return False
         apts = {j: m for j in self.others if isinstance(m := newest(k.apt(j)), AptMsg)}
-        out = self.runner.step(t_ns, state, hull, apts)
+        out = self.runner.step(state.stamp_ns, state, hull, apts)
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
         rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
@@ -98,9 +103,9 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
         fresh_by = time.monotonic() + FRESH_STATE_WAIT_S
         while (node.inbox.last_seq(key) or 0) <= seen and time.monotonic() < fresh_by:
             node.pump(timeout=fresh_by - time.monotonic())
-        state = node.inbox.latest(key)
-        if isinstance(state, AgentState):
-            shell.step(state.stamp_ns, None)
+        newest = node.inbox.latest(key, now=float("inf"))  # the world's clock as last heard
+        if isinstance(newest, AgentState):
+            shell.step(newest.stamp_ns, None)
         next_at += period
         if time.monotonic() > next_at:
             shell.deadlines_missed += 1

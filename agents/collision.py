@@ -58,6 +58,47 @@ def risk_activation(
     return Activation(active=active, k_risk=k_risk, min_distance=min_d)
 
 
+def held_directions(
+    own: np.ndarray,
+    others: np.ndarray,
+    now: np.ndarray,
+    now_others: np.ndarray,
+    r_safe: float,
+    theta_z: float,
+    twist: float = 0.0,
+) -> np.ndarray:
+    """Separation directions that keep each pair on the sides it is on now: (N, K, 3).
+
+    The paper linearises at every step k along p_bar_i,k - p_bar_j,k. When two APTs pass
+    through each other (plans made before the pair saw each other), that direction flips sign
+    inside the horizon, and the half-spaces ask i to be on one side of j at step k and on the
+    other at k + 1: no plan satisfies both, however early the conflict is seen. Here, from the
+    first step where the APTs are closer than r_safe on, the direction of the last step before
+    it (the current positions `now`, `now_others` if none) is held. Steps before it keep the
+    paper's direction, where a safe pair of APTs satisfies its own half-spaces (recursive
+    feasibility is kept). A held direction is turned by `twist` (rad, counter-clockwise about z)
+    for both agents alike, which keeps the pair's halves complementary (i's is minus j's) and
+    makes a symmetric head-on pair slide past each other instead of locking (right-hand rule).
+    own (K, 3), others (N, K, 3), now (3,), now_others (N, 3).
+    """
+    inv = theta_r_inv(theta_z)
+    w = np.concatenate([(now - now_others)[:, None], own[None] - others], axis=1) * inv
+    K1 = w.shape[1]
+    close = np.linalg.norm(w, axis=-1) < r_safe  # (N, K + 1)
+    first = np.where(close.any(axis=1), close.argmax(axis=1), K1)  # first overlapping step
+    hold_at = np.maximum(first - 1, 0)
+    steps = np.arange(K1)[None, :]
+    held = steps >= first[:, None]
+    src = np.where(held, hold_at[:, None], steps)
+    out = np.take_along_axis(w, src[..., None], axis=1)
+    if twist:
+        c, s = np.cos(twist), np.sin(twist)
+        x, y = out[..., 0].copy(), out[..., 1].copy()
+        out[..., 0] = np.where(held, c * x - s * y, x)
+        out[..., 1] = np.where(held, s * x + c * y, y)
+    return out[:, 1:] / inv
+
+
 def halfspaces(
     own: np.ndarray,
     others: np.ndarray,
@@ -66,15 +107,19 @@ def halfspaces(
     cooperative: np.ndarray,
     margin: np.ndarray,
     fallback: np.ndarray,
+    directions: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Half-spaces c' p_i,k >= rhs for every neighbour and step: c (N, K, 3), rhs (N, K).
 
     own (K, 3) and others (N, K, 3) are APT points at the same times; cooperative (N,) bool;
     margin (N,) extra metres; fallback (N, 3) unit directions used where the APTs coincide (they
     must be antisymmetric between i and j, e.g. signed by agent id, so the halves still add up).
+    `directions` (N, K, 3), if given, replaces p_bar_i,k - p_bar_j,k as the direction the normal
+    is taken along (see held_directions); it must be antisymmetric between i and j too.
     """
     inv = theta_r_inv(theta_z)
-    w = (own[None] - others) * inv  # (N, K, 3)
+    diff = own[None] - others if directions is None else directions
+    w = diff * inv  # (N, K, 3)
     norm = np.linalg.norm(w, axis=-1, keepdims=True)
     degenerate = norm < _DEGENERATE
     n = np.where(degenerate, fallback[:, None, :], w / np.where(degenerate, 1.0, norm))

@@ -27,7 +27,13 @@ import scipy.sparse as sp
 from scipy.spatial import HalfspaceIntersection
 
 from agents.apt import APT, check_apt, evaluate_apts
-from agents.collision import fallback_normals, halfspaces, risk_activation, scaled_distance
+from agents.collision import (
+    fallback_normals,
+    halfspaces,
+    held_directions,
+    risk_activation,
+    scaled_distance,
+)
 from agents.model import Prediction, double_integrator, prediction_matrices, rollout
 from agents.qp import QPResult, QPSettings, QPSolver, SoftRows, make_solver
 from swarm_runtime.config.planner import PlannerConfig
@@ -247,6 +253,8 @@ class Planner:
         self.lay = _Layout(self.pred, config, max_hull_faces)
         self.r_safe = config.r_safe
         self.backoff = config.constraint_backoff
+        tm = config.tube_margin
+        self.tube_margin = config.eps if tm == "eps" else float(tm)
         self._kh = self.h * np.arange(self.K + 1)  # offsets of t, t+h, ..., t+Kh
         self._steps = np.arange(1, self.K + 1)[:, None] * self.h
         self._setup_static_bounds()
@@ -341,6 +349,7 @@ class Planner:
         x0 = np.asarray(inp.state, dtype=float).reshape(6)
         if not (math.isfinite(t) and np.all(np.isfinite(x0))):
             return self._fallback(t, None, t_start, "non-finite state or time")
+        x0 = self._estimate(t, x0)
         u_prev = np.asarray(inp.u_prev, dtype=float).reshape(3)
         if not np.all(np.isfinite(u_prev)):
             u_prev = self._last_u
@@ -349,7 +358,9 @@ class Planner:
         l, u = self.l0.copy(), self.u0.copy()
         self._limit_bounds(l, u, x0[3:])
         g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
-        active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l)
+        band = float(inp.hull.z_max) - float(inp.hull.z_min)
+        band = band if math.isfinite(band) else None
+        active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l, band)
         f = self.F_z @ np.concatenate([x0, g, u_prev])
         if dirty or coll_dirty:
             self.A_hard.data[:] = self.lay.values[self.perm_hard]
@@ -391,6 +402,43 @@ class Planner:
             return np.concatenate([pts[shift:], np.repeat(pts[-1:], shift, axis=0)])
         return self._plan_apt.at(t + self._kh[1:])
 
+    def _estimate(self, t: float, x_meas: np.ndarray) -> np.ndarray:
+        """The state to plan from: the previous plan's prediction corrected by the measurement.
+
+        The paper plans from the raw measurement, so every step re-injects the localisation
+        noise: the planned step-1 point jumps by ~sigma, rows tight at step 1 become infeasible
+        and the true centre leaves the region the plan kept to. A constant-gain observer
+        x = x_pred + L (x_meas - x_pred) keeps the estimate's error at sigma sqrt(L / (2 - L))
+        while a real deviation (disturbance, a command not flown) is still followed; a
+        deviation beyond `state_reset` m resets to the measurement. L = 1 is the paper.
+        """
+        L = self.cfg.state_filter_gain
+        if L >= 1.0 or self._plan_apt is None or self._plan_vel is None or self._plan_t is None:
+            return x_meas
+        steps = (t - self._plan_t) / self.h
+        shift = round(steps)
+        if abs(steps - shift) > 1e-6 or not 1 <= shift <= self.K:
+            return x_meas
+        x_pred = np.concatenate([self._plan_apt.points[shift - 1], self._plan_vel[shift - 1]])
+        if not np.all(np.isfinite(x_pred)):
+            return x_meas
+        if np.linalg.norm(x_meas[:3] - x_pred[:3]) > self.cfg.state_reset:
+            return x_meas
+        return x_pred + L * (x_meas - x_pred)
+
+    def _planar(self, band: float | None) -> bool:
+        """Collision normals horizontal: always, never, or when the band is too low ("auto")."""
+        mode = self.cfg.planar_normals
+        if mode == "auto":
+            return band is not None and band < self.cfg.theta_z * self.r_safe
+        return bool(mode)
+
+    def _own_now(self, t: float, x0: np.ndarray) -> np.ndarray:
+        """p_bar_i at t: the previous plan by time (what neighbours see), else the measurement."""
+        if self._plan_apt is None:
+            return x0[:3]
+        return self._plan_apt.at(np.array([t]))[0]
+
     def _limit_bounds(self, l: np.ndarray, u: np.ndarray, v0: np.ndarray) -> None:
         """Velocity rows: the zero-input velocity is v0 at every step, so bounds shift by it."""
         cfg, lay = self.cfg, self.lay
@@ -408,12 +456,27 @@ class Planner:
         """Hull faces and altitude band over all K steps; returns (sub-goal, note, A changed)."""
         A, b, z_lo, z_hi, g, note = self._hull_data(hull, x0)
         bo = self.backoff
+        # The plan starts from the MEASURED state, and the true p_1 is the planned one minus the
+        # measurement error: a plan touching the boundary puts the truth outside about half of
+        # the time. Tube rows are tightened by tube_margin; on step 1, where the measurement
+        # error may not be correctable within one step of a_max, the tightening gives way as far
+        # as needed to keep the row reachable (never past the untightened boundary).
+        tight = self.tube_margin
+        reach = 0.45 * self.cfg.a_max * self.h**2  # 90 % of a_max h^2 / 2 along an axis
         if z_lo is not None:
-            l[self._alt_lo] = z_lo - P0[:, 2] + bo
-            u[self._alt_hi] = z_hi - P0[:, 2] - bo
+            tz = min(tight, self.cfg.altitude_margin_share * (z_hi - z_lo))
+            lo = z_lo - P0[:, 2] + bo + tz
+            hi = z_hi - P0[:, 2] - bo - tz
+            lo[0] = min(lo[0], max(reach, z_lo - P0[0, 2] + bo))
+            hi[0] = max(hi[0], min(-reach, z_hi - P0[0, 2] - bo))
+            l[self._alt_lo], u[self._alt_hi] = lo, hi
         M = A.shape[0]
         if M:
             clear = b[:, None] - A @ P0[:, :2].T - bo  # (M, K)
+            first = clear[:, 0].copy()
+            clear -= tight
+            step1 = -reach * np.sum(np.abs(A), axis=1)
+            clear[:, 0] = np.maximum(clear[:, 0], np.minimum(step1, first))
             u[self._hull.start : self._hull.start + M * self.K] = clear.ravel()
         dirty = False
         key = (A.tobytes(), M)
@@ -458,6 +521,7 @@ class Planner:
         own: np.ndarray,
         P0: np.ndarray,
         l: np.ndarray,
+        band: float | None = None,
     ):
         """Validate APTs, activate, and write the collision half-spaces of the active set."""
         cfg, lay = self.cfg, self.lay
@@ -490,6 +554,24 @@ class Planner:
             return (), rejected, False
         if sel.size > lay.N:  # keep the nearest
             sel = sel[np.argsort(d_min[sel], kind="stable")[: lay.N]]
+        directions = None
+        if cfg.normals == "held":
+            directions = held_directions(
+                own,
+                others[sel],
+                self._own_now(t, x0),
+                pts[sel, 0],
+                self.r_safe,
+                cfg.theta_z,
+                cfg.normal_twist,
+            )
+        if self._planar(band):
+            # The band cannot hold a vertical separation (theta_z r'_min): a normal with a z
+            # component only makes the pair push each other up and down against the band
+            # (noise in z starts it). Horizontal normals keep |dxy| >= r'_min, hence the
+            # ellipsoidal distance too.
+            directions = (own[None] - others[sel]) if directions is None else directions.copy()
+            directions[..., 2] = 0.0
         C, rhs = halfspaces(
             own,
             others[sel],
@@ -498,13 +580,16 @@ class Planner:
             coop[sel],
             margin[sel],
             fallback_normals(self.agent_id, ids[sel]),
+            directions,
         )
         t_rows, _, t_axis, t_coef = lay.coll_t
         n_act = sel.size
         start = lay.coll_start
         lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
         low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff
-        low[np.arange(self.K)[None, :] < k_risk[sel][:, None]] = -INF
+        low[:, 1:] += cfg.collision_buffer
+        first = np.maximum(k_risk[sel] - cfg.risk_lead, 0)
+        low[np.arange(self.K)[None, :] < first[:, None]] = -INF
         l[self._coll.start : self._coll.start + n_act * self.K] = low.ravel()
         active_ids = tuple((int(ids[s]), int(k_risk[s]) + 1) for s in sel)
         return active_ids, rejected, True

@@ -17,6 +17,7 @@ import numpy as np
 
 from agents.apt import APT
 from agents.planner import PlanInput, Planner, PlanOutput
+from swarm_runtime.config.agent import AgentConfig
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.messages import (
     AgentState,
@@ -31,17 +32,6 @@ from swarm_runtime.messages import (
 )
 
 COMMAND_VALID_STEPS = 2.5  # a command is valid this many steps; then the vehicle brakes
-
-
-def apt_from_msg(m: AptMsg) -> APT:
-    return APT(
-        agent_id=m.agent_id,
-        t0=m.t0_ns * 1e-9,
-        h=m.h,
-        points=apt_points(m),
-        cooperative=m.cooperative,
-        margin=m.margin,
-    )
 
 
 def deterministic(config: PlannerConfig) -> PlannerConfig:
@@ -61,14 +51,17 @@ class AgentOutput:
 class AgentRunner:
     """One agent's planner behind message inputs and outputs, with its own sequence numbers."""
 
-    def __init__(self, agent_id: int, config: PlannerConfig) -> None:
+    def __init__(
+        self, agent_id: int, config: PlannerConfig, robustness: AgentConfig | None = None
+    ) -> None:
         self.agent_id = agent_id
         self.config = config
+        self.robustness = robustness or AgentConfig()
         self.planner = Planner(agent_id, config)
         self.u_prev = np.zeros(3)
         self.steps = 0
         self._hull_cache: tuple[int, HullMsg, object] | None = None
-        self._apt_cache: dict[int, tuple[int, APT]] = {}
+        self._points: dict[int, tuple[int, np.ndarray]] = {}
 
     def step(
         self,
@@ -84,7 +77,7 @@ class AgentRunner:
                 t=t_ns * 1e-9,
                 state=x,
                 hull=self._hull(hull),
-                neighbours=[self._apt(j, m) for j, m in sorted(neighbours.items())
+                neighbours=[self._apt(j, m, t_ns) for j, m in sorted(neighbours.items())
                             if j != self.agent_id],
                 u_prev=self.u_prev,
             )
@@ -118,10 +111,22 @@ class AgentRunner:
         self._hull_cache = (m.seq, m, hull)
         return hull
 
-    def _apt(self, j: int, m: AptMsg) -> APT:
-        cached = self._apt_cache.get(j)
-        if cached is not None and cached[0] == m.seq:
-            return cached[1]
-        apt = apt_from_msg(m)
-        self._apt_cache[j] = (m.seq, apt)
-        return apt
+    def _apt(self, j: int, m: AptMsg, t_ns: int) -> APT:
+        """The neighbour's APT as this agent will treat it, given its age at t_ns.
+
+        One step old is the synchronous case. Older: keep an extra margin that grows with the
+        extra age (it may have deviated from what it announced); silent past `silent_after`: it
+        is non-cooperative and gets the whole separation. Without delay handling (the paper's
+        assumption) every APT is taken as one step old and cooperative."""
+        cached = self._points.get(j)
+        if cached is None or cached[0] != m.seq:
+            cached = self._points[j] = (m.seq, apt_points(m))
+        r, h = self.robustness, self.config.h
+        t0 = m.t0_ns * 1e-9
+        if not r.delay_handling:
+            t0 = t_ns * 1e-9 - h
+            return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin)
+        extra = max(0.0, (t_ns - m.t0_ns) * 1e-9 - h)
+        margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
+        cooperative = m.cooperative and extra + h <= r.silent_after
+        return APT(m.agent_id, t0, m.h, cached[1], cooperative, margin)

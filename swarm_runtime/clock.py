@@ -42,24 +42,28 @@ def tick_s(k: int, h: float) -> float:
 
 @dataclass
 class Inbox:
-    """The messages received per key, by sequence number, with a short history per key.
+    """The messages received per key, by sequence number, with a history per key.
 
-    `latest(key, upto)` is the newest message with seq <= upto: a receiver in lockstep asks for
-    what was announced, not for whatever newer message a fast sender already put on the wire.
+    `latest(key, upto, now)` is the newest message with seq <= upto that may be seen at run time
+    `now`: a receiver in lockstep asks for what was announced, not for whatever newer message a
+    fast sender already put on the wire; and an injected fault (swarm_runtime.faults) gives each
+    message the run time it is delivered at, or None when it is lost. The transport itself is
+    lossless, so "has everything announced arrived" (`missing`) is exact; faults are a filter.
     """
 
-    depth: int = 8
-    _by_key: dict[str, deque[tuple[int, Any]]] = field(default_factory=dict)
+    depth: int = 64  # per key: enough for 2.5 s of 5 Hz APTs or 1.3 s of 50 Hz states
+    _by_key: dict[str, deque[tuple[int, Any, float | None]]] = field(default_factory=dict)
 
-    def add(self, key: str, seq: int, message: Any) -> None:
+    def add(self, key: str, seq: int, message: Any, deliver_t: float | None = 0.0) -> None:
         history = self._by_key.setdefault(key, deque(maxlen=self.depth))
+        entry = (seq, message, deliver_t)
         if history and seq <= history[-1][0]:
             # Out of order or repeated: insert in place so `latest` stays correct.
-            items = sorted([*(i for i in history if i[0] != seq), (seq, message)])
+            items = sorted([*(i for i in history if i[0] != seq), entry], key=lambda e: e[0])
             history.clear()
             history.extend(items[-self.depth :])
             return
-        history.append((seq, message))
+        history.append(entry)
 
     def last_seq(self, key: str) -> int | None:
         history = self._by_key.get(key)
@@ -69,10 +73,13 @@ class Inbox:
         last = self.last_seq(key)
         return last is not None and last >= seq
 
-    def latest(self, key: str, upto: int | None = None) -> Any | None:
-        for seq, message in reversed(self._by_key.get(key, ())):
-            if upto is None or seq <= upto:
-                return message
+    def latest(self, key: str, upto: int | None = None, now: float | None = None) -> Any | None:
+        for seq, message, deliver_t in reversed(self._by_key.get(key, ())):
+            if upto is not None and seq > upto:
+                continue
+            if deliver_t is None or (now is not None and deliver_t > now + 1e-12):
+                continue  # lost, or not delivered yet
+            return message
         return None
 
     def missing(self, expect: Mapping[str, int], keys: Iterable[str] | None = None) -> list[str]:

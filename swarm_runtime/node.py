@@ -31,6 +31,8 @@ from swarm_runtime.bus import (
 )
 from swarm_runtime.clock import Inbox
 from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml
+from swarm_runtime.delivery import Receiver, fault_event
+from swarm_runtime.faults import FaultModel
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     Ack,
@@ -140,6 +142,7 @@ class Node:
     _event_seq: int = 0
     _launcher: LivelinessWatch | None = None
     _launcher_seen: bool = False
+    receiver: Receiver | None = None  # injected faults on the links into this process
 
     # -- publishing ------------------------------------------------------------------------------
 
@@ -219,7 +222,14 @@ class Node:
                 msg = self.rejections.decode(key, kind, data)
                 if msg is None:
                     continue
-                self.inbox.add(key, msg.seq, msg)
+                deliver_t, verdict = (
+                    self.receiver.verdict(key, msg) if self.receiver else (0.0, None)
+                )
+                self.inbox.add(key, msg.seq, msg, deliver_t)
+                if verdict is not None:
+                    recorded = fault_event(key, msg, verdict, self.name)
+                    if recorded is not None:
+                        self.event(msg.stamp_ns, recorded[0], **recorded[1])
                 out.append((key, msg))
         return out
 
@@ -261,6 +271,9 @@ def run_node(
         node = Node(name=name, bus=bus, keys=keys)
         if not args.scenario_text:
             args = _fetch_scenario(bus, keys, args)
+        faults = args.scenario.faults
+        if not faults.empty:
+            node.receiver = Receiver(name, keys, FaultModel(faults, args.scenario.run.seed))
         code = body(node, args)
     except Shutdown as stop:
         code = int(stop.code) if isinstance(stop.code, int) else EXIT_OK

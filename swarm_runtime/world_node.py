@@ -65,11 +65,11 @@ class WorldShell:
         for i in snap.newly_arrived:
             self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
 
-    def latch_commands(self, upto: dict[str, int] | None = None) -> None:
-        """Take each agent's newest command (announced seq at most, under the sim clock)."""
+    def latch_commands(self, now: float, upto: dict[str, int] | None = None) -> None:
+        """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
         for i in self.world.agent_ids:
             key = self.keys.cmd(i)
-            cmd = self.node.inbox.latest(key, None if upto is None else upto.get(key))
+            cmd = self.node.inbox.latest(key, None if upto is None else upto.get(key), now)
             if isinstance(cmd, Command):
                 self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
 
@@ -119,7 +119,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
             if time.monotonic() > deadline:
                 raise NodeError(f"step {step}: commands announced but not received")
             node.pump(timeout=0.01)
-        shell.latch_commands(agent_barrier.published)
+        shell.latch_commands(snap.t, agent_barrier.published)
         step += 1
         snap = world.step(h, t_next=tick_s(step, h))
 
@@ -184,7 +184,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
             for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
                 if isinstance(msg, Command):
                     latency.command(msg.stamp_ns)
-        shell.latch_commands()
+        shell.latch_commands(snap.t)
         snap = world.step(dt)
 
 

@@ -371,7 +371,7 @@ def test_from_flags() -> None:
     cfg = FaultConfig.from_flags(latency="50ms", jitter="20ms", drop=0.1, seed=3)
     assert cfg.seed == 3
     assert cfg.links == [
-        LinkFault(links=["*->*"], kinds=["*"], latency=0.05, jitter=0.02, drop=0.1)
+        LinkFault(links=["agent-*->agent-*"], kinds=["apt"], latency=0.05, jitter=0.02, drop=0.1)
     ]
     assert FaultConfig.from_flags(drop="0.25").links[0].drop == 0.25
     assert FaultConfig.from_flags().empty and FaultConfig.from_flags(latency="0ms").links == []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -14,6 +15,12 @@ from agents.model import rollout
 from agents.planner import PlanInput, Planner, cost_matrices, cost_value, limit_facets
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.geometry import HullConstraint
+
+
+def paper_config(**overrides) -> PlannerConfig:
+    """The paper's rules (PlannerConfig.paper_rules), then the test's own settings: the row checks
+    below recompute the paper's rows, which our safer defaults deliberately change."""
+    return msgspec.structs.replace(PlannerConfig().paper_rules(), **overrides)
 
 BACKENDS = ["daqp", "osqp"]
 # The paper's rule activates at exactly r'_min; a plan that changes by a few millimetres between
@@ -65,7 +72,7 @@ def closed_loop(cfg, starts, goals, hull_of, steps, x0=None):
 
 
 def test_condensed_cost_matches_direct_evaluation() -> None:
-    cfg = PlannerConfig(w_stage=1.3, w_terminal=7.0, w_u=0.2, w_d=0.9, K=8, h=0.25)
+    cfg = paper_config(w_stage=1.3, w_terminal=7.0, w_u=0.2, w_d=0.9, K=8, h=0.25)
     from agents.model import prediction_matrices
 
     pred = prediction_matrices(cfg.h, cfg.K)
@@ -86,10 +93,10 @@ def test_each_cost_term_is_present() -> None:
     from agents.model import prediction_matrices
 
     pred = prediction_matrices(0.2, 5)
-    base = PlannerConfig(K=5)
+    base = paper_config(K=5)
     H0, F0 = cost_matrices(pred, base)
     for field in ("w_stage", "w_terminal", "w_u", "w_d"):
-        cfg = PlannerConfig(K=5, **{field: 0.0})
+        cfg = paper_config(K=5, **{field: 0.0})
         H, F = cost_matrices(pred, cfg)
         assert not (np.allclose(H, H0) and np.allclose(F, F0)), field
 
@@ -130,7 +137,7 @@ def check_plan(cfg: PlannerConfig, planner: Planner, out, x0, hull, neighbour: A
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("shape", ["box", "polytope"])
 def test_solved_plan_satisfies_every_imposed_row(backend: str, shape: str) -> None:
-    cfg = PlannerConfig(solver=backend, limit_shape=shape)
+    cfg = paper_config(solver=backend, limit_shape=shape)
     planner = Planner(0, cfg)
     x0 = np.array([0.0, 0.0, 1.0, 0.6, 0.0, 0.0])  # inside the polytope's speed limit too
     hull = box_hull(-1, 6, -0.5, 0.5, [5.0, 0.3, 1.2], z=(0.8, 1.2))
@@ -148,7 +155,7 @@ def test_solved_plan_satisfies_every_imposed_row(backend: str, shape: str) -> No
 
 
 def test_live_rows_count_only_finite_bounds() -> None:
-    cfg = PlannerConfig()
+    cfg = paper_config()
     out = Planner(0, cfg).step(
         PlanInput(
             0.0,
@@ -179,29 +186,29 @@ def plan_once(cfg, neighbours):
 
 
 def test_always_imposes_every_neighbour_in_range_at_every_step() -> None:
-    cfg = PlannerConfig(activation="always", comm_range=4.0)
+    cfg = paper_config(activation="always", comm_range=4.0)
     out = plan_once(cfg, neighbours_at([1.0, 2.0, 3.5, 6.0], cfg))
     assert sorted(out.diag.active) == [(1, 1), (2, 1), (3, 1)]
     assert out.diag.rung == 1
 
 
 def test_risk_imposes_only_neighbours_predicted_inside_r_safe() -> None:
-    cfg = PlannerConfig(activation="risk")
+    cfg = paper_config(activation="risk")
     out = plan_once(cfg, neighbours_at([1.0, 0.39, 2.0], cfg))
     assert out.diag.active == ((2, 1),)
-    cfg = PlannerConfig(activation="risk", activation_margin=0.7)
+    cfg = paper_config(activation="risk", activation_margin=0.7)
     out = plan_once(cfg, neighbours_at([1.0, 0.39, 2.0], cfg))
     assert sorted(out.diag.active) == [(1, 1), (2, 1)]
 
 
 def test_beyond_max_neighbours_the_nearest_are_kept() -> None:
-    cfg = PlannerConfig(activation="always", max_neighbours=2)
+    cfg = paper_config(activation="always", max_neighbours=2)
     out = plan_once(cfg, neighbours_at([3.0, 1.0, 2.0, 1.5], cfg, ids=[5, 6, 7, 8]))
     assert sorted(i for i, _ in out.diag.active) == [6, 8]
 
 
 def test_r_safe_derived_when_not_set() -> None:
-    cfg = PlannerConfig(r_min_prime="derived")
+    cfg = paper_config(r_min_prime="derived")
     assert math.isclose(cfg.r_safe, cfg.r_min + 2 * cfg.eps)
     assert math.isclose(cfg.eps, 3 * cfg.sigma, rel_tol=1e-3)  # 3 sigma at delta = 0.0027
     assert Planner(0, cfg).r_safe == cfg.r_safe
@@ -217,7 +224,7 @@ def test_problems_are_allocated_once(backend: str, monkeypatch) -> None:
     monkeypatch.setattr(
         planner_mod, "make_solver", lambda *a, **k: calls.append(1) or real(*a, **k)
     )
-    cfg = PlannerConfig(solver=backend)
+    cfg = paper_config(solver=backend)
     planner = Planner(0, cfg)
     assert len(calls) == 2  # the hard problem and the slack problem, once
     pattern = (planner.A_hard.indices.copy(), planner.A_hard.indptr.copy())
@@ -236,7 +243,7 @@ def test_problems_are_allocated_once(backend: str, monkeypatch) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_head_on_in_a_corridor(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    cfg = paper_config(solver=backend, activation_margin=MARGIN)
     starts = [np.array([-4.0, 0.05, 1.0]), np.array([4.0, -0.05, 1.0])]
     goals = [np.array([4.0, -0.05, 1.0]), np.array([-4.0, 0.05, 1.0])]
     corridor = [box_hull(-6, 6, -0.8, 0.8, g) for g in goals]  # 1.6 m wide
@@ -251,7 +258,9 @@ def test_head_on_in_a_corridor(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_four_agents_swap_corners(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    # The shipped defaults: under the paper's rules (per-step normals, rows from k_risk) this
+    # symmetric swap ends below r'_min (0.392 m), the failure the defaults exist for.
+    cfg = PlannerConfig(solver=backend)
     corners = [(-2, -2), (2, -2), (2, 2), (-2, 2)]
     starts = [np.array([*c, 1.0]) for c in corners]
     goals = [
@@ -270,7 +279,7 @@ def test_four_agents_swap_corners(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_overlapping_start_takes_the_ladder_and_recovers(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend, activation_margin=MARGIN)
+    cfg = paper_config(solver=backend, activation_margin=MARGIN)
     starts = [np.array([0.0, -0.1, 1.0]), np.array([0.0, 0.1, 1.0])]  # 0.2 m: inside r'_min
     goals = [np.array([0.0, -0.1, 1.0]), np.array([0.0, 0.1, 1.0])]
     hulls = [box_hull(-2, 2, -1, 1, g) for g in goals]
@@ -291,7 +300,7 @@ def test_overlapping_start_takes_the_ladder_and_recovers(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_agent_outside_its_hull_comes_back(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend)
+    cfg = paper_config(solver=backend)
     planner = Planner(0, cfg)
     hull = box_hull(-2, 2, -0.5, 0.5, [1.0, 0.0, 1.0])
     x = np.array([0.0, 0.9, 1.0, 0.0, 0.0, 0.0])  # 0.4 m outside the y <= 0.5 face
@@ -308,7 +317,7 @@ def test_agent_outside_its_hull_comes_back(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_over_budget_falls_to_a_braking_plan(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend, time_budget_ms=1e-6)
+    cfg = paper_config(solver=backend, time_budget_ms=1e-6)
     planner = Planner(0, cfg)
     x0 = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
     out = planner.step(PlanInput(0.0, x0, box_hull(-5, 5, -1, 1, [4, 0, 1]), [], np.zeros(3)))
@@ -359,7 +368,7 @@ def garbage_inputs(cfg):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_garbage_never_raises(backend: str) -> None:
-    cfg = PlannerConfig(solver=backend)
+    cfg = paper_config(solver=backend)
     for name, inp in garbage_inputs(cfg):
         for warm in (False, True):
             planner = Planner(0, cfg)
@@ -380,7 +389,7 @@ def test_garbage_never_raises(backend: str) -> None:
 
 
 def test_rejected_apts_are_counted_and_unused() -> None:
-    cfg = PlannerConfig()
+    cfg = paper_config()
     nan_apt = APT(1, 0.0, cfg.h, np.full((cfg.K, 3), np.nan))
     close = hold_apt(2, [0.3, 0.0, 1.0], cfg)
     out = plan_once(cfg, [nan_apt, close, APT(3, 0.0, 0.2, np.zeros((4, 2)))])
@@ -390,7 +399,7 @@ def test_rejected_apts_are_counted_and_unused() -> None:
 
 
 def test_reset_forgets_the_previous_plan() -> None:
-    cfg = PlannerConfig(time_budget_ms=1e-6)  # rung 3 shows what the planner falls back on
+    cfg = paper_config(time_budget_ms=1e-6)  # rung 3 shows what the planner falls back on
     planner = Planner(0, cfg)
     x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
     hull = box_hull(-5, 5, -1, 1, [4, 0, 1])
@@ -403,7 +412,7 @@ def test_reset_forgets_the_previous_plan() -> None:
 
 
 def test_hull_marked_outside_goes_straight_to_soft_tube_rows() -> None:
-    cfg = PlannerConfig()
+    cfg = paper_config()
     hull = box_hull(-2, 2, -0.5, 0.5, [1.0, 0.0, 1.0])
     outside = HullConstraint(
         A=hull.A, b=hull.b, z_min=hull.z_min, z_max=hull.z_max, subgoal=hull.subgoal, outside=True
@@ -415,7 +424,7 @@ def test_hull_marked_outside_goes_straight_to_soft_tube_rows() -> None:
 
 
 def test_more_faces_than_allocated_keeps_the_nearest() -> None:
-    cfg = PlannerConfig()
+    cfg = paper_config()
     planner = Planner(0, cfg, max_hull_faces=4)
     angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
     A = np.c_[np.cos(angles), np.sin(angles)]

@@ -89,9 +89,11 @@ class LogAnalysis:
     kinds: dict[str, dict[str, float | int | None]]  # per key kind: totals and latency
     apt_loss: dict[int, dict[str, int]]  # per sending agent: recorded, expected, missing
     truncated: bool
+    extras: dict[str, Any] = field(default_factory=dict)  # what launch adds to Metrics
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = msgspec.to_builtins(self.metrics)
+        out.update(msgspec.to_builtins(self.extras))
         out["links"] = {
             "clock": self.clock,
             "latency": self.latency_kind,
@@ -106,6 +108,12 @@ class LogAnalysis:
 
 def _as_dict(s: LinkStats) -> dict[str, Any]:
     return {name: getattr(s, name) for name in LinkStats.__dataclass_fields__}
+
+
+def _above(delays_ns: list[int], offset: int | None) -> np.ndarray:
+    """Delays minus the offset, in integers first: epoch nanoseconds (~1.7e18) do not fit a
+    float64 to the nanosecond, their difference does."""
+    return (np.asarray(delays_ns, dtype=np.int64) - (offset or 0)).astype(float)
 
 
 def _ms(values: np.ndarray, q: float) -> float | None:
@@ -129,11 +137,12 @@ class LinkTracker:
                 kind = self.keys.parse(key).kind
             except ValueError:
                 return  # the scene channel, foreign keys
-            track = self.tracks[key] = _KeyTrack(kind)
+            track = _KeyTrack(kind)
         try:
             head = _HEAD.decode(data)
         except msgspec.DecodeError:
-            return
+            return  # not a message (the RunAnalyzer counts it as rejected)
+        self.tracks.setdefault(key, track)
         track.count += 1
         track.seqs.add(head.seq)
         if self.clock == "wall":
@@ -161,7 +170,7 @@ class LinkTracker:
 
     def _link(self, key: str, t: _KeyTrack, offset: int | None) -> LinkStats:
         first, last = (min(t.seqs), max(t.seqs)) if t.seqs else (0, 0)
-        delays = np.asarray(t.delays_ns, dtype=float) - (offset or 0)
+        delays = _above(t.delays_ns, offset)
         return LinkStats(
             key=key,
             kind=t.kind,
@@ -182,9 +191,7 @@ class LinkTracker:
             by_kind[s.kind].append(s)
         for kind, group in sorted(by_kind.items()):
             if self.clock == "wall":
-                values = np.concatenate(
-                    [np.asarray(self.tracks[s.key].delays_ns, dtype=float) for s in group]
-                ) - (offset or 0)
+                values = _above([d for s in group for d in self.tracks[s.key].delays_ns], offset)
             else:
                 values = np.asarray(
                     [b - a for (k, _), (a, b) in self._ticks.items() if k == kind], dtype=float
@@ -231,7 +238,20 @@ def analyze_log(reader: LogReader) -> LogAnalysis:
         kinds=kinds,
         apt_loss=_apt_loss(links, ctx.keys),
         truncated=reader.truncated,
+        extras=summary_extras(analyzer),
     )
+
+
+def summary_extras(analyzer: Any) -> dict[str, Any]:
+    """The run figures `swarm launch --json` prints beside the Metrics, taken from the same
+    analyzer (the wall-clock state -> command latency event, missed planning deadlines), so the
+    two summaries stay comparable key by key."""
+    out: dict[str, Any] = {}
+    if hasattr(analyzer, "latency"):
+        out["state_to_cmd"] = analyzer.latency
+    if hasattr(analyzer, "deadlines_missed"):
+        out["deadlines_missed"] = analyzer.deadlines_missed
+    return out
 
 
 # -- presentation -----------------------------------------------------------------------------

@@ -18,16 +18,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.runner import AgentRunner, deterministic
-from swarm_runtime.clock import tick_ns, tick_s
+from agents.runner import AgentOutput, AgentRunner, deterministic
+from swarm_runtime.clock import Inbox, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
-from swarm_runtime.messages import AptMsg
+from swarm_runtime.delivery import Receiver
+from swarm_runtime.faults import FaultModel
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
 from swarm_runtime.obstacles import Obstacle
 from swarm_runtime.world import WorldSnapshot, obstacle_msg, state_msg, world_from_scenario
 from tube_service.core import TubeServiceCore
 from tube_service.layout import build_layout, explicit_scenario
-from tube_service.runner import TubeRunner
+from tube_service.runner import TubeOutput, TubeRunner
 from tube_service.tube import Tube
 
 
@@ -68,17 +71,28 @@ class SimResult:
 
 
 class SwarmSimulation:
-    """The cores of one run, wired in one process; `step()` advances one planning step."""
+    """The cores of one run, wired in one process; `step()` advances one planning step.
+
+    Each simulated process has its own inbox behind its own fault receiver, exactly as the
+    processes of a launch have, so injected faults act the same way in both.
+    """
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario = explicit_scenario(scenario)
         layout = build_layout(scenario)
         cfg = scenario.planner
+        self.keys = Keys("sim")
         self.world = world_from_scenario(scenario)
         self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, scenario.tube))
         planner_cfg = deterministic(cfg)
-        self.agents = {i: AgentRunner(i, planner_cfg) for i in sorted(layout.starts)}
-        self.apts: dict[int, AptMsg] = {}
+        self.agents = {
+            i: AgentRunner(i, planner_cfg, scenario.agent) for i in sorted(layout.starts)
+        }
+        model = None if scenario.faults.empty else FaultModel(scenario.faults, scenario.run.seed)
+        names = ["world", "tube", *(f"agent-{i}" for i in self.agents)]
+        self.receivers = {n: Receiver(n, self.keys, model) for n in names}
+        self.inboxes = {n: Inbox() for n in names}
+        self.state_timeout_ns = round(scenario.agent.state_timeout * 1e9)
         self.k = 0
         self.metrics = MetricsAccumulator(
             scenario=scenario.name,
@@ -96,27 +110,70 @@ class SwarmSimulation:
     def done(self) -> bool:
         return len(self.snapshot.arrived) == len(self.agents)
 
+    def _send(self, key: str, msg: Message, to: list[str]) -> None:
+        for name in to:
+            deliver_t, _ = self.receivers[name].verdict(key, msg)
+            self.inboxes[name].add(key, msg.seq, msg, deliver_t)
+
     def step(self) -> StepRecord:
-        h, snap, k = self.scenario.planner.h, self.snapshot, self.k
-        t_ns, seq = tick_ns(k, h), k + 1
-        states = {i: state_msg(i, x, t_ns, seq) for i, x in snap.measured.items()}
-        obstacles = [obstacle_msg(o, snap.t, t_ns, seq) for o in snap.obstacles]
-        tube_out = self.tube.step(t_ns, h, states, obstacles)
+        h, snap, k, keys = self.scenario.planner.h, self.snapshot, self.k, self.keys
+        t_ns, seq, t = tick_ns(k, h), k + 1, snap.t
+        for i, x in snap.measured.items():
+            self._send(keys.state(i), state_msg(i, x, t_ns, seq), ["tube", f"agent-{i}"])
+        for o in snap.obstacles:
+            self._send(keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"])
+        tube_out = self._tube_step(t_ns)
         self.current_tube = tube_out.update.tube
         self._record_truth(snap)
-        apts: dict[int, AptMsg] = {}
-        for i, runner in self.agents.items():
-            out = runner.step(t_ns, states[i], tube_out.hulls[i], self.apts)
-            apts[i] = out.apt
-            self.world.set_command(i, np.asarray(out.cmd.u))
+        for i, hull in tube_out.hulls.items():
+            self._send(keys.hull(i), hull, [f"agent-{i}"])
+        outputs = {i: out for i in self.agents if (out := self._agent_step(i, t_ns)) is not None}
+        for i, out in outputs.items():
+            others = [f"agent-{j}" for j in self.agents if j != i]
+            self._send(keys.apt(i), out.apt, others)
+            self._send(keys.cmd(i), out.cmd, ["world"])
             d = out.diag
             self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+        world_inbox = self.inboxes["world"]
+        for i in self.agents:
+            cmd = world_inbox.latest(keys.cmd(i), now=t)
+            if isinstance(cmd, Command):
+                self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
+        apts = {i: out.apt for i, out in outputs.items()}
         self.metrics.record_plans({i: np.asarray(m.points[0]) for i, m in apts.items()})
-        self.apts = apts
         record = StepRecord(t_ns=t_ns, truth=snap.truth, apts=apts)
         self.k += 1
         self.snapshot = self.world.step(h, t_next=tick_s(self.k, h))
         return record
+
+    def _tube_step(self, t_ns: int) -> TubeOutput:
+        inbox, keys, t = self.inboxes["tube"], self.keys, t_ns * 1e-9
+        states = {
+            i: m
+            for i in self.agents
+            if isinstance(m := inbox.latest(keys.state(i), now=t), AgentState)
+        }
+        obstacles = [
+            m
+            for o in sorted(ob.obstacle_id for ob in self.world.obstacles)
+            if isinstance(m := inbox.latest(keys.obstacle(o), now=t), ObstacleMsg)
+        ]
+        return self.tube.step(t_ns, self.scenario.planner.h, states, obstacles)
+
+    def _agent_step(self, i: int, t_ns: int) -> AgentOutput | None:
+        """As agents.__main__.AgentShell.step: plan with what agent i may see at t_ns."""
+        inbox, keys, now = self.inboxes[f"agent-{i}"], self.keys, t_ns * 1e-9
+        state, hull = inbox.latest(keys.state(i), now=now), inbox.latest(keys.hull(i), now=now)
+        if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
+            return None
+        if t_ns - state.stamp_ns > self.state_timeout_ns:
+            return None
+        apts = {
+            j: m
+            for j in self.agents
+            if j != i and isinstance(m := inbox.latest(keys.apt(j), now=now), AptMsg)
+        }
+        return self.agents[i].step(state.stamp_ns, state, hull, apts)
 
     def _record_truth(self, snap: WorldSnapshot) -> None:
         tube = self.current_tube

@@ -52,17 +52,14 @@ class TubeShell:
         return [k.state(i) for i in self.agents] + [k.obstacle(o) for o in self.obstacle_ids]
 
     def step(self, t_ns: int, upto: dict[str, int] | None) -> None:
-        k, inbox = self.keys, self.node.inbox
-        states = {}
-        for i in self.agents:
-            m = inbox.latest(k.state(i), None if upto is None else upto.get(k.state(i)))
-            if m is not None:
-                states[i] = m
+        k, inbox, now = self.keys, self.node.inbox, t_ns * 1e-9
+
+        def newest(key: str) -> Message | None:
+            return inbox.latest(key, None if upto is None else upto.get(key), now)
+
+        states = {i: m for i in self.agents if isinstance(m := newest(k.state(i)), AgentState)}
         obstacles = [
-            m
-            for o in self.obstacle_ids
-            if (m := inbox.latest(k.obstacle(o), None if upto is None else upto.get(k.obstacle(o))))
-            is not None
+            m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
         ]
         out = self.runner.step(t_ns, self.h, states, obstacles)
         for i, hull in out.hulls.items():

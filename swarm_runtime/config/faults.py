@@ -256,13 +256,17 @@ class FaultConfig(_Spec):
         seed: int | None = None,
     ) -> FaultConfig:
         """The `swarm launch --latency 50ms --jitter 20ms --drop 0.1 --seed N` shorthand: one
-        fault on every link and kind. Raises ValueError naming the bad flag."""
+        fault on the agents' exchange of APTs (every agent-to-agent link), the communication the
+        paper assumes synchronous and perfect. Raises ValueError naming the bad flag."""
         lat = parse_duration(latency, "--latency") if latency is not None else 0.0
         jit = parse_duration(jitter, "--jitter") if jitter is not None else 0.0
         p = _parse_probability(drop, "--drop") if drop is not None else 0.0
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise ValueError(f"--seed {seed!r}: want an integer")
-        links = [LinkFault(latency=lat, jitter=jit, drop=p)] if (lat or jit or p) else []
+        fault = LinkFault(
+            links=["agent-*->agent-*"], kinds=["apt"], latency=lat, jitter=jit, drop=p
+        )
+        links = [fault] if (lat or jit or p) else []
         return cls(seed=seed, links=links)
 
     def overridden_by(self, other: FaultConfig) -> FaultConfig:

@@ -40,7 +40,10 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     w_d: float = 0.5
     # Collision constraint activation: the paper's risk rule or the always-on BVC baseline.
     activation: Literal["risk", "always"] = "risk"
-    activation_margin: float = 0.0  # added to r'_min in the activation test (0 = the paper)
+    # Added to r'_min in the activation test; 0 is the paper. Not the paper's default: a pair
+    # inactive at r'_min exactly has no rows, so its next plans may close in to below r'_min
+    # (each agent moves its plan by up to ~0.1 m per step): the margin activates it first.
+    activation_margin: float = 0.2
     # Rows of an active neighbour are imposed from step max(1, k_risk - risk_lead); 0 is the
     # paper (from k_risk). Not the paper's default: rows before k_risk are absent, so the new
     # plans may cross there, and the next step finds the conflict at k_risk = 1 or 2, too late
@@ -62,6 +65,11 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     planar_normals: bool | Literal["auto"] = "auto"
     comm_range: float = 5.0  # neighbours farther than this are ignored (m)
     max_neighbours: int = 12  # collision rows allocated once for this many neighbours
+    # State estimate: gain of the observer that corrects the previous plan's prediction by the
+    # measurement (1 = plan from the raw measurement, the paper), and the deviation (m) beyond
+    # which it resets to the measurement. Not the paper's default: see Planner._estimate.
+    state_filter_gain: float = 0.2
+    state_reset: float = 0.3
     # Solver.
     # DAQP (dense active set) is the default: OSQP misses the per-step time targets of
     # `python -m tools.bench planner`; OSQP stays supported behind agents/qp.py.
@@ -102,6 +110,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (min(self.w_stage, self.w_terminal, self.w_u, self.w_d) >= 0, "weights >= 0"),
             (self.activation_margin >= 0, "activation_margin must be >= 0"),
             (self.risk_lead >= 0, "risk_lead must be >= 0"),
+            (0 < self.state_filter_gain <= 1, "state_filter_gain must be in (0, 1]"),
+            (self.state_reset > 0, "state_reset must be > 0"),
             (self.comm_range > 0, "comm_range must be > 0"),
             (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
             (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
@@ -112,6 +122,22 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+
+    def paper_rules(self) -> PlannerConfig:
+        """This config with every safety rule as the paper defines it (where our defaults differ):
+        activation at r'_min exactly, rows from k_risk, per-step normals with a z component, no
+        tube tightening, no collision buffer, planning from the raw measurement."""
+        return msgspec.structs.replace(
+            self,
+            activation_margin=0.0,
+            risk_lead=0,
+            normals="per_step",
+            normal_twist=0.0,
+            planar_normals=False,
+            tube_margin=0.0,
+            collision_buffer=0.0,
+            state_filter_gain=1.0,
+        )
 
     @property
     def eps(self) -> float:

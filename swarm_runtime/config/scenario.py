@@ -21,6 +21,8 @@ from typing import Any, Literal
 
 import msgspec
 
+from swarm_runtime.config.agent import AgentConfig
+from swarm_runtime.config.faults import FaultConfig
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.config.tube import TubeConfig
 
@@ -130,12 +132,14 @@ class Scenario(_Spec):
     name: str = "unnamed"
     description: str = ""
     planner: PlannerConfig = msgspec.field(default_factory=PlannerConfig)
+    agent: AgentConfig = msgspec.field(default_factory=AgentConfig)
     tube: TubeConfig = msgspec.field(default_factory=TubeConfig)
     geometry: GeometrySpec = msgspec.field(default_factory=GeometrySpec)
     swarm: SwarmSpec = msgspec.field(default_factory=SwarmSpec)
     agents: list[AgentSpec] = []
     obstacles: list[ObstacleSpec] = []
     run: RunSpec = msgspec.field(default_factory=RunSpec)
+    faults: FaultConfig = msgspec.field(default_factory=FaultConfig)
 
     def __post_init__(self) -> None:
         ids = [a.id for a in self.agents]

@@ -1,0 +1,30 @@
+"""How an agent copes with an imperfect network (issue 7): the paper assumes synchronous, perfect
+exchange of APTs; these settings say what an agent does when that does not hold.
+
+With `delay_handling = false` the agent behaves as the paper assumes: every neighbour APT is taken
+as if it were one step old and cooperative, whatever its real age.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+
+class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    delay_handling: bool = True
+    # Extra separation kept from a neighbour whose APT is older than one step: it may have
+    # deviated from it by up to its speed times the extra age (bounded).
+    stale_margin_rate: float = 1.0  # m per s of extra age (v_max)
+    stale_margin_max: float = 0.3  # m
+    # A neighbour silent this long is non-cooperative: it gets the whole separation, held at the
+    # last point of its last APT (it may be dead, frozen or cut off).
+    silent_after: float = 1.0  # s
+    # No fresh measurement of our own state for this long: do not plan (the last command expires
+    # and the vehicle's failsafe brakes to a hover) rather than fly blind.
+    state_timeout: float = 0.5  # s
+
+    def __post_init__(self) -> None:
+        if min(self.stale_margin_rate, self.stale_margin_max) < 0:
+            raise ValueError("stale margins must be >= 0")
+        if self.silent_after <= 0 or self.state_timeout <= 0:
+            raise ValueError("silent_after and state_timeout must be > 0")

@@ -1,0 +1,219 @@
+"""`swarm info` and `swarm analyze` on real and synthetic logs; bad input for every log command.
+
+The end-to-end check: `swarm analyze --json` of a launch's log gives exactly the launch's own
+summary for every metric that is not a wall-time figure of the launch itself.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from swarm_runtime.keys import Keys
+from swarm_runtime.recording import FORMAT_METADATA_NAME, PROFILE, LogWriter
+from tools.bench.analyze import write_synthetic_log
+from tools.log_commands import LinkTracker, analyze_log
+from tools.logs import open_log
+
+SWARM = [sys.executable, "-m", "tools.cli"]
+WALL_FIELDS = {"ended", "died", "wall_s", "startup_s", "realtime_factor", "log"}
+
+
+def _swarm(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*SWARM, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """One real launch of corridor-swap-2 (every process, Zenoh, the recorder), with --json."""
+    folder = tmp_path_factory.mktemp("launch")
+    log = folder / "run.mcap"
+    r = subprocess.run(
+        [*SWARM, "launch", "corridor-swap-2", "--json", "--out", str(log)],
+        capture_output=True, text=True, timeout=120, cwd=folder,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    return log, json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_analyze_of_a_launch_log_equals_the_launch_summary(launched: tuple[Path, dict]) -> None:
+    log, summary = launched
+    r = _swarm("analyze", str(log), "--json")
+    assert r.returncode == 0, r.stderr
+    analysed = json.loads(r.stdout)
+    compared = {k: v for k, v in summary.items() if k not in WALL_FIELDS}
+    assert len(compared) >= 20
+    assert {k: analysed[k] for k in compared} == compared
+    links = analysed["links"]
+    assert links["clock"] == "sim" and links["offset_ns"] is None
+    assert set(links["apt_loss"]) == {"0", "1"}
+    assert all(v["missing"] == 0 for v in links["apt_loss"].values())
+    kinds = links["per_kind"]
+    assert {"apt", "truth", "hull", "diag", "clock"} <= set(kinds)
+    assert all(k["p50_ms"] is not None and k["p50_ms"] >= 0 for k in kinds.values())
+
+
+def test_info_json_lists_channels_metadata_and_the_scene(launched: tuple[Path, dict]) -> None:
+    log, summary = launched
+    r = _swarm("info", str(log), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["truncated"] is False and info["format_version"] == "1"
+    assert info["message_count"] == sum(c["count"] for c in info["channels"])
+    run_id = info["metadata"]["run"]["run_id"]
+    assert info["metadata"]["scenario"]["name"] == "corridor-swap-2"
+    by_key = {c["key"]: c for c in info["channels"]}
+    scene = by_key[f"swarm/{run_id}/scene"]
+    assert scene["schema"] == "foxglove.SceneUpdate"
+    assert scene["count"] >= summary["t_end_s"] / 0.2  # at least 5 Hz of run time
+    assert by_key[f"swarm/{run_id}/agent/0/apt"]["count"] == summary["solves"] // 2
+    table = _swarm("info", str(log))
+    assert table.returncode == 0 and "complete" in table.stdout and "scenario" in table.stdout
+
+
+def test_recorded_scene_equals_a_rebuild_from_the_launch_log(launched: tuple[Path, dict]) -> None:
+    from tools.scene import recorded_scenes, run_context, scenes
+
+    reader = open_log(launched[0])
+    ctx = run_context(reader)
+    recorded = [
+        (m.publish_time_ns, m.log_time_ns, m.data) for m in recorded_scenes(reader, ctx.keys)
+    ]
+    assert recorded and recorded == list(scenes(reader, ctx))
+
+
+def test_a_truncated_log_still_reads_and_says_so(
+    launched: tuple[Path, dict], tmp_path: Path
+) -> None:
+    data = launched[0].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    r = _swarm("info", str(cut), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["truncated"] is True and info["note"] and info["message_count"] > 0
+    assert "truncated" in _swarm("info", str(cut)).stdout.lower()
+    a = _swarm("analyze", str(cut), "--json")
+    assert a.returncode in (0, 1), a.stderr  # a mission cut short may count as failed
+    assert json.loads(a.stdout)["truncated"] is True
+
+
+def _raw_mcap(path: Path, fmt_version: str) -> None:
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile=PROFILE, library="test")
+        w.add_metadata(FORMAT_METADATA_NAME, {"format_version": fmt_version})
+        w.finish()
+
+
+def _bad_logs(tmp: Path) -> dict[str, Path]:
+    good = tmp / "good.mcap"
+    write_synthetic_log(good, agents=1, duration_s=0.4, run_id="bad-t")
+    files = {
+        "missing": tmp / "missing.mcap",
+        "empty": tmp / "empty.mcap",
+        "header": tmp / "header.mcap",
+        "not-mcap": tmp / "text.mcap",
+        "version": tmp / "v99.mcap",
+        "no-scenario": tmp / "nometa.mcap",
+    }
+    files["empty"].write_bytes(b"")
+    files["header"].write_bytes(good.read_bytes()[:5])
+    files["not-mcap"].write_text("this is not a log\n" * 20)
+    _raw_mcap(files["version"], "99")
+    with LogWriter(files["no-scenario"], {"run": {"run_id": "x"}}) as w:
+        w.write("swarm/x/clock", "ClockTick", {}, b"{}", 1, 1)
+    return files
+
+
+@pytest.fixture(scope="module")
+def bad_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return _bad_logs(tmp_path_factory.mktemp("bad"))
+
+
+def _invoke(*args: str) -> tuple[int, str]:
+    """Run a command in this process (fast): exit code and stderr."""
+    from typer.testing import CliRunner
+
+    from tools.cli import app
+
+    r = CliRunner().invoke(app, list(args))
+    return r.exit_code, r.stderr
+
+
+@pytest.mark.parametrize("what", ["missing", "empty", "header", "not-mcap", "version"])
+@pytest.mark.parametrize("command", ["info", "analyze", "plot", "replay"])
+def test_bad_logs_give_one_line_and_exit_2(
+    bad_logs: dict[str, Path], what: str, command: str, tmp_path: Path
+) -> None:
+    extra = ["--out", str(tmp_path / "figs")] if command == "plot" else []
+    code, err = _invoke(command, str(bad_logs[what]), *extra)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err and str(bad_logs[what].name) in lines[0]
+
+
+@pytest.mark.parametrize("command", ["analyze", "plot"])
+def test_a_log_without_run_metadata_is_bad_input(
+    bad_logs: dict[str, Path], command: str, tmp_path: Path
+) -> None:
+    extra = ["--out", str(tmp_path / "figs")] if command == "plot" else []
+    code, err = _invoke(command, str(bad_logs["no-scenario"]), *extra)
+    assert code == 2 and "no scenario" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_bad_input_from_the_real_entry_point_has_no_traceback(bad_logs: dict[str, Path]) -> None:
+    r = _swarm("info", str(bad_logs["version"]))
+    assert r.returncode == 2 and "format version" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_loss_is_counted_per_sender_from_the_seq_range(tmp_path: Path) -> None:
+    log = write_synthetic_log(tmp_path / "lossy.mcap", agents=3, duration_s=4.0, drop_apt=0.2,
+                              seed=3, run_id="lossy")  # fmt: skip
+    result = analyze_log(open_log(log.path))
+    steps = log.steps + 1
+    for agent, loss in result.apt_loss.items():
+        dropped = log.dropped_apts.get(agent, [])
+        inner = [s for s in dropped if 1 < s < steps]  # a gap at either end is not seen
+        assert loss["missing"] == len(inner)
+        assert loss["recorded"] == steps - len(dropped)
+    assert sum(len(v) for v in log.dropped_apts.values()) > 0
+    assert result.kinds["apt"]["missing"] == sum(v["missing"] for v in result.apt_loss.values())
+    assert result.kinds["truth"]["missing"] == 0
+
+
+def test_wall_clock_latency_is_reported_above_the_smallest_offset(tmp_path: Path) -> None:
+    log = write_synthetic_log(tmp_path / "wall.mcap", agents=2, duration_s=2.0, clock="wall",
+                              run_id="wall-t")  # fmt: skip
+    result = analyze_log(open_log(log.path))
+    assert result.clock == "wall"
+    delays = np.asarray(log.delays_ns, dtype=float)
+    assert result.offset_ns == 1_700_000_000_000_000_000 + int(delays.min())
+    above = (delays - delays.min()) * 1e-6
+    links = {s.key: s for s in result.links}
+    everything = [links[k] for k in links if not k.endswith("/scene")]
+    assert max(s.latency_max_ms for s in everything) == pytest.approx(above.max(), abs=1e-6)
+    truth = links["swarm/wall-t/agent/0/truth"]
+    assert 0 <= truth.latency_p50_ms <= truth.latency_p99_ms <= truth.latency_max_ms <= 3.0
+
+
+def test_link_tracker_counts_duplicates_and_ignores_foreign_keys() -> None:
+    keys = Keys("dup")
+    t = LinkTracker(keys, "sim")
+    for seq in (1, 2, 2, 5):
+        t.add(keys.apt(0), json.dumps({"seq": seq, "stamp_ns": seq}).encode(), seq)
+    t.add("swarm/dup/scene", b"{}", 9)
+    t.add(keys.apt(1), b"not json", 9)
+    _, _, links, kinds = t.result()
+    (link,) = links
+    assert (link.count, link.seq_first, link.seq_last, link.missing, link.duplicates) == (
+        4, 1, 5, 2, 1)  # fmt: skip
+    assert kinds["apt"]["missing"] == 2
