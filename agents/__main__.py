@@ -17,6 +17,7 @@ import msgspec
 
 from agents.runner import AgentRunner, deterministic
 from swarm_runtime.clock import step_ns
+from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
@@ -25,6 +26,7 @@ from swarm_runtime.node import (
     base_parser,
     declare_alive,
     parse_node_args,
+    run_lockstep,
     run_node,
 )
 
@@ -72,18 +74,16 @@ class AgentShell:
 FRESH_STATE_WAIT_S = 0.05  # wall clock: longest wait for a new measurement before planning
 
 
-def run_sim(node: Node, shell: AgentShell) -> int:
-    last_tick = -1
-    pending: ClockTick | None = None
-    keys = shell.input_keys()
-    while True:
-        for _key, msg in node.pump(timeout=0.05):
-            if isinstance(msg, ClockTick) and msg.phase == "agents" and msg.tick > last_tick:
-                pending = msg
-        if pending is not None and node.complete(pending, keys):
-            shell.step(pending.t_ns, pending.expect)
-            node.ack(pending)
-            last_tick, pending = pending.tick, None
+def run_sim(node: Node, shell: AgentShell, events: Sequence[ProcessEvent]) -> int:
+    k = shell.keys
+    return run_lockstep(
+        node,
+        "agents",
+        shell.input_keys(),
+        lambda tick: shell.step(tick.t_ns, tick.expect),
+        events,
+        rejoin_keys=[k.state(shell.id), k.hull(shell.id)],
+    )
 
 
 def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
@@ -126,7 +126,7 @@ def body(node: Node, args: NodeArgs) -> int:
         node.subscribe(k.clock(), ClockTick)
     declare_alive(node)
     if args.clock == "sim":
-        return run_sim(node, shell)
+        return run_sim(node, shell, args.scenario.faults.events)
     h = args.scenario.planner.h
     phase = args.extra.phase if args.extra.phase is not None else 0.0
     return run_wall(node, shell, h, phase)

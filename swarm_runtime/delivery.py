@@ -9,8 +9,10 @@ faulted: the lockstep is the simulator's machinery, not a link of the swarm.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.faults import FaultModel, FaultStats, Verdict
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import Message
@@ -58,3 +60,33 @@ def fault_event(key: str, msg: Message, v: Verdict, receiver: str) -> tuple[str,
     if v.delay is not None and v.delay > 0:
         return "fault.delay", {"key": key, "seq": msg.seq, "dst": receiver, "delay": v.delay}
     return None
+
+
+ProcessState = str  # "up" | "frozen" | "down"
+
+
+def process_state(events: Sequence[ProcessEvent], name: str, t: float) -> ProcessState:
+    """What the scenario's process events make of process `name` at run time t.
+
+    kill: down from `at` on. freeze: frozen during [at, at + duration). restart: down during
+    [at, at + duration), then up again as a new process (no memory of before). Under the sim
+    clock the processes apply their own schedule at tick times (a kill is a real SIGKILL of
+    itself), so a faulted run is as reproducible as a clean one.
+    """
+    state: ProcessState = "up"
+    for ev in sorted(events, key=lambda e: e.at):
+        if not ev.applies_to(name) or ev.at > t + 1e-9:
+            continue
+        if ev.action == "kill":
+            return "down"
+        inside = t < ev.ends_at - 1e-9
+        if ev.action == "freeze" and inside:
+            state = "frozen"
+        elif ev.action == "restart":
+            state = "down" if inside else "up"
+    return state
+
+
+def restarts_due(events: Sequence[ProcessEvent], t0: float, t1: float) -> list[ProcessEvent]:
+    """Restart events whose process comes back within (t0, t1]."""
+    return [e for e in events if e.action == "restart" and t0 < e.ends_at <= t1 + 1e-9]

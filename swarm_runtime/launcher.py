@@ -17,13 +17,15 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
+from swarm_runtime.config.faults import ProcessEvent
+from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import ClockTick, Event, Rejections
+from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
 
 STOP_GRACE_S = 5.0
 # Without these the run cannot go on; an agent, the tube service or the recorder that dies is
@@ -85,10 +87,68 @@ class LaunchOutcome:
     reason: str  # "finished" | "timeout" | "interrupted" | "child-died" | "start-failed"
     finished: Event | None = None
     died: dict[str, int] = field(default_factory=dict)  # unexpected exits: name -> code
+    faulted: dict[str, str] = field(default_factory=dict)  # injected process faults: name -> what
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     startup_s: float = 0.0
     rejected: int = 0
+
+
+class ProcessFaults:
+    """The scenario's process events as the launcher carries them out.
+
+    Under the sim clock processes kill and freeze themselves at tick times (swarm_runtime.node.
+    run_lockstep) and the launcher only respawns restarted ones; under the wall clock it sends
+    the signals itself when the run time (the world's newest stamp) reaches each event.
+    """
+
+    def __init__(self, events: Sequence[ProcessEvent], h: float) -> None:
+        self.events = sorted(events, key=lambda e: e.at)
+        self.h = h
+        self.done: dict[str, str] = {}
+        self._fired: set[tuple[int, str, str]] = set()
+
+    def caused(self, name: str, t: float) -> bool:
+        """Whether the death of `name` around run time t is an injected kill or restart."""
+        hit = any(
+            e.applies_to(name) and e.action in ("kill", "restart") and e.at <= t + 2 * self.h
+            for e in self.events
+        )
+        if hit:
+            self.done[name] = "killed"
+        return hit
+
+    def due(self, t: float, wall: bool) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        for idx, e in enumerate(self.events):
+            for name in self._names(e):
+                if wall:
+                    if e.at <= t and self._once(idx, name, "start"):
+                        out.append(("kill" if e.action != "freeze" else "stop", name))
+                    if e.action == "freeze" and e.ends_at <= t and self._once(idx, name, "end"):
+                        out.append(("cont", name))
+                if (
+                    e.action == "restart"
+                    and e.ends_at - self.h <= t + 1e-9
+                    and name in self.done
+                    and self._once(idx, name, "respawn")
+                ):
+                    self.done[name] = "restarted"
+                    out.append(("respawn", name))
+        return out
+
+    def _names(self, e: ProcessEvent) -> list[str]:
+        return sorted(n for n in self._known if e.applies_to(n))
+
+    def know(self, names: Sequence[str]) -> None:
+        self._known = list(names)
+
+    def _once(self, idx: int, name: str, what: str) -> bool:
+        key = (idx, name, what)
+        if key in self._fired:
+            return False
+        self._fired.add(key)
+        return True
 
 
 @dataclass
@@ -114,6 +174,9 @@ class Launcher:
         self.children: dict[str, subprocess.Popen[bytes]] = {}
         self.endpoint = ""
         self.endpoints: list[str] = []
+        self.specs: dict[str, ProcessSpec] = {}
+        scenario = resolve(plan.scenario_path)
+        self.faults = ProcessFaults(scenario.faults.events, scenario.planner.h)
         self.expected_exit: set[str] = set()
         self._log_files: list[object] = []
 
@@ -130,6 +193,7 @@ class Launcher:
                 bus.liveliness_token(self.keys.alive("launcher"))
                 sub = bus.subscribe(self.keys.all(), capacity=1 << 16, fifo=True)
                 self._spawn_all()
+                self.faults.know(list(self.specs))
                 self._write_launch_file()
                 outcome = self._watch(sub, t0)
         except Shutdown:
@@ -156,19 +220,20 @@ class Launcher:
         (self.plan.run_dir / "launch.json").write_text(json.dumps(info, indent=2))
 
     def _spawn_all(self) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
         for spec in self.plan.processes(self.endpoint):
-            self.spawn(spec, env)
+            self.specs[spec.name] = spec
+            self.spawn(spec)
 
-    def spawn(self, spec: ProcessSpec, env: dict[str, str] | None = None) -> None:
+    def spawn(self, spec: ProcessSpec) -> None:
         stderr = None
         if self.plan.run_dir is not None:
             logs = self.plan.run_dir / "logs"
             logs.mkdir(parents=True, exist_ok=True)
             stderr = open(logs / f"{spec.name}.log", "wb")  # noqa: SIM115
             self._log_files.append(stderr)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.children[spec.name] = subprocess.Popen(  # spawned (posix_spawn/vfork+exec), no fork
-            spec.argv, env=env or dict(os.environ), stdin=subprocess.DEVNULL, stderr=stderr
+            spec.argv, env=env, stdin=subprocess.DEVNULL, stderr=stderr
         )
 
     def stop_all(self) -> None:
@@ -221,6 +286,11 @@ class Launcher:
                     if tick is not None:
                         progress.sim_time_s = tick.t_ns * 1e-9
                         first_tick_at = first_tick_at or time.monotonic()
+                elif key.endswith("/truth") and self.plan.clock == "wall":
+                    state = rejections.decode(key, AgentState, data)
+                    if state is not None:
+                        progress.sim_time_s = max(progress.sim_time_s, state.stamp_ns * 1e-9)
+                        first_tick_at = first_tick_at or time.monotonic()
                 elif key == event_key:
                     ev = rejections.decode(key, Event, data)
                     if ev is None:
@@ -229,10 +299,13 @@ class Launcher:
                         progress.arrived += 1
                     elif ev.kind == "finished" and ev.source == "world":
                         out = self._outcome("finished", ev, progress, t0, first_tick_at)
-                        out.died = deaths
+                        out.died, out.faulted = deaths, dict(self.faults.done)
                         return out
+            self._apply_process_faults(progress.sim_time_s)
             for name, code in self._dead_children().items():
                 self.expected_exit.add(name)  # report once
+                if self.faults.caused(name, progress.sim_time_s):
+                    continue
                 deaths[name] = code
                 if name in FATAL:
                     out = self._outcome("child-died", None, progress, t0, first_tick_at)
@@ -246,6 +319,18 @@ class Launcher:
                 self.on_progress(progress)
                 last_report = now
             time.sleep(0.002)
+
+    def _apply_process_faults(self, t: float) -> None:
+        """Wall clock: signal processes at their events' times. Both clocks: respawn restarted
+        processes when they are due (under the sim clock the world waits for them)."""
+        for action, name in self.faults.due(t, wall=self.plan.clock == "wall"):
+            proc = self.children.get(name)
+            if action == "respawn":
+                self.expected_exit.discard(name)
+                self.spawn(self.specs[name])
+            elif proc is not None and proc.poll() is None:
+                sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+                proc.send_signal(sig[action])
 
     def _dead_children(self) -> dict[str, int]:
         return {

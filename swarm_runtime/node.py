@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -30,8 +31,9 @@ from swarm_runtime.bus import (
     exit_on_signals,
 )
 from swarm_runtime.clock import Inbox
+from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml
-from swarm_runtime.delivery import Receiver, fault_event
+from swarm_runtime.delivery import Receiver, fault_event, process_state
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
@@ -324,3 +326,44 @@ def wait_until(
             raise NodeError(f"timed out after {timeout:.0f} s waiting for {what}")
         for item in node.pump(timeout=0.05):
             on(item)
+
+
+def run_lockstep(
+    node: Node,
+    phase: str,
+    keys: Sequence[str],
+    step: Callable[[ClockTick], None],
+    events: Sequence[ProcessEvent] = (),
+    rejoin_keys: Sequence[str] | None = None,
+) -> int:
+    """A lockstep member's loop: wait for our phase's tick, for every input it announces, act,
+    acknowledge. The scenario's process events are applied here, at tick times, so a faulted
+    run is reproducible: "down" is a real SIGKILL of this process, "frozen" acknowledges without
+    acting. A process that joins after tick 0 (restarted) cannot have what was published before
+    it joined: on its first tick it waits only for `rejoin_keys`."""
+    last_tick = -1
+    pending: ClockTick | None = None
+    first = True
+    frozen_reported = False
+    while True:
+        for _key, msg in node.pump(timeout=0.05):
+            if isinstance(msg, ClockTick) and msg.phase == phase and msg.tick > last_tick:
+                pending = msg
+        if pending is None:
+            continue
+        needed = rejoin_keys if (first and pending.tick > 0 and rejoin_keys is not None) else keys
+        if not node.complete(pending, needed):
+            continue
+        state = process_state(events, node.name, pending.t_ns * 1e-9)
+        if state == "down":
+            node.event(pending.t_ns, "fault.kill", process=node.name)
+            time.sleep(0.05)  # let the event leave before the process dies
+            os.kill(os.getpid(), signal.SIGKILL)
+        if state == "up":
+            step(pending)
+            frozen_reported = False
+        elif not frozen_reported:
+            node.event(pending.t_ns, "fault.freeze", process=node.name)
+            frozen_reported = True
+        node.ack(pending)
+        last_tick, pending, first = pending.tick, None, False

@@ -17,6 +17,7 @@ import numpy as np
 
 from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import Barrier, tick_ns, tick_s
+from swarm_runtime.delivery import restarts_due
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import Ack, ClockTick, Command
 from swarm_runtime.node import (
@@ -98,8 +99,12 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     world, h = shell.world, s.planner.h
     snap = world.snapshot()
     step = 0
+    barrier_of = {"tube": tube_barrier, **{a: agent_barrier for a in agents}}
     while True:
         t_ns = tick_ns(step, h)
+        for ev in restarts_due(s.faults.events, snap.t - h, snap.t):
+            for name in sorted(m for m in barrier_of if ev.applies_to(m)):
+                _rejoin(node, alive, name, barrier_of[name], k)
         shell.publish(snap, t_ns)
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == n:
             return finish(node, t_ns, snap, n)
@@ -133,6 +138,18 @@ def _wait_members(node: Node, alive: LivelinessWatch, members: set[str], k: Keys
             missing = sorted(m for m in members if k.alive(m) not in alive.alive)
             raise NodeError(f"processes did not join within {START_TIMEOUT_S:.0f} s: {missing}")
         time.sleep(0.005)
+
+
+def _rejoin(node: Node, alive: LivelinessWatch, name: str, barrier: Barrier, k: Keys) -> None:
+    """A restarted process is due back: wait for it (the run stands still meanwhile, so the
+    moment it rejoins is the same in every run), then count it in the barrier again."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while k.alive(name) not in alive.alive:
+        alive.poll()
+        if time.monotonic() > deadline:
+            raise NodeError(f"restarted process {name} did not come back")
+        node.pump(timeout=0.01)
+    barrier.members.add(name)
 
 
 def _drop_dead(alive: LivelinessWatch, barrier: Barrier, k: Keys, node: Node, t_ns: int) -> None:

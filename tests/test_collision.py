@@ -6,7 +6,13 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.collision import fallback_normals, halfspaces, risk_activation, scaled_distance
+from agents.collision import (
+    fallback_normals,
+    halfspaces,
+    held_directions,
+    risk_activation,
+    scaled_distance,
+)
 
 R = 0.4
 THETA_Z = 2.0
@@ -106,3 +112,47 @@ def test_activation_threshold_is_inclusive_and_margin_widens_it() -> None:
     assert act.active.tolist() == [True, False] and act.k_risk[0] == 1
     act = risk_activation(own, others, np.array([R, R]) + 0.06, THETA_Z)
     assert act.active.tolist() == [True, True]
+
+
+# --------------------------------------------------------------------------------- held normals
+
+
+def crossing_pair(K: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Two APTs that pass through each other laterally (plans made before they met)."""
+    y = np.linspace(0.3, -0.3, K)
+    x = np.linspace(0.2, 2.0, K)
+    own = np.column_stack([x, y, np.ones(K)])
+    other = np.column_stack([x, -y, np.ones(K)])
+    return own, other
+
+
+def test_per_step_normals_flip_where_apts_cross_and_held_ones_do_not() -> None:
+    own, other = crossing_pair()
+    now_i, now_j = np.array([0.0, 0.3, 1.0]), np.array([0.0, -0.3, 1.0])
+    coop, margin, fb = np.array([True]), np.zeros(1), fallback_normals(0, [1])
+    c_step, _ = halfspaces(own, other[None], R, THETA_Z, coop, margin, fb)
+    assert c_step[0, 0, 1] > 0 > c_step[0, -1, 1]  # the paper's: i asked to swap sides
+    d = held_directions(own, other[None], now_i, now_j[None], R, THETA_Z)
+    c_held, _ = halfspaces(own, other[None], R, THETA_Z, coop, margin, fb, d)
+    assert np.all(c_held[0, :, 1] > 0)  # one side for the whole horizon
+    # Steps before the first overlap keep the paper's direction.
+    first = int(np.argmax(scaled_distance(own, other, THETA_Z) < R))
+    np.testing.assert_allclose(c_held[0, :first], c_step[0, :first])
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), twist=st.floats(-0.5, 0.5))
+def test_held_directions_are_antisymmetric(seed: int, twist: float) -> None:
+    rng = np.random.default_rng(seed)
+    K = 6
+    a, b = rng.uniform(-1, 1, (K, 3)), rng.uniform(-1, 1, (K, 3))
+    na, nb = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+    d_ab = held_directions(a, b[None], na, nb[None], R, THETA_Z, twist)
+    d_ba = held_directions(b, a[None], nb, na[None], R, THETA_Z, twist)
+    np.testing.assert_allclose(d_ab, -d_ba, atol=1e-12)
+    # So the two halves still add up to the whole separation along the shared normal.
+    coop, margin = np.array([True]), np.zeros(1)
+    c_i, rhs_i = halfspaces(a, b[None], R, THETA_Z, coop, margin, fallback_normals(0, [1]), d_ab)
+    c_j, rhs_j = halfspaces(b, a[None], R, THETA_Z, coop, margin, fallback_normals(1, [0]), d_ba)
+    np.testing.assert_allclose(c_i, -c_j, atol=1e-12)
+    np.testing.assert_allclose(rhs_i + rhs_j, R, atol=1e-9)

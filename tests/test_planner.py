@@ -22,6 +22,7 @@ def paper_config(**overrides) -> PlannerConfig:
     below recompute the paper's rows, which our safer defaults deliberately change."""
     return msgspec.structs.replace(PlannerConfig().paper_rules(), **overrides)
 
+
 BACKENDS = ["daqp", "osqp"]
 # The paper's rule activates at exactly r'_min; a plan that changes by a few millimetres between
 # steps can then dip below it (seen: 0.3969 m for 0.4 m head-on). A small activation margin closes
@@ -434,3 +435,43 @@ def test_more_faces_than_allocated_keeps_the_nearest() -> None:
     out = planner.step(PlanInput(0.0, np.array([0, 0, 1.0, 0, 0, 0]), hull, [], np.zeros(3)))
     assert out.diag.rung == 1 and "faces" in out.diag.status
     assert np.all(out.positions[:, 0] <= 0.3 + 1e-7)
+
+
+# --------------------------------------------------------------------------- noise robustness
+
+
+def test_observer_plans_from_the_prediction_corrected_by_the_measurement() -> None:
+    cfg = PlannerConfig(state_filter_gain=0.25)
+    planner = Planner(0, cfg)
+    hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
+    x = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
+    first = planner.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    pred = np.concatenate([first.positions[0], first.velocities[0]])
+    noise = np.array([0.04, -0.02, 0.03, 0.0, 0.0, 0.0])
+    second = planner.step(PlanInput(cfg.h, pred + noise, hull, [], first.u))
+    expect = pred + 0.25 * noise
+    free = expect[:3] + cfg.h * expect[3:] + 0.5 * cfg.h**2 * second.inputs[0]
+    np.testing.assert_allclose(second.positions[0], free, atol=1e-9)
+    # A deviation beyond state_reset is taken as it is (a real disturbance, not noise).
+    far = pred + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    third = Planner(0, cfg)
+    third.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    out = third.step(PlanInput(cfg.h, far, hull, [], first.u))
+    p1 = far[:3] + cfg.h * far[3:] + 0.5 * cfg.h**2 * out.inputs[0]
+    np.testing.assert_allclose(out.positions[0], p1, atol=1e-9)
+
+
+def test_tube_rows_are_tightened_by_eps_except_where_step_one_cannot_reach() -> None:
+    cfg = PlannerConfig()
+    planner = Planner(0, cfg)
+    hull = box_hull(-3, 3, -0.5, 0.5, [3.0, 0.45, 1.0], z=(0.5, 1.5))  # sub-goal at the wall
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    out = planner.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    assert out.diag.rung == 1
+    assert np.all(out.positions[:, 1] <= 0.5 - cfg.eps - cfg.constraint_backoff + 1e-7)
+    # Measured just beyond the tightened face (noise): step 1 gives way, the QP stays hard.
+    x = np.array([0.0, 0.5 - 0.02, 1.0, 0.0, 0.0, 0.0])
+    out = Planner(0, cfg).step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    assert out.diag.rung == 1
+    assert out.positions[0, 1] <= 0.5 - cfg.constraint_backoff + 1e-7
+    assert np.all(out.positions[2:, 1] <= 0.5 - cfg.eps - cfg.constraint_backoff + 1e-7)

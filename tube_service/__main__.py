@@ -13,6 +13,7 @@ import time
 from collections.abc import Sequence
 
 from swarm_runtime.clock import step_ns
+from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, ClockTick, Message, ObstacleMsg
 from swarm_runtime.node import (
     EXIT_OK,
@@ -21,6 +22,7 @@ from swarm_runtime.node import (
     base_parser,
     declare_alive,
     parse_node_args,
+    run_lockstep,
     run_node,
 )
 from tube_service.core import TubeServiceCore
@@ -71,18 +73,9 @@ class TubeShell:
                 self.node.event(t_ns, "hull.rebuilt", agent=i, trigger=trigger)
 
 
-def run_sim(node: Node, shell: TubeShell) -> int:
-    last_tick = -1
-    pending: ClockTick | None = None
-    keys = shell.input_keys()
-    while True:
-        for _key, msg in node.pump(timeout=0.05):
-            if isinstance(msg, ClockTick) and msg.phase == "tube" and msg.tick > last_tick:
-                pending = msg
-        if pending is not None and node.complete(pending, keys):
-            shell.step(pending.t_ns, pending.expect)
-            node.ack(pending)
-            last_tick, pending = pending.tick, None
+def run_sim(node: Node, shell: TubeShell, events: Sequence[ProcessEvent]) -> int:
+    step = lambda tick: shell.step(tick.t_ns, tick.expect)  # noqa: E731
+    return run_lockstep(node, "tube", shell.input_keys(), step, events)
 
 
 def run_wall(node: Node, shell: TubeShell) -> int:
@@ -108,7 +101,9 @@ def body(node: Node, args: NodeArgs) -> int:
     if args.clock == "sim":
         node.subscribe(k.clock(), ClockTick)
     declare_alive(node)
-    return run_sim(node, shell) if args.clock == "sim" else run_wall(node, shell)
+    if args.clock == "sim":
+        return run_sim(node, shell, args.scenario.faults.events)
+    return run_wall(node, shell)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
