@@ -128,5 +128,16 @@ class AgentRunner:
             return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin)
         extra = max(0.0, (t_ns - m.t0_ns) * 1e-9 - h)
         margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
-        cooperative = m.cooperative and extra + h <= r.silent_after
-        return APT(m.agent_id, t0, m.h, cached[1], cooperative, margin)
+        if m.cooperative and extra + h <= r.silent_after:
+            return APT(m.agent_id, t0, m.h, cached[1], True, margin)
+        return APT(m.agent_id, t0, m.h, self._stopped(cached[1], m.h), False, margin)
+
+    def _stopped(self, points: np.ndarray, h: float) -> np.ndarray:
+        """A silent neighbour's APT as far as it can still be true: its last command expired
+        COMMAND_VALID_STEPS after the APT was made and its vehicle braked to a hover (about
+        v_max / 2 a_max further on); from there on it is held still."""
+        hold = COMMAND_VALID_STEPS * h + self.config.v_max / (2.0 * self.config.a_max)
+        cut = min(len(points), max(1, math.ceil(hold / h)))
+        out = points.copy()
+        out[cut:] = points[cut - 1]
+        return out

@@ -68,6 +68,26 @@ def _toml_literal(value: Any) -> str:
     return json.dumps(value) if isinstance(value, str) else str(value).lower()
 
 
+LatencyOption = Annotated[
+    str | None, typer.Option(help="Latency on every agent-to-agent APT link, e.g. 100ms.")
+]
+JitterOption = Annotated[str | None, typer.Option(help="Uniform jitter added, e.g. 20ms.")]
+DropOption = Annotated[str | None, typer.Option(help="Bernoulli drop probability, e.g. 0.1.")]
+
+
+def with_fault_flags(
+    s: scenarios.Scenario, latency: str | None, jitter: str | None, drop: str | None
+) -> scenarios.Scenario:
+    """The scenario's [faults] with the command-line shorthand layered on top."""
+    from swarm_runtime.config.faults import FaultConfig
+
+    try:
+        flags = FaultConfig.from_flags(latency, jitter, drop)
+    except ValueError as exc:
+        raise fail(str(exc)) from exc
+    return msgspec.structs.replace(s, faults=s.faults.overridden_by(flags))
+
+
 SetOption = Annotated[
     list[str] | None,
     typer.Option(
@@ -106,6 +126,9 @@ def simulate(
     seed: Annotated[int | None, typer.Option(help="Seed of noise and faults.")] = None,
     agents: Annotated[int | None, typer.Option(help="Number of agents.")] = None,
     activation: Annotated[Activation | None, typer.Option(help="Collision activation.")] = None,
+    latency: LatencyOption = None,
+    jitter: JitterOption = None,
+    drop: DropOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     overrides: SetOption = None,
 ) -> None:
@@ -118,6 +141,7 @@ def simulate(
         overrides,
         **{"run.seed": seed, "swarm.agents": agents, "planner.activation": activation},
     )
+    s = with_fault_flags(s, latency, jitter, drop)
     try:
         result = run_simulation(s)
     except scenarios.ScenarioError as exc:
@@ -160,6 +184,9 @@ def launch(
     ] = None,
     run_id: Annotated[str | None, typer.Option("--run", help="Run id (default: new).")] = None,
     timeout: Annotated[float, typer.Option(help="Wall-clock limit of the run (s).")] = 600.0,
+    latency: LatencyOption = None,
+    jitter: JitterOption = None,
+    drop: DropOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     overrides: SetOption = None,
 ) -> None:
@@ -176,6 +203,7 @@ def launch(
             "run.duration": stop_after,
         },
     )
+    s = with_fault_flags(s, latency, jitter, drop)
     code = launch_run(
         s,
         clock=clock.value,

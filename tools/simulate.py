@@ -21,7 +21,7 @@ import numpy as np
 from agents.runner import AgentOutput, AgentRunner, deterministic
 from swarm_runtime.clock import Inbox, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
-from swarm_runtime.delivery import Receiver
+from swarm_runtime.delivery import Receiver, process_state
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
@@ -93,6 +93,7 @@ class SwarmSimulation:
         self.receivers = {n: Receiver(n, self.keys, model) for n in names}
         self.inboxes = {n: Inbox() for n in names}
         self.state_timeout_ns = round(scenario.agent.state_timeout * 1e9)
+        self._was_down: set[str] = set()
         self.k = 0
         self.metrics = MetricsAccumulator(
             scenario=scenario.name,
@@ -122,12 +123,17 @@ class SwarmSimulation:
             self._send(keys.state(i), state_msg(i, x, t_ns, seq), ["tube", f"agent-{i}"])
         for o in snap.obstacles:
             self._send(keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"])
-        tube_out = self._tube_step(t_ns)
-        self.current_tube = tube_out.update.tube
+        tube_out = self._tube_step(t_ns) if self._up("tube", t) else None
+        if tube_out is not None:
+            self.current_tube = tube_out.update.tube
         self._record_truth(snap)
-        for i, hull in tube_out.hulls.items():
+        for i, hull in (tube_out.hulls if tube_out else {}).items():
             self._send(keys.hull(i), hull, [f"agent-{i}"])
-        outputs = {i: out for i in self.agents if (out := self._agent_step(i, t_ns)) is not None}
+        outputs = {
+            i: out
+            for i in self.agents
+            if self._up(f"agent-{i}", t) and (out := self._agent_step(i, t_ns)) is not None
+        }
         for i, out in outputs.items():
             others = [f"agent-{j}" for j in self.agents if j != i]
             self._send(keys.apt(i), out.apt, others)
@@ -145,6 +151,28 @@ class SwarmSimulation:
         self.k += 1
         self.snapshot = self.world.step(h, t_next=tick_s(self.k, h))
         return record
+
+    def _up(self, name: str, t: float) -> bool:
+        """Apply the scenario's process events as the processes do (swarm_runtime.node.
+        run_lockstep): down or frozen processes do nothing; one that comes back after a restart
+        is a new process, with a fresh core and an empty inbox."""
+        state = process_state(self.scenario.faults.events, name, t)
+        if state == "down":
+            self._was_down.add(name)
+        elif name in self._was_down:
+            self._was_down.discard(name)
+            self.inboxes[name] = Inbox()
+            self._restart(name)
+        return state == "up"
+
+    def _restart(self, name: str) -> None:
+        s = self.scenario
+        if name == "tube":
+            layout = build_layout(s)
+            self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, s.tube))
+        else:
+            i = int(name.split("-")[1])
+            self.agents[i] = AgentRunner(i, deterministic(s.planner), s.agent)
 
     def _tube_step(self, t_ns: int) -> TubeOutput:
         inbox, keys, t = self.inboxes["tube"], self.keys, t_ns * 1e-9

@@ -45,6 +45,7 @@ class TubeServiceCore:
         self._built_on: dict[int, tuple[Tube, tuple[tuple[float, float], ...]]] = {}
         self._hull_poly: dict[int, tuple[HullConstraint, shapely.Polygon]] = {}
         self._intruders: dict[int, frozenset[int]] = {}
+        self._motion: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # t, p, v estimate
 
     @property
     def tube(self) -> Tube:
@@ -101,6 +102,22 @@ class TubeServiceCore:
         self._intruders[aid] = frozenset(now)
         return bool(now - before)
 
+    def _stop_point(self, aid: int, t: float, dt: float, p: np.ndarray) -> np.ndarray | None:
+        """Where the agent would come to rest: one step of latency, then braking.
+
+        The service only sees positions, so the velocity is their smoothed finite difference
+        (gain 0.5: the localisation noise over one step is sigma sqrt(2) / dt).
+        """
+        prev = self._motion.get(aid)
+        v = np.zeros(2)
+        if prev is not None and 0.0 < t - prev[0] <= 2.0 * dt + 1e-9:
+            v = 0.5 * prev[2] + 0.5 * (p[:2] - prev[1]) / (t - prev[0])
+        self._motion[aid] = (t, p[:2].copy(), v)
+        speed = float(np.hypot(*v))
+        if prev is None or speed < 1e-6:
+            return None
+        return p[:2] + v * (dt + 0.5 * speed / self.cfg.hull.brake_decel)
+
     def step(
         self,
         t: float,
@@ -116,7 +133,8 @@ class TubeServiceCore:
             mgr = self._manager(aid)
             moved = self._tube_moved_near(aid, p[:2], res.tube, res.blocked)
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
-            _, trigger = mgr.update(t, p, res.tube, moved or intruder, res.blocked)
+            stop = self._stop_point(aid, t, dt, p)
+            _, trigger = mgr.update(t, p, res.tube, moved or intruder, res.blocked, stop)
             if trigger is not None:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, res.blocked)

@@ -14,7 +14,7 @@ An agent outside the effective tube gets the hull around the nearest point insid
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,12 +162,14 @@ def _candidate(
     u_anchor: float,
     disk_centre: np.ndarray,
     r_fov: float,
+    prefer: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Convex hull vertices (counter-clockwise, open) of the sections at u clipped to the disk,
     cut on the inner side of bends.
 
     Only the sections contiguous with the anchor's one are used, so a tube that leaves and
-    re-enters the field of view does not add a far, disconnected piece.
+    re-enters the field of view does not add a far, disconnected piece. `prefer` (the agent's
+    stopping point) picks, among the cuts that keep the agent, one that also keeps it.
     """
     right, left = tube.chain_section(u)
     r_c, l_c, keep = _clip_to_disk(right, left, disk_centre, r_fov)
@@ -195,32 +197,79 @@ def _candidate(
         chain = np.concatenate([ends[lo : lo + 1], chain_all[inner], ends[hi : hi + 1]])
         if not _bridged(ring, chain):
             continue
-        n, c = _support_cut(chain, side)
-        if float(n @ anchor) > c + 1e-12:
-            return None  # the cut would leave the agent out: let the caller shrink the range
-        ring = _clip_halfplane(ring, n, c)
-        if ring.shape[0] < 3:
-            return None
+        cut = _best_cut(ring, chain, side, anchor, prefer)
+        if cut is None:
+            return None  # every cut would leave the agent out: let the caller shrink the range
+        ring = cut
     return ring
+
+
+def _best_cut(
+    ring: np.ndarray,
+    chain: np.ndarray,
+    side: float,
+    anchor: np.ndarray,
+    prefer: np.ndarray | None,
+) -> np.ndarray | None:
+    """The ring clipped by the best supporting line of a bridged boundary chain.
+
+    A line parallel to the chain's chord, alone, turns the hull of an agent near an inner
+    corner into a diagonal sliver that holds its position but not its braking path: it then
+    cannot follow any plan, and a rebuild at the next position gives a different sliver. Lines
+    along each of the chain's edges (pushed to its innermost vertex, so still valid) include the
+    two walls meeting at the corner. Among those keeping the agent, prefer one keeping its
+    stopping point, then the largest area.
+    """
+    dirs = [chain[-1] - chain[0], *np.diff(chain, axis=0)]
+    best: tuple[tuple[bool, float], np.ndarray] | None = None
+    seen: list[float] = []
+    for d in dirs:
+        length = math.hypot(d[0], d[1])
+        if length < 1e-9:
+            continue
+        ang = math.atan2(d[1], d[0])
+        if any(abs(math.remainder(ang - a, 2 * math.pi)) < 0.02 for a in seen):
+            continue
+        seen.append(ang)
+        n, c = _support_cut(chain, side, d)
+        if float(n @ anchor) > c + 1e-12:
+            continue
+        clipped = _clip_halfplane(ring, n, c)
+        if clipped.shape[0] < 3:
+            continue
+        keeps = prefer is None or float(n @ prefer) <= c + 1e-12
+        score = (keeps, _area(clipped))
+        if best is None or score > best[0]:
+            best = (score, clipped)
+    return None if best is None else best[1]
+
+
+def _area(ring: np.ndarray) -> float:
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
 
 
 def _bridged(ring: np.ndarray, chain: np.ndarray) -> bool:
     """Some boundary vertex lies strictly inside the hull: the hull bridges over a concave part
     of that boundary (the inner side of a bend) and so leaves the tube."""
     e = np.roll(ring, -1, axis=0) - ring
-    n = np.column_stack([e[:, 1], -e[:, 0]]) / np.linalg.norm(e, axis=1)[:, None]
+    length = np.maximum(np.linalg.norm(e, axis=1), 1e-12)  # a repeated vertex: zero normal
+    n = np.column_stack([e[:, 1], -e[:, 0]]) / length[:, None]
     slack = np.einsum("ij,ij->i", n, ring)[:, None] - n @ chain.T  # (edges, chain points)
     return bool(np.any(np.min(slack, axis=0) > 1e-7))
 
 
-def _support_cut(chain: np.ndarray, side: float) -> tuple[np.ndarray, float]:
+def _support_cut(
+    chain: np.ndarray, side: float, d: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """Half-plane n.x <= c that keeps every vertex of a boundary chain on or beyond its line.
 
-    The line is parallel to the chain's chord and pushed to the chain's innermost vertex, so the
-    part of the hull on the tube's side of it cannot reach past the boundary polyline. Side -1
-    is the right boundary (outward is to its right), +1 the left.
+    The line is parallel to d (default: the chain's chord) and pushed to the chain's innermost
+    vertex, so the part of the hull on the tube's side of it cannot reach past the boundary
+    polyline. Side -1 is the right boundary (outward is to its right), +1 the left.
     """
-    d = chain[-1] - chain[0]
+    if d is None:
+        d = chain[-1] - chain[0]
     if math.hypot(d[0], d[1]) < 1e-12:
         d = chain[1] - chain[0]
     n = side * np.array([-d[1], d[0]]) / math.hypot(d[0], d[1])
@@ -322,12 +371,15 @@ def build_hull(
     cfg: HullConfig,
     t: float,
     blocked: Sequence[tuple[float, float]] = (),
+    stop: np.ndarray | None = None,
 ) -> HullConstraint:
     """The agent's local convex region of the effective tube and its sub-goal.
 
     `s_goal` is the sub-goal's arc length on `tube`; at (or past) the tube end the sub-goal is the
     exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal, which is
-    then placed `block_standoff` before it so the agent holds.
+    then placed `block_standoff` before it so the agent holds. `stop` (x-y of where the agent
+    would come to rest braking now) is kept in the hull where a choice allows it: a hull that
+    holds the position but not the braking path leaves the planner no feasible plan.
     """
     p = np.asarray(p, dtype=float)
     p_xy = p[:2]
@@ -346,8 +398,10 @@ def build_hull(
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
 
     centre = p_xy if np.linalg.norm(p_xy - anchor) < 0.5 * cfg.r_fov else anchor
-    verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg)
-    verts = simplify(verts, cfg.max_vertices, [anchor, goal[:2]])
+    prefer = None if stop is None or not inside else np.asarray(stop, dtype=float)[:2]
+    verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg, prefer)
+    keep = [anchor] if prefer is None else [anchor, prefer]
+    verts = simplify(verts, cfg.max_vertices, [*keep, goal[:2]])
     A, b = halfspaces(verts)
     return HullConstraint(
         A=A,
@@ -372,34 +426,50 @@ def _fit(
     s_end: float,
     centre: np.ndarray,
     cfg: HullConfig,
+    prefer: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The largest candidate (bisection on the extent) that lies inside the effective tube."""
+    """The largest candidate (bisection on the extent) that lies inside the effective tube.
+
+    The extent behind the agent is given up before the extent ahead: a bend just behind an
+    agent that has rounded it should not shrink the region it is about to fly through.
+    """
     u_back = tube.station(s_a - cfg.look_behind)
     u_fwd = max(tube.station(min(s_a + cfg.r_fov, s_end)), u_a)
     spacing_u = cfg.section_spacing / max(tube.length / (tube.n - 1), 1e-9)
 
-    def attempt(lam: float) -> np.ndarray | None:
-        lo = u_a - max(lam * (u_a - u_back), _MIN_SLICE)
-        hi = u_a + max(lam * (u_fwd - u_a), _MIN_SLICE)
+    def attempt(back: float, fwd: float) -> np.ndarray | None:
+        lo = u_a - max(back * (u_a - u_back), _MIN_SLICE)
+        hi = u_a + max(fwd * (u_fwd - u_a), _MIN_SLICE)
         lo, hi = max(lo, 0.0), min(hi, float(tube.n - 1))
         u = _sections(tube, lo, hi, u_a, spacing_u)
-        verts = _candidate(tube, u, anchor, u_a, centre, cfg.r_fov)
+        verts = _candidate(tube, u, anchor, u_a, centre, cfg.r_fov, prefer)
         if verts is None or not tube.covers(shapely.Polygon(verts)):
             return None
         return verts
 
-    best = attempt(1.0)
+    best = attempt(1.0, 1.0)
     if best is not None:
         return best
+    best = attempt(0.0, 1.0)
+    if best is not None:  # the full extent ahead fits: keep as much behind as also fits
+        return _bisect(lambda lam: attempt(lam, 1.0), best, cfg.bisection_steps)
+    best = _bisect(lambda lam: attempt(0.0, lam), None, cfg.bisection_steps)
+    return best if best is not None else _min_slice(tube, u_a)
+
+
+def _bisect(
+    attempt: Callable[[float], np.ndarray | None], best: np.ndarray | None, steps: int
+) -> np.ndarray | None:
+    """The candidate of the largest extent in (0, 1) that fits, by bisection (best: at 0)."""
     lo_lam, hi_lam = 0.0, 1.0
-    for _ in range(cfg.bisection_steps):
+    for _ in range(steps):
         mid = 0.5 * (lo_lam + hi_lam)
         verts = attempt(mid)
         if verts is None:
             hi_lam = mid
         else:
             best, lo_lam = verts, mid
-    return best if best is not None else _min_slice(tube, u_a)
+    return best
 
 
 # --- per-agent manager ------------------------------------------------------------------------
@@ -443,9 +513,10 @@ class HullManager:
         tube: Tube,
         obstacles_changed_near: bool,
         blocked: Sequence[tuple[float, float]] = (),
+        stop: np.ndarray | None = None,
     ) -> tuple[HullConstraint, str | None]:
         """The current hull and the trigger that rebuilt it this call ("init", "task",
-        "obstacle", "time"), or None if the previous hull still holds."""
+        "obstacle", "time"), or None if the previous hull still holds. `stop`: see build_hull."""
         p = np.asarray(p, dtype=float)
         s_p = tube.project(p[:2])
         trigger: str | None = None
@@ -462,7 +533,7 @@ class HullManager:
         if trigger is not None:
             assert self.goal_station is not None
             s_goal = tube.s_at_station(self.goal_station)
-            self.hull = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked)
+            self.hull = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop)
             self.builds += 1
         assert self.hull is not None
         return self.hull, trigger

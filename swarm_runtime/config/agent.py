@@ -18,7 +18,7 @@ class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     stale_margin_max: float = 0.3  # m
     # A neighbour silent this long is non-cooperative: it gets the whole separation, held at the
     # last point of its last APT (it may be dead, frozen or cut off).
-    silent_after: float = 1.0  # s
+    silent_after: float = 0.6  # s: three missed APTs at h = 0.2 s
     # No fresh measurement of our own state for this long: do not plan (the last command expires
     # and the vehicle's failsafe brakes to a hover) rather than fly blind.
     state_timeout: float = 0.5  # s

@@ -21,6 +21,9 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     block_standoff: float = 0.5  # hold this far before a blocked section (m of arc length)
     bisection_steps: int = 6  # look-ahead shrink iterations when the hull leaves the tube
     rebuild_shift: float = 0.02  # obstacle trigger: the tube near the agent moved this much (m)
+    # Not in the paper: a hull is chosen to hold where the agent would stop braking at this
+    # deceleration (the planner's a_max; paper 2 m/s^2), not only where it is.
+    brake_decel: float = 2.0
 
     def __post_init__(self) -> None:
         if self.r_fov <= 0 or self.section_spacing <= 0 or self.subgoal_lookahead <= 0:
@@ -31,8 +34,8 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
             raise ValueError("t_max and subgoal_tolerance must be > 0")
         if self.look_behind < 0 or self.goal_inset < 0 or self.block_standoff < 0:
             raise ValueError("look_behind, goal_inset and block_standoff must be >= 0")
-        if self.rebuild_shift <= 0:
-            raise ValueError("rebuild_shift must be > 0")
+        if self.rebuild_shift <= 0 or self.brake_decel <= 0:
+            raise ValueError("rebuild_shift and brake_decel must be > 0")
         if self.bisection_steps < 0:
             raise ValueError("bisection_steps must be >= 0")
 

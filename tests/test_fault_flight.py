@@ -1,0 +1,67 @@
+"""Fault injection: the swarm stays safe under asynchronous, lossy communication and process faults.
+
+The suite runs in one process (tools.simulate applies the same receiver-side fault model and the
+same process schedule as the launched processes; test_fault_runtime.py checks that both agree),
+on paper-dynamic-12, each fault over three seeds: 0 collisions on true positions, 0 tube
+violations, and every agent arrives or the run names the ones that did not.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from swarm_runtime.config.scenario import resolve
+from tools.simulate import simulate
+
+FAULTS: dict[str, list[str]] = {
+    "latency-100ms": [
+        'faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], latency=0.1, jitter=0.02}]'
+    ],
+    "latency-200ms": [
+        'faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], latency=0.2, jitter=0.05}]'
+    ],
+    "drop-10": ['faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], drop=0.1}]'],
+    "drop-30": ['faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], drop=0.3}]'],
+    "bursty-drop": [
+        'faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], '
+        "burst={p_good_to_bad=0.05, p_bad_to_good=0.3}}]"
+    ],
+    "partition-halves-3s": [
+        'faults.partitions=[{groups=[["agent-[0-5]"], ["agent-[6-9]", "agent-1[01]"]], '
+        "start=5.0, end=8.0}]"
+    ],
+    "agent-killed": ['faults.events=[{at=8.0, process="agent-5", action="kill"}]'],
+    "agent-frozen-2s": [
+        'faults.events=[{at=6.0, process="agent-4", action="freeze", duration=2.0}]'
+    ],
+    "tube-restarted": ['faults.events=[{at=5.0, process="tube", action="restart", duration=3.0}]'],
+}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_paper_dynamic_12_stays_safe(fault: str, seed: int) -> None:
+    s = resolve("paper-dynamic-12", [*FAULTS[fault], f"run.seed={seed}"])
+    m = simulate(s).metrics
+    assert m.collisions == 0, (fault, seed, m.d_min_m)
+    assert m.d_min_m >= m.r_min_m
+    assert m.tube_violations == 0, (fault, seed, m.min_boundary_clearance_m)
+    killed = {5} if fault == "agent-killed" else set()
+    assert m.arrived == m.agents - len(killed) or m.holding, "holding agents are named"
+    assert set(m.holding) >= killed
+
+
+def test_a_faulted_run_is_reproducible() -> None:
+    s = resolve("square-swap-4", [*FAULTS["drop-30"], "run.seed=4"])
+    a, b = simulate(s, keep_steps=True), simulate(s, keep_steps=True)
+    assert [st.apts for st in a.steps] == [st.apts for st in b.steps]
+
+
+def test_delay_handling_is_what_keeps_stale_neighbours_apart() -> None:
+    """With the paper's synchronous assumption a 300 ms old APT is taken as one step old; the
+    delay handling evaluates it by time and keeps a margin. Both runs are the same otherwise."""
+    base = ['faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], latency=0.3}]']
+    handled = simulate(resolve("square-swap-4", base)).metrics
+    assert handled.collisions == 0
+    naive = simulate(resolve("square-swap-4", [*base, "agent.delay_handling=false"])).metrics
+    assert naive.d_min_m < handled.d_min_m
