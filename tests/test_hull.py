@@ -200,3 +200,19 @@ def test_time_and_obstacle_triggers() -> None:
     assert mgr.update(2.6, p, tube, True)[1] == "obstacle"
     hull, trig = mgr.update(2.8, np.array([3.6, 0.0, 1.0]), tube, False)  # near the sub-goal
     assert trig == "task" and hull.subgoal[0] > 4.0
+
+
+def test_inner_corner_hull_holds_the_way_ahead_and_the_stopping_point() -> None:
+    """On the inner wall just before a corner, the hull is a wall-aligned region, not a diagonal
+    sliver: it holds the agent, its stopping point and real area; the invariants still hold."""
+    tube = Tube.polyline(
+        np.array([[0.0, 0.65], [3.15, 0.65], [3.15, 3.15], [0.2, 3.15]]), 0.65, (0.9, 1.2), 0.4
+    )
+    p = np.array([2.72, 2.5, 1.05])  # east leg, on the inner wall 0.2 m before the left turn
+    stop = np.array([2.75, 2.7])  # flying north
+    task = AgentTask(0.0, np.array([0.45, 3.15, 1.05]))
+    s_goal = tube.project(p[:2]) + CFG.subgoal_lookahead
+    hull = build_hull(tube, p, task, s_goal, CFG, 0.0, stop=stop)
+    poly = _check_hull(tube, hull, p)
+    assert poly.buffer(1e-9).covers(shapely.Point(stop))
+    assert poly.area > 1.0  # the chord-parallel cut alone left a sliver of about 0.13 m^2
