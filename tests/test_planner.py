@@ -19,8 +19,10 @@ from swarm_runtime.geometry import HullConstraint
 
 def paper_config(**overrides) -> PlannerConfig:
     """The paper's rules (PlannerConfig.paper_rules), then the test's own settings: the row checks
-    below recompute the paper's rows, which our safer defaults deliberately change."""
-    return msgspec.structs.replace(PlannerConfig().paper_rules(), **overrides)
+    below recompute the paper's rows, which our safer defaults deliberately change. No wall-time
+    budget unless a test sets one: what a test asserts must not depend on how loaded CI is."""
+    settings = {"time_budget_ms": math.inf, **overrides}
+    return msgspec.structs.replace(PlannerConfig().paper_rules(), **settings)
 
 
 BACKENDS = ["daqp", "osqp"]
