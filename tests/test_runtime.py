@@ -216,7 +216,14 @@ def test_a_killed_agent_is_reported_and_the_others_go_on(tmp_path: Path) -> None
     assert summary["died"] == {"agent-2": -signal.SIGKILL}
     assert code == 1  # not all arrived: a failed mission, not a crash
     assert 2 in summary["holding"]
-    assert summary["arrived"] == 3
+    assert summary["collisions"] == 0
+    # The others went on planning to the end of the run, around their dead neighbour.
+    last = {}
+    for m in open_log(log).messages(["*/diag"]):
+        d = decode(Diag, m.data)
+        last[d.agent_id] = d.stamp_ns
+    assert all(last[i] >= 19.0e9 for i in (0, 1, 3)), last
+    assert last[2] < 19.0e9
 
 
 def _wait_for_ticks(log: Path, n: int, timeout: float = 30.0) -> None:
