@@ -1,10 +1,17 @@
 """One UAV agent as its own OS process: the DMPC planner between the bus and its vehicle.
 
     python -m agents --run RUN --connect ENDPOINT --scenario FILE --id I [--clock sim|wall]
+        [--vehicle-url udpout:127.0.0.1:14540]
 
 Under the sim clock it plans in the "agents" phase of every tick with exactly the inputs that
 tick announces; under the wall clock it plans every h on its own timer (with an optional phase
 offset), with the newest state, hull and neighbour APTs it has, evaluated by time.
+
+With --vehicle-url (wall clock only) it flies its own MAVLink vehicle instead of a world plant
+(agents.vehicles.mavlink_agent): it measures itself from the vehicle's telemetry, publishes that
+as its state, follows the run clock from the world's wall ticks, and streams its plan to the
+vehicle as setpoints. It joins the run (liveliness) only once the vehicle is connected, in
+offboard and armed; a vehicle that does not answer is a runtime fault (exit 3).
 """
 
 from __future__ import annotations
@@ -15,7 +22,10 @@ from collections.abc import Sequence
 
 import msgspec
 
-from agents.runner import AgentRunner, deterministic
+from agents.runner import AgentOutput, AgentRunner, deterministic
+from agents.vehicles.mavlink_agent import VehicleLink
+from agents.vehicles.mavlink_bridge import MavlinkBridge, MavlinkBridgeError, vehicle_url
+from agents.vehicles.run_clock import RunClock
 from swarm_runtime.clock import step_ns
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
@@ -23,6 +33,7 @@ from swarm_runtime.node import (
     EXIT_BAD_INPUT,
     Node,
     NodeArgs,
+    NodeError,
     base_parser,
     declare_alive,
     parse_node_args,
@@ -45,20 +56,24 @@ class AgentShell:
         k = self.keys
         return [k.state(self.id), k.hull(self.id)] + [k.apt(j) for j in self.others]
 
-    def step(self, now_ns: int, upto: dict[str, int] | None) -> bool:
+    def step(
+        self, now_ns: int, upto: dict[str, int] | None, state: AgentState | None = None
+    ) -> AgentOutput | None:
         """Plan and publish with what may be seen at run time now_ns (announced, delivered);
-        False if it cannot: no hull yet, or no fresh measurement of its own state (then the last
-        command expires and the vehicle brakes: a braking hold, never flying blind)."""
+        None if it cannot: no hull yet, or no fresh measurement of its own state (then the last
+        command expires and the vehicle brakes: a braking hold, never flying blind). `state`:
+        the agent's own measurement (MAVLink vehicle) instead of the world's from the inbox."""
         k, inbox, now = self.keys, self.node.inbox, now_ns * 1e-9
 
         def newest(key: str) -> Message | None:
             return inbox.latest(key, None if upto is None else upto.get(key), now)
 
-        state, hull = newest(k.state(self.id)), newest(k.hull(self.id))
+        state = state if state is not None else newest(k.state(self.id))
+        hull = newest(k.hull(self.id))
         if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
-            return False
+            return None
         if now_ns - state.stamp_ns > self.state_timeout_ns:
-            return False
+            return None
         apts = {j: m for j in self.others if isinstance(m := newest(k.apt(j)), AptMsg)}
         out = self.runner.step(state.stamp_ns, state, hull, apts)
         self.node.put(k.apt(self.id), out.apt)
@@ -68,7 +83,7 @@ class AgentShell:
             out.diag, rejected_msgs=rejected, deadlines_missed=self.deadlines_missed
         )
         self.node.put(k.diag(self.id), diag)
-        return True
+        return out
 
 
 FRESH_STATE_WAIT_S = 0.05  # wall clock: longest wait for a new measurement before planning
@@ -112,12 +127,80 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
             next_at = time.monotonic() + period
 
 
+def run_wall_vehicle(
+    node: Node, shell: AgentShell, link: VehicleLink, h: float, phase: float
+) -> int:
+    """The wall loop with the agent's own vehicle: poll it between steps (setpoints out,
+    telemetry in, published as our state), and at every step plan from the newest sample; the
+    timer and its missed deadlines work as in `run_wall`. The link is closed on every exit."""
+    period = step_ns(h) * 1e-9
+    next_at = time.monotonic() + phase
+    try:
+        while True:
+            link.idle(until=next_at)
+            link.wait_fresh(FRESH_STATE_WAIT_S)
+            link.step(lambda state: shell.step(state.stamp_ns, None, state=state))
+            next_at += period
+            if time.monotonic() > next_at:
+                shell.deadlines_missed += 1
+                link.deadlines_missed = shell.deadlines_missed
+                next_at = time.monotonic() + period
+    finally:
+        link.close()
+
+
+def open_vehicle(node: Node, args: NodeArgs, i: int) -> VehicleLink:
+    """Connect to the vehicle, stream a hold, switch it to offboard and arm it (NodeError if it
+    does not answer or refuses: the agent cannot fly without it)."""
+    s, x = args.scenario, args.extra
+    clock = RunClock()
+    bridge = MavlinkBridge(x.vehicle_url, i, x.autopilot, run_clock=clock.now_s)
+    try:
+        bridge.connect(timeout=x.vehicle_timeout)
+        bridge.start_offboard()
+    except MavlinkBridgeError as exc:
+        bridge.close()
+        raise NodeError(f"vehicle: {exc}") from exc
+    except BaseException:
+        bridge.close()
+        raise
+    return VehicleLink(
+        node, i, bridge, clock, h=s.planner.h, horizon=s.planner.K, a_max=s.planner.a_max,
+        state_timeout=s.agent.state_timeout,
+    )  # fmt: skip
+
+
+def body_vehicle(node: Node, args: NodeArgs, shell: AgentShell) -> int:
+    if args.clock != "wall":
+        print("agents: --vehicle-url needs --clock wall (MAVLink is real time)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        vehicle_url(shell.id, args.extra.vehicle_url)
+    except (KeyError, IndexError, ValueError) as exc:
+        print(f"agents: bad --vehicle-url {args.extra.vehicle_url!r}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    k, i = node.keys, shell.id
+    node.subscribe(k.hull(i), HullMsg)
+    node.subscribe(k.all_agents("apt"), AptMsg)
+    node.subscribe(k.clock(), ClockTick)
+    link = open_vehicle(node, args, i)
+    try:
+        declare_alive(node)
+    except BaseException:
+        link.close()
+        raise
+    phase = args.extra.phase if args.extra.phase is not None else 0.0
+    return run_wall_vehicle(node, shell, link, args.scenario.planner.h, phase)
+
+
 def body(node: Node, args: NodeArgs) -> int:
     i = args.extra.id
     if not 0 <= i < args.scenario.swarm.agents:
         print(f"agents: --id must be in 0..{args.scenario.swarm.agents - 1}", file=sys.stderr)
         return EXIT_BAD_INPUT
     shell = AgentShell(node, args, i)
+    if args.extra.vehicle_url:
+        return body_vehicle(node, args, shell)
     k = node.keys
     node.subscribe(k.state(i), AgentState)
     node.subscribe(k.hull(i), HullMsg)
@@ -136,6 +219,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = base_parser("python -m agents", "One UAV agent process.")
     parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
     parser.add_argument("--phase", type=float, default=None, help="wall clock: timer offset (s)")
+    parser.add_argument(
+        "--vehicle-url",
+        default=None,
+        help="fly this MAVLink vehicle (URL or template with {port}/{id}/{sysid}; wall clock)",
+    )
+    parser.add_argument(
+        "--vehicle-timeout", type=float, default=30.0, help="s to wait for the vehicle"
+    )
+    parser.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default=None,
+        help="if the heartbeat is unclear",
+    )
     args = parse_node_args(parser, argv)
     return run_node(f"agent-{args.extra.id}", args, body)
 

@@ -2,7 +2,8 @@
 
 It opens the hub of the bus (a Zenoh router on a loopback port), starts the recorder, the world,
 the tube service and one process per agent (`python -m ...`, spawned with subprocess, never
-forked), follows the run on the bus, and stops everything when the world says the run finished,
+forked), with `vehicles="mavlink-sim"` also one MAVLink point-mass vehicle per agent before the
+agents, follows the run on the bus, and stops everything when the world says the run finished,
 on timeout, on Ctrl-C/SIGTERM, or when a child dies unexpectedly. Children also watch their
 parent and exit if it disappears, so even a SIGKILLed launcher leaves no orphan for long.
 It imports no agent or tube internals: processes are started by module name.
@@ -14,6 +15,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -31,6 +33,17 @@ STOP_GRACE_S = 5.0
 # Without these the run cannot go on; an agent, the tube service or the recorder that dies is
 # reported and the swarm flies on (the world drops a dead agent from the lock-step barrier).
 FATAL = frozenset({"world"})
+VEHICLE_MODES = ("world", "mavlink-sim", "mavlink")
+# The PX4 multi-vehicle SITL convention (agents.vehicles.mavlink_bridge.DEFAULT_URL_TEMPLATE):
+# agent i talks to the vehicle listening on UDP 14540 + i.
+DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:{port}"
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A loopback UDP port the kernel just handed out (free a moment ago) for one vehicle."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
 
 
 @dataclass(frozen=True)
@@ -54,6 +67,26 @@ class LaunchPlan:
     external_agents: tuple[int, ...] = ()  # not spawned: they join by hand (`swarm agent`)
     extra_world_args: tuple[str, ...] = ()
     run_dir: Path | None = None  # launch.json (endpoints, pids) and logs/ (children's stderr)
+    # Who flies the agents: the world's plants ("world"), MAVLink point-mass vehicles spawned
+    # here ("mavlink-sim"), or MAVLink vehicles already running at `mavlink_url` ("mavlink").
+    vehicles: str = "world"
+    mavlink_url: str = DEFAULT_MAVLINK_URL  # template: {port} = 14540 + i, {id} = i, {sysid}
+    vehicle_starts: tuple[tuple[float, float, float], ...] = ()  # mavlink-sim: agent i's start
+    vehicle_limits: tuple[float, float] = (1.0, 2.0)  # mavlink-sim: v_max, a_max
+
+    def __post_init__(self) -> None:
+        if self.vehicles not in VEHICLE_MODES:
+            raise ValueError(f"vehicles must be one of {', '.join(VEHICLE_MODES)}")
+        if self.vehicles != "world" and self.clock != "wall":
+            raise ValueError(
+                f"--vehicles {self.vehicles} needs --clock wall (MAVLink is real time)"
+            )
+        if self.vehicles == "mavlink-sim" and len(self.vehicle_starts) != self.agents:
+            raise ValueError("mavlink-sim needs a start position for every agent")
+
+    @property
+    def mavlink(self) -> bool:
+        return self.vehicles != "world"
 
     def common(self, endpoint: str) -> list[str]:
         return [
@@ -74,12 +107,39 @@ class LaunchPlan:
             )  # fmt: skip
             world_extra += ["--wait-for", "recorder"]
         specs.append(ProcessSpec("tube", [py, "-m", "tube_service", *common]))
+        urls = self.vehicle_urls(specs)
+        if self.mavlink:
+            world_extra += ["--vehicles", "external"]
         for i in (i for i in range(self.agents) if i not in self.external_agents):
-            specs.append(ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i)]))
+            vehicle = ["--vehicle-url", urls[i]] if self.mavlink else []
+            specs.append(
+                ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i), *vehicle])
+            )
         specs.append(
             ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])
         )
         return specs
+
+    def vehicle_urls(self, specs: list[ProcessSpec]) -> dict[int, str]:
+        """Each agent's MAVLink URL; with mavlink-sim also appends one vehicle process per agent
+        (hand-joined agents included: they need a vehicle too) on a fresh loopback UDP port,
+        system id i + 1, starting where the scenario starts agent i."""
+        if self.vehicles == "mavlink":
+            return {i: self.mavlink_url for i in range(self.agents)}  # the agent fills it in
+        if self.vehicles != "mavlink-sim":
+            return {}
+        v_max, a_max = self.vehicle_limits
+        urls: dict[int, str] = {}
+        for i, start in enumerate(self.vehicle_starts):
+            port = free_udp_port()
+            urls[i] = f"udpout:127.0.0.1:{port}"
+            argv = [
+                sys.executable, "-m", "tools.mavlink_vehicle", "--url", f"udpin:127.0.0.1:{port}",
+                "--id", str(i + 1), "--start=" + ",".join(repr(float(c)) for c in start),
+                "--v-max", repr(float(v_max)), "--a-max", repr(float(a_max)), "--exit-with-parent",
+            ]  # fmt: skip
+            specs.append(ProcessSpec(f"vehicle-{i}", argv))
+        return urls
 
 
 @dataclass
@@ -178,6 +238,7 @@ class Launcher:
         scenario = resolve(plan.scenario_path)
         self.faults = ProcessFaults(scenario.faults.events, scenario.planner.h)
         self.expected_exit: set[str] = set()
+        self.vehicle_urls: dict[int, str] = {}  # agent id -> its MAVLink URL (mavlink modes)
         self._log_files: list[object] = []
 
     def run(self) -> LaunchOutcome:
@@ -216,11 +277,19 @@ class Launcher:
             "endpoints": self.endpoints,
             "pids": {name: proc.pid for name, proc in self.children.items()},
             "launcher_pid": os.getpid(),
+            "vehicles": self.plan.vehicles,
+            "vehicle_urls": {str(i): url for i, url in sorted(self.vehicle_urls.items())},
         }
         (self.plan.run_dir / "launch.json").write_text(json.dumps(info, indent=2))
 
     def _spawn_all(self) -> None:
-        for spec in self.plan.processes(self.endpoint):
+        specs = self.plan.processes(self.endpoint)
+        self.vehicle_urls = {
+            int(spec.name.split("-")[1]): spec.argv[spec.argv.index("--vehicle-url") + 1]
+            for spec in specs
+            if spec.name.startswith("agent-") and "--vehicle-url" in spec.argv
+        }
+        for spec in specs:
             self.specs[spec.name] = spec
             self.spawn(spec)
 
@@ -307,8 +376,13 @@ class Launcher:
                 if self.faults.caused(name, progress.sim_time_s):
                     continue
                 deaths[name] = code
-                if name in FATAL:
-                    out = self._outcome("child-died", None, progress, t0, first_tick_at)
+                if name in FATAL or (self.plan.mavlink and first_tick_at is None):
+                    # With MAVLink vehicles the world starts the run clock only once every agent
+                    # is connected to its vehicle: a death before that (no vehicle at the URL,
+                    # a vehicle that refused offboard) means the run cannot start.
+                    started = name in FATAL or first_tick_at is not None
+                    reason = "child-died" if started else "start-failed"
+                    out = self._outcome(reason, None, progress, t0, first_tick_at)
                     out.died = deaths
                     return out
             now = time.monotonic()

@@ -5,22 +5,31 @@
 The scenario must be explicit (every agent's start and exit given), as the launcher writes it.
 Under `--clock sim` the world is the lockstep master (swarm_runtime.clock); under `--clock wall`
 it integrates in real time at `--rate` Hz and agents plan on their own timers.
+
+With `--vehicles external` (wall clock only) the agents fly their own MAVLink vehicles and
+publish their own measured state: the world has no plants then. It is the run clock (a
+ClockTick of phase "wall" every loop, which agents and their state stamps follow), republishes
+each agent's newest state as its truth on the world's time grid (the analyzer pairs agents by
+stamp), moves the obstacles, detects arrivals from those states and ends the run.
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import Barrier, tick_ns, tick_s
+from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.delivery import restarts_due
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import Ack, ClockTick, Command
+from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, state_arrays
 from swarm_runtime.node import (
+    EXIT_BAD_INPUT,
     Node,
     NodeArgs,
     NodeError,
@@ -30,10 +39,12 @@ from swarm_runtime.node import (
     parse_node_args,
     run_node,
 )
+from swarm_runtime.obstacles import Obstacle
 from swarm_runtime.world import (
     World,
     WorldSnapshot,
     obstacle_msg,
+    obstacles_from_scenario,
     state_msg,
     world_from_scenario,
 )
@@ -55,13 +66,17 @@ class WorldShell:
         self.world = world
         self.keys = node.keys
 
-    def publish(self, snap: WorldSnapshot, stamp_ns: int) -> None:
+    def publish(self, snap: WorldSnapshot, stamp_ns: int, measured: bool = True) -> None:
+        """Obstacles, truth and (unless the agents measure themselves) the measured states."""
         k = self.keys
         for o in snap.obstacles:
             key = k.obstacle(o.obstacle_id)
             self.node.put(key, obstacle_msg(o, snap.t, stamp_ns, self.node.next_seq(key)))
         for i in sorted(snap.truth):
-            for key, x in ((k.truth(i), snap.truth[i]), (k.state(i), snap.measured[i])):
+            pairs = [(k.truth(i), snap.truth[i])]
+            if measured:
+                pairs.append((k.state(i), snap.measured[i]))
+            for key, x in pairs:
                 self.node.put(key, state_msg(i, x, stamp_ns, self.node.next_seq(key)), block=True)
         for i in snap.newly_arrived:
             self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
@@ -205,6 +220,99 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
         snap = world.step(dt)
 
 
+@dataclass
+class ExternalVehicles:
+    """The world core when agents fly their own vehicles: no plants, only bookkeeping.
+
+    An agent's own measurement (from its flight controller) is the best truth there is. The
+    analyzer pairs agents by stamp, so each agent's newest state is brought to the world's time t:
+    extrapolated at constant velocity over at most `extrapolate_s` (telemetry and bus latency,
+    tens of ms), held beyond that, and left out once older than `fresh_s` (a silent agent's
+    position is unknown, not where it was last heard).
+    """
+
+    exit_slots: Mapping[int, np.ndarray]
+    obstacles: Sequence[Obstacle] = ()
+    arrival_tolerance: float = 0.15
+    extrapolate_s: float = 0.1
+    fresh_s: float = 0.5
+    _arrived_at: dict[int, float] = field(default_factory=dict)
+
+    def step(self, t: float, states: Mapping[int, AgentState]) -> WorldSnapshot:
+        """What the world publishes at time t given each agent's newest state message."""
+        truth: dict[int, np.ndarray] = {}
+        for i, m in sorted(states.items()):
+            age = t - m.stamp_ns * 1e-9
+            if age > self.fresh_s:
+                continue
+            p, v = state_arrays(m)
+            dt = min(max(age, -self.extrapolate_s), self.extrapolate_s)
+            truth[i] = np.concatenate([p + dt * v, v])
+        newly = []
+        for i, x in truth.items():
+            near = np.linalg.norm(x[:3] - self.exit_slots[i]) <= self.arrival_tolerance
+            if i not in self._arrived_at and near:
+                self._arrived_at[i] = t
+                newly.append(i)
+        return WorldSnapshot(
+            t=t,
+            truth=truth,
+            measured=truth,
+            arrived=frozenset(self._arrived_at),
+            newly_arrived=tuple(newly),
+            obstacles=tuple(self.obstacles),
+        )
+
+
+def external_from_scenario(s: Scenario) -> ExternalVehicles:
+    exits = {a.id: a.exit for a in s.agents if a.exit is not None}
+    if len(exits) != s.swarm.agents:
+        raise ValueError("the world needs an explicit scenario: an exit for every agent")
+    return ExternalVehicles(
+        exit_slots={i: np.asarray(e, dtype=float) for i, e in exits.items()},
+        obstacles=obstacles_from_scenario(s),
+        arrival_tolerance=s.run.arrival_tolerance,
+    )
+
+
+def run_external(
+    node: Node, args: NodeArgs, shell: WorldShell, relay: ExternalVehicles, rate_hz: float
+) -> int:
+    """Real time with the agents' own vehicles: be the run clock and the bookkeeper.
+
+    The clock starts once every process has joined (an agent joins once its vehicle is
+    connected, in offboard and armed), so the run's time does not include vehicle start-up."""
+    s, k = args.scenario, node.keys
+    n = s.swarm.agents
+    node.subscribe(k.all_agents("state"), AgentState)
+    node.subscribe(k.all_agents("cmd"), Command)
+    alive = node.bus.watch_liveliness(k.all_alive())
+    declare_alive(node)
+    _wait_members(node, alive, {"tube", *map(agent_name, range(n)), *args.extra.wait_for}, k)
+    dt_ns, tick_key = round(1e9 / rate_hz), k.clock()
+    t0, step, latency = time.monotonic(), 0, LatencyMeter()
+    while True:
+        t_ns = step * dt_ns
+        tick = ClockTick(stamp_ns=t_ns, seq=node.next_seq(tick_key), tick=step, t_ns=t_ns,
+                         phase="wall")  # fmt: skip
+        node.put(tick_key, tick, block=True)
+        newest = {i: node.inbox.latest(k.state(i), now=t_ns * 1e-9) for i in range(n)}
+        states = {i: m for i, m in newest.items() if isinstance(m, AgentState)}
+        snap = relay.step(t_ns * 1e-9, states)
+        shell.publish(snap, t_ns, measured=False)
+        if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == n:
+            node.event(t_ns, "latency", **latency.summary())
+            return finish(node, t_ns, snap, n)
+        step += 1
+        next_at = t0 + step * dt_ns * 1e-9
+        while time.monotonic() < next_at:
+            for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
+                if isinstance(msg, AgentState):  # the agent's measurement, as heard here
+                    latency.published(msg.stamp_ns)
+                elif isinstance(msg, Command):
+                    latency.command(msg.stamp_ns)
+
+
 class LatencyMeter:
     """State-to-command latency: from publishing the state stamped t to receiving the first
     command planned from it (a command carries the stamp of the state it was planned from)."""
@@ -237,11 +345,18 @@ class LatencyMeter:
 
 
 def body(node: Node, args: NodeArgs) -> int:
+    external = args.extra.vehicles == "external"
+    if external and args.clock != "wall":
+        print(f"{NAME}: --vehicles external needs --clock wall", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         world = world_from_scenario(args.scenario)
+        relay = external_from_scenario(args.scenario) if external else None
     except ValueError as exc:
         raise NodeError(str(exc)) from exc
     shell = WorldShell(node, world)
+    if relay is not None:
+        return run_external(node, args, shell, relay, args.extra.rate)
     if args.clock == "sim":
         return run_sim(node, args, shell)
     return run_wall(node, args, shell, args.extra.rate)
@@ -252,6 +367,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rate", type=float, default=50.0, help="wall clock: integration Hz")
     parser.add_argument(
         "--wait-for", action="append", default=[], help="also wait for this process to join"
+    )
+    parser.add_argument(
+        "--vehicles",
+        choices=("world", "external"),
+        default="world",
+        help="world: plants here; external: agents fly their own (MAVLink) vehicles",
     )
     args = parse_node_args(parser, argv)
     return run_node(NAME, args, body)

@@ -156,3 +156,34 @@ def test_relaxation_is_monotone_and_bounded() -> None:
     # exponential spring plus snap: back within log(peak / snap) / rate (+ one step)
     t_back = H * (1 + next(i for i, m in enumerate(mags) if m == 0.0))
     assert t_back <= np.log(peak / cfg.snap_tolerance) / cfg.restore_rate + 2 * H
+
+
+def test_look_ahead_tube_is_what_stays_admissible() -> None:
+    """`ahead(T)` lies inside the tube of now and misses much less of the tube T later than the
+    tube of now does (the target is extrapolated at its last rate, so a change of that rate is
+    not foreseen), and is the current tube while nothing moves."""
+    nominal = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, BAND, 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 4.0]]), velocity=(0.0, -0.3))
+    el = ElasticTube(nominal, ElasticConfig())
+    lookahead = 2 * H
+    assert el.ahead(lookahead) is el.tube  # before any update nothing moves
+    shrank, miss_ahead, miss_now = 0, 0.0, 0.0
+    for k in range(round(14.0 / H)):
+        el.step(k * H, H, [ob])
+        ahead = el.ahead(lookahead)
+        assert el.tube.covers(ahead.polygon(True))
+        steps = round(lookahead / H)
+        later = ElasticTube(nominal, ElasticConfig())  # replay to T later, exactly
+        for j in range(k + 1 + steps):
+            later.step(j * H, H, [ob])
+        there = later.tube.polygon(True).buffer(1e-6)
+        a = ahead.polygon(True).difference(there).area
+        b = el.tube.polygon(True).difference(there).area
+        assert a <= b + 1e-9
+        miss_ahead, miss_now = miss_ahead + a, miss_now + b
+        if ahead is not el.tube:
+            shrank += 1
+            assert ahead.polygon(True).area < el.tube.polygon(True).area
+    assert shrank > 0 and el.ahead_fallbacks < shrank
+    assert miss_ahead < 0.6 * miss_now  # about half: without look-ahead it would be all
+    assert el.ahead(0.0) is el.tube

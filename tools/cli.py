@@ -159,6 +159,12 @@ class Clock(str, Enum):
     wall = "wall"
 
 
+class Vehicles(str, Enum):
+    world = "world"
+    mavlink_sim = "mavlink-sim"
+    mavlink = "mavlink"
+
+
 @app.command()
 def launch(
     scenario: Annotated[str, typer.Argument(help="Built-in scenario name or TOML path.")] = (
@@ -189,6 +195,20 @@ def launch(
     drop: DropOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     overrides: SetOption = None,
+    vehicles: Annotated[
+        Vehicles,
+        typer.Option(
+            help="world: the world's plants; mavlink-sim: spawn a MAVLink point-mass vehicle per "
+            "agent; mavlink: connect to vehicles already running (both need --clock wall)."
+        ),
+    ] = Vehicles.world,
+    mavlink_url: Annotated[
+        str | None,
+        typer.Option(
+            help="--vehicles mavlink: URL template, {port} = 14540 + i, {id} = i, {sysid} = i + 1 "
+            "(default udpout:127.0.0.1:{port})."
+        ),
+    ] = None,
 ) -> None:
     """Launch the swarm: every agent its own OS process over Zenoh, with world, tube, recorder."""
     from tools.launch import launch_run
@@ -216,6 +236,8 @@ def launch(
         as_json=as_json,
         console=console,
         errors=errors,
+        vehicles=vehicles.value,
+        mavlink_url=mavlink_url,
     )
     raise typer.Exit(code)
 

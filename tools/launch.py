@@ -19,7 +19,13 @@ from rich.progress import BarColumn, Progress, TextColumn
 
 from swarm_runtime.config.scenario import Scenario, ScenarioError, to_toml
 from swarm_runtime.keys import Keys, new_run_id, validate_run_id
-from swarm_runtime.launcher import Launcher, LaunchOutcome, LaunchPlan
+from swarm_runtime.launcher import (
+    DEFAULT_MAVLINK_URL,
+    VEHICLE_MODES,
+    Launcher,
+    LaunchOutcome,
+    LaunchPlan,
+)
 from swarm_runtime.launcher import Progress as RunProgress
 from swarm_runtime.metrics import Metrics
 from tools.analyze import RunAnalyzer
@@ -71,7 +77,13 @@ def launch_run(
     as_json: bool,
     console: Console,
     errors: Console,
+    vehicles: str = "world",
+    mavlink_url: str | None = None,
 ) -> int:
+    problem = vehicles_problem(vehicles, clock, mavlink_url)
+    if problem:
+        errors.print(f"[red]error:[/] {problem}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_INPUT
     try:
         run, folder, explicit = prepare(s, run_id)
     except (ScenarioError, ValueError) as exc:
@@ -92,6 +104,10 @@ def launch_run(
         command_line=shlex.join(sys.argv),
         external_agents=tuple(external_agents),
         run_dir=folder,
+        vehicles=vehicles,
+        mavlink_url=mavlink_url or DEFAULT_MAVLINK_URL,
+        vehicle_starts=vehicle_starts(explicit) if vehicles == "mavlink-sim" else (),
+        vehicle_limits=(explicit.planner.v_max, explicit.planner.a_max),
     )
     analyzer = RunAnalyzer(explicit, Keys(run))
     outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)
@@ -106,6 +122,28 @@ def launch_run(
     if outcome.reason == "interrupted":
         return 130
     return EXIT_OK if metrics.success else EXIT_MISSION
+
+
+def vehicles_problem(vehicles: str, clock: str, mavlink_url: str | None) -> str:
+    """Why this vehicle choice cannot run (one line), or "" when it can."""
+    if vehicles not in VEHICLE_MODES:
+        return f"--vehicles must be one of {', '.join(VEHICLE_MODES)}, not {vehicles!r}"
+    if vehicles != "world" and clock != "wall":
+        return f"--vehicles {vehicles} needs --clock wall: MAVLink vehicles fly in real time"
+    if mavlink_url is not None and vehicles != "mavlink":
+        return "--mavlink-url applies only to --vehicles mavlink"
+    if mavlink_url is not None:
+        try:
+            mavlink_url.format(port=14540, id=0, sysid=1)
+        except (KeyError, IndexError, ValueError) as exc:
+            return f"--mavlink-url {mavlink_url!r}: use only {{port}}, {{id}} and {{sysid}} ({exc})"
+    return ""
+
+
+def vehicle_starts(s: Scenario) -> tuple[tuple[float, float, float], ...]:
+    """Agent i's start position (ENU) of an explicit scenario, in agent order."""
+    starts = {a.id: a.start for a in s.agents if a.start is not None}
+    return tuple(tuple(float(c) for c in starts[i]) for i in range(s.swarm.agents))  # type: ignore[misc]
 
 
 def _run_with_progress(

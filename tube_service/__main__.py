@@ -87,9 +87,14 @@ def run_wall(node: Node, shell: TubeShell) -> int:
         next_at = t0 + n * period
         while time.monotonic() < next_at:
             node.pump(timeout=max(0.0, next_at - time.monotonic()))
-        state = node.inbox.latest(node.keys.state(shell.agents[0])) if shell.agents else None
-        if isinstance(state, AgentState):  # run time from the world's newest stamp
-            shell.step(state.stamp_ns, None)
+        # Run time: the newest stamp of any agent's state (any one agent may be dead).
+        stamps = [
+            m.stamp_ns
+            for i in shell.agents
+            if isinstance(m := node.inbox.latest(node.keys.state(i), now=float("inf")), AgentState)
+        ]
+        if stamps:
+            shell.step(max(stamps), None)
     return EXIT_OK
 
 

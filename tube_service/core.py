@@ -2,10 +2,12 @@
 
 The service process and the one-process simulation are thin shells over `TubeServiceCore.step`.
 Per step: the elastic tube deforms around the obstacles; then every agent's HullManager decides
-whether its hull must be rebuilt. The core supplies the obstacle trigger: the tube near the agent
-moved (more than `rebuild_shift` within the agent's reach) or the blocked sections changed, or an
-obstacle's predicted path (now to now + predict_horizon) newly comes within its bounding radius
-plus r'_min/2 of the agent's hull.
+whether its hull must be rebuilt, in the part of the tube that stays admissible over the next
+`wall_lookahead_steps` updates (ElasticTube.ahead), a subset of the current effective tube. The
+core supplies the obstacle trigger: the tube near the agent moved (more than `rebuild_shift`
+within the agent's reach) or the blocked sections changed, or an obstacle's predicted path (now
+to now + predict_horizon) newly comes within its bounding radius plus r'_min/2 of the agent's
+hull.
 """
 
 from __future__ import annotations
@@ -127,6 +129,7 @@ class TubeServiceCore:
     ) -> TubeUpdate:
         """Deform the tube for time t and refresh the hulls of the agents that need it."""
         res = self.elastic.step(t, dt, obstacles)
+        hull_tube = self.elastic.ahead(self.cfg.hull.wall_lookahead_steps * dt)
         triggers: dict[int, str] = {}
         for aid, p in agent_positions.items():
             p = np.asarray(p, dtype=float)
@@ -134,7 +137,7 @@ class TubeServiceCore:
             moved = self._tube_moved_near(aid, p[:2], res.tube, res.blocked)
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
             stop = self._stop_point(aid, t, dt, p)
-            _, trigger = mgr.update(t, p, res.tube, moved or intruder, res.blocked, stop)
+            _, trigger = mgr.update(t, p, hull_tube, moved or intruder, res.blocked, stop)
             if trigger is not None:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, res.blocked)

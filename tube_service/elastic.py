@@ -26,7 +26,11 @@ o_i; the deformed centreline is l_i + o_i n_i and R_tube is untouched. Per updat
 3. Motion: towards a larger push at up to v_shift (no jumps); back towards a smaller target by
    the restoring spring o <- target + (o - target) exp(-restore_rate dt), also capped at
    v_shift, snapping to the target within snap_tolerance (bounded return time).
-4. Check: every quadrangle of the deformed effective tube is tested (shapely) against each
+4. Look-ahead (`ahead`): the tube the hulls are built in is the part of the effective tube that
+   stays inside it from now until `lookahead` s later, had the target held: the agents follow a
+   moving wall only through their next hulls and plans, so a hull built on the tube of now alone
+   lets a wall moving at v_shift pass through an agent at the wall before it can react.
+5. Check: every quadrangle of the deformed effective tube is tested (shapely) against each
    obstacle's footprint + r'_min/2; the arc-length sections that still intersect are reported
    `blocked` (obstacle too wide or too fast for v_shift, beyond max_offset, at a fixed end, or
    obstacles pushing from both sides).
@@ -46,6 +50,7 @@ from swarm_runtime.config.tube import ElasticConfig
 from swarm_runtime.obstacles import Obstacle
 from tube_service.tube import Tube, TubeGeometryError
 
+_AHEAD_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for the look-ahead tube
 _AREA_TOL = 1e-8  # m^2: an overlap smaller than this is touching, not intrusion
 
 
@@ -107,7 +112,12 @@ class ElasticTube:
         self._rt = nom.effective_radii
         self._s = nom.cum_length
         self.offset = np.zeros(nom.n)
+        self.target = np.zeros(nom.n)  # shaped target of the last update
+        self.target_rate = np.zeros(nom.n)  # its change per second over the last update
         self.tube = nom
+        self.updates = 0
+        self.ahead_fallbacks = 0  # look-ahead tubes refused (not inside the current one, or fold)
+        self._ahead: tuple[float, int, Tube] | None = None  # (lookahead, update, look-ahead tube)
         self.fold_rejections = 0  # updates refused because the bent tube would fold
         self._side: dict[int, float] = {}  # push side remembered per obstacle
         self._inflated: dict[int, tuple[Obstacle, np.ndarray]] = {}
@@ -236,6 +246,43 @@ class ElasticTube:
         new[0] = new[-1] = 0.0
         return new
 
+    def ahead(self, lookahead: float) -> Tube:
+        """The tube whose effective region is the current one intersected with the one `lookahead`
+        s later (moving at the same rates towards the target extrapolated at its last rate):
+        what stays admissible.
+
+        Each waypoint's effective section spans o +- R_tube along the nominal normal; over the
+        look-ahead it moves from o to o', so the part common to both is centred at (o + o') / 2 with
+        a radius smaller by |o' - o| / 2. The result is checked against the current tube (the
+        deformed sections tilt with the bend) and falls back to the current tube if it is not
+        inside, or would fold.
+        """
+        if lookahead <= 0.0:
+            return self.tube
+        cached = self._ahead
+        if cached is not None and cached[:2] == (lookahead, self.updates):
+            return cached[2]
+        later = self._move(self.target + self.target_rate * lookahead, lookahead)
+        half = 0.5 * np.abs(later - self.offset)
+        out = self.tube
+        if np.any(half > 1e-9):
+            mid = 0.5 * (later + self.offset)
+            nom = self.nominal
+            shape = self._base + mid[:, None] * self._norm
+            for extra in _AHEAD_EXTRA:  # the sections tilt with the bend: give way a little more
+                radii = np.maximum(nom.radii - half - extra * (half > 1e-9), 1e-3)
+                try:
+                    cand = Tube(shape, radii, nom.z_min, nom.z_max, nom.r_safe, self.tube.version)
+                except TubeGeometryError:
+                    break
+                if self.tube.covers(cand.polygon(True)):
+                    out = cand
+                    break
+            if out is self.tube:
+                self.ahead_fallbacks += 1
+        self._ahead = (lookahead, self.updates, out)
+        return out
+
     def _blocked(self, tube: Tube, t: float, obstacles: Sequence[Obstacle]) -> list[tuple]:
         """Arc-length sections of `tube` whose effective quadrangles meet footprint + r'_min/2."""
         out: list[tuple[float, float]] = []
@@ -268,6 +315,9 @@ class ElasticTube:
             raise ValueError(f"dt must be > 0, got {dt}")
         dem_pos, dem_neg = self._targets(t, obstacles)
         target = self._shape(dem_pos) - self._shape(dem_neg)
+        self.target_rate = (target - self.target) / dt
+        self.target = target
+        self.updates += 1
         new = self._move(target, dt)
         changed = not np.array_equal(new, self.offset)
         max_shift = float(np.max(np.abs(new - self.offset))) if changed else 0.0

@@ -24,6 +24,10 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # Not in the paper: a hull is chosen to hold where the agent would stop braking at this
     # deceleration (the planner's a_max; paper 2 m/s^2), not only where it is.
     brake_decel: float = 2.0
+    # Not in the paper: hulls are built in the part of the elastic tube that stays admissible
+    # over this many tube updates ahead (the wall's motion towards its target), so that an agent
+    # at a moving wall starts following it a hull and a plan before the wall reaches it.
+    wall_lookahead_steps: int = 2
 
     def __post_init__(self) -> None:
         if self.r_fov <= 0 or self.section_spacing <= 0 or self.subgoal_lookahead <= 0:
@@ -36,8 +40,8 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
             raise ValueError("look_behind, goal_inset and block_standoff must be >= 0")
         if self.rebuild_shift <= 0 or self.brake_decel <= 0:
             raise ValueError("rebuild_shift and brake_decel must be > 0")
-        if self.bisection_steps < 0:
-            raise ValueError("bisection_steps must be >= 0")
+        if self.bisection_steps < 0 or self.wall_lookahead_steps < 0:
+            raise ValueError("bisection_steps and wall_lookahead_steps must be >= 0")
 
 
 class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

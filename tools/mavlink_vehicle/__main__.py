@@ -5,12 +5,15 @@
 
 --start is in the project frame (ENU, z up), converted once by agents.vehicles.frames, so a
 launcher can start vehicle i where scenario agent i starts. The vehicle's local NED origin is the
-project origin. SIGINT/SIGTERM end it cleanly; --duration ends it after that many seconds.
+project origin. SIGINT/SIGTERM end it cleanly; --duration ends it after that many seconds;
+--exit-with-parent ends it when the process that started it is gone (a launcher that was
+SIGKILLed leaves no vehicle behind: the vehicle has no bus on which to notice it otherwise).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -42,6 +45,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--setpoint-timeout", type=float, default=0.5, help="offboard loss (s)")
     ap.add_argument("--start", type=_vector, default=(0.0, 0.0, 0.0), help="x,y,z (ENU, m)")
     ap.add_argument("--duration", type=float, default=None, help="exit after this many s")
+    ap.add_argument(
+        "--exit-with-parent", action="store_true", help="exit when the parent process is gone"
+    )
     args = ap.parse_args(argv)
     if not 1 <= args.id <= 255:
         ap.error("--id must be in 1..255")
@@ -71,11 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     end = boot + args.duration if args.duration is not None else float("inf")
+    parent = os.getppid() if args.exit_with_parent else None
+
+    def _done() -> bool:
+        # An orphan is re-parented (to init or a subreaper), so its parent id changes.
+        orphaned = parent is not None and os.getppid() != parent
+        return stopping or orphaned or time.monotonic() >= end
+
     print(
         f"mavlink vehicle {args.id} ({args.autopilot}) on {args.url}", file=sys.stderr, flush=True
     )
     try:
-        vehicle.serve(time.monotonic, lambda: stopping or time.monotonic() >= end)
+        vehicle.serve(time.monotonic, _done)
     finally:
         conn.close()
     return 0
