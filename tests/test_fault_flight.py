@@ -8,9 +8,12 @@ violations, and every agent arrives or the run names the ones that did not.
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 
 from swarm_runtime.config.scenario import resolve
+from swarm_runtime.metrics import Metrics
 from tools.simulate import simulate
 
 FAULTS: dict[str, list[str]] = {
@@ -37,18 +40,41 @@ FAULTS: dict[str, list[str]] = {
     "tube-restarted": ['faults.events=[{at=5.0, process="tube", action="restart", duration=3.0}]'],
 }
 
+# Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults);
+# strict, so a fix shows up as a failure here and the entry must go.
+TUBE_VIOLATED: set[tuple[str, int]] = set()
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("fault", sorted(FAULTS))
-def test_paper_dynamic_12_stays_safe(fault: str, seed: int) -> None:
-    s = resolve("paper-dynamic-12", [*FAULTS[fault], f"run.seed={seed}"])
-    m = simulate(s).metrics
+
+CASES = [(fault, seed) for fault in sorted(FAULTS) for seed in (0, 1, 2)]
+
+
+@functools.cache
+def flight(fault: str, seed: int) -> Metrics:
+    return simulate(resolve("paper-dynamic-12", [*FAULTS[fault], f"run.seed={seed}"])).metrics
+
+
+@pytest.mark.parametrize(("fault", "seed"), CASES)
+def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
+    m = flight(fault, seed)
     assert m.collisions == 0, (fault, seed, m.d_min_m)
     assert m.d_min_m >= m.r_min_m
-    assert m.tube_violations == 0, (fault, seed, m.min_boundary_clearance_m)
     killed = {5} if fault == "agent-killed" else set()
     assert m.arrived == m.agents - len(killed) or m.holding, "holding agents are named"
     assert set(m.holding) >= killed
+
+
+def _known(fault: str, seed: int) -> pytest.MarkDecorator | tuple[()]:
+    if (fault, seed) in TUBE_VIOLATED:
+        return pytest.mark.xfail(strict=True, reason="issue 7: the tube is not held yet here")
+    return ()
+
+
+@pytest.mark.parametrize(
+    ("fault", "seed"), [pytest.param(f, s, marks=_known(f, s)) for f, s in CASES]
+)
+def test_paper_dynamic_12_stays_in_the_tube(fault: str, seed: int) -> None:
+    m = flight(fault, seed)
+    assert m.tube_violations == 0, (fault, seed, m.min_boundary_clearance_m)
 
 
 def test_a_faulted_run_is_reproducible() -> None:

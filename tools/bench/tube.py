@@ -1,10 +1,11 @@
 """`python -m tools.bench tube [--json]`: local-hull and elastic-update timing.
 
-Scenario: the paper's dynamic tube as reconstructed by `paper_dynamic_tube` (19.5 m gentle
-S-bend, R 1 m, effective 0.8 m, two ellipses at 0.3 m/s intruding from opposite sides), 12
-agents spread along it in three lanes advancing at 0.35 m/s on the deformed tube, stepped at
-h = 0.2 s for 60 s. Every step runs one elastic update and rebuilds the hull of EVERY agent (the
-worst case; the service rebuilds only on triggers), so `hulls` = 12 x steps.
+Scenario: the tube and obstacles of the built-in `paper-dynamic-12` scenario (the paper's dynamic
+tube as this project reconstructs it: 19.5 m, R 1 m, effective 0.8 m, two ellipses at 0.3 m/s
+intruding from opposite sides), 12 agents spread along it in three lanes advancing at 0.35 m/s on
+the deformed tube, stepped at h = 0.2 s for 60 s. Every step runs one elastic update and rebuilds
+the hull of EVERY agent (the worst case; the service rebuilds only on triggers), so `hulls` =
+12 x steps.
 """
 
 from __future__ import annotations
@@ -14,12 +15,12 @@ import time
 
 import numpy as np
 
-from swarm_runtime.config.tube import TubeConfig
+from swarm_runtime.config.scenario import resolve
+from swarm_runtime.world import obstacles_from_scenario
 from tube_service.elastic import ElasticTube
 from tube_service.hull import AgentTask, build_hull
-from tube_service.tube import Tube, paper_dynamic_tube
-
-__all__ = ["paper_dynamic_tube", "run"]
+from tube_service.layout import build_tube
+from tube_service.tube import Tube
 
 _LANES = (-0.4, 0.0, 0.4)
 
@@ -27,13 +28,16 @@ _LANES = (-0.4, 0.0, 0.4)
 def _agents(tube: Tube, n: int) -> tuple[np.ndarray, list[AgentTask]]:
     s0 = np.linspace(0.5, tube.length - 3.0, n)
     end = tube.centreline[-1]
-    tasks = [AgentTask(_LANES[i % 3], np.array([*end, 1.5])) for i in range(n)]
+    z = 0.5 * (tube.z_min + tube.z_max)
+    tasks = [AgentTask(_LANES[i % 3], np.array([*end, z])) for i in range(n)]
     return s0, tasks
 
 
 def _measure(duration: float, h: float, n_agents: int) -> dict[str, float]:
-    nominal, obstacles = paper_dynamic_tube()
-    cfg = TubeConfig()
+    scenario = resolve("paper-dynamic-12")
+    nominal = build_tube(scenario.geometry, scenario.planner.r_safe)
+    obstacles = obstacles_from_scenario(scenario)
+    cfg = scenario.tube
     elastic = ElasticTube(nominal, cfg.elastic)
     s, tasks = _agents(nominal, n_agents)
     hull_ns: list[int] = []
@@ -46,7 +50,9 @@ def _measure(duration: float, h: float, n_agents: int) -> dict[str, float]:
         tube = res.tube
         s = np.minimum(s + 0.35 * h, tube.length - 0.1)
         for i, task in enumerate(tasks):
-            p = np.array([*(tube.point_at(s[i]) + task.lane * tube.normal_at(s[i])), 1.5])
+            p = np.array(
+                [*(tube.point_at(s[i]) + task.lane * tube.normal_at(s[i])), task.exit_slot[2]]
+            )
             goal = min(s[i] + cfg.hull.subgoal_lookahead, tube.length)
             a = time.perf_counter_ns()
             build_hull(tube, p, task, goal, cfg.hull, t, res.blocked)
