@@ -13,8 +13,11 @@ import msgspec
 class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     delay_handling: bool = True
     # Extra separation kept from a neighbour whose APT is older than one step: it may have
-    # deviated from it by up to its speed times the extra age (bounded).
-    stale_margin_rate: float = 1.0  # m per s of extra age (v_max)
+    # deviated from it by up to rate x extra age (bounded). Off by default: measured on
+    # paper-dynamic-12 under 100-200 ms latency and 10-30 % drop, evaluating APTs by time alone
+    # kept every run collision-free, while a margin of v_max x age crowded the tube (hundreds of
+    # tube violations at 200 ms); see docs/BENCHMARKS.md, safety frontier.
+    stale_margin_rate: float = 0.0  # m per s of extra age
     stale_margin_max: float = 0.3  # m
     # A neighbour silent this long is non-cooperative: it gets the whole separation, held at the
     # last point of its last APT (it may be dead, frozen or cut off).

@@ -144,6 +144,12 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     result["always"] = summary(always)
     result["always_over_risk_mean"] = round(result["always"]["mean_ms"] / result["mean_ms"], 3)
     result["backend"] = base.solver
+    # The paper's rules exactly (activation at r'_min, rows from k_risk, per-step normals): what
+    # the issue's targets were set for; the defaults above add rows for safety.
+    paper = run_loop(PlannerConfig(solver=base.solver).paper_rules(), a.steps, a.seed)
+    result["paper_rules"] = summary(paper)
+    paper_always = PlannerConfig(solver=base.solver, activation="always").paper_rules()
+    result["paper_rules"]["always"] = summary(run_loop(paper_always, a.steps, a.seed))
     for backend, res in per_backend.items():
         result[backend] = summary(res)
     cv = time_cvxpy(default.qps)
