@@ -67,6 +67,9 @@ class LaunchPlan:
     external_agents: tuple[int, ...] = ()  # not spawned: they join by hand (`swarm agent`)
     extra_world_args: tuple[str, ...] = ()
     run_dir: Path | None = None  # launch.json (endpoints, pids) and logs/ (children's stderr)
+    # Wall clock: agent i's timer starts i x this late, so the agents' planning steps (and their
+    # solves on few cores) spread over the period instead of all landing on one measurement.
+    phase_step_s: float = 0.0
     # Who flies the agents: the world's plants ("world"), MAVLink point-mass vehicles spawned
     # here ("mavlink-sim"), or MAVLink vehicles already running at `mavlink_url` ("mavlink").
     vehicles: str = "world"
@@ -111,9 +114,11 @@ class LaunchPlan:
         if self.mavlink:
             world_extra += ["--vehicles", "external"]
         for i in (i for i in range(self.agents) if i not in self.external_agents):
-            vehicle = ["--vehicle-url", urls[i]] if self.mavlink else []
+            extra = ["--vehicle-url", urls[i]] if self.mavlink else []
+            if self.clock == "wall" and self.phase_step_s > 0:
+                extra += ["--phase", f"{i * self.phase_step_s:.6f}"]
             specs.append(
-                ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i), *vehicle])
+                ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i), *extra])
             )
         specs.append(
             ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])

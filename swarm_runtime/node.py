@@ -57,6 +57,10 @@ ENV_CONNECT = "SWARM_CONNECT"
 ENV_SCENARIO = "SWARM_SCENARIO"
 ENV_CLOCK = "SWARM_CLOCK"
 FETCH_TIMEOUT_S = 10.0
+# Longest sleep between polls while waiting for messages: the latency a waiting process adds.
+# 0.5 ms instead did not lower the 12-agent state-to-command latency (p50 7.4 vs 7.7 ms): that is
+# CPU contention on two cores, not polling.
+PUMP_MAX_PAUSE_S = 2e-3
 
 
 class NodeError(RuntimeError):
@@ -197,7 +201,7 @@ class Node:
             if out or time.monotonic() >= deadline:
                 return out
             time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
-            pause = min(pause * 2, 2e-3)
+            pause = min(pause * 2, PUMP_MAX_PAUSE_S)
 
     def watch_launcher(self) -> None:
         """Exit (code 0) when the run's launcher goes away: it ended the run, or it died and

@@ -104,6 +104,7 @@ def launch_run(
         command_line=shlex.join(sys.argv),
         external_agents=tuple(external_agents),
         run_dir=folder,
+        phase_step_s=explicit.planner.h / explicit.swarm.agents,
         vehicles=vehicles,
         mavlink_url=mavlink_url or DEFAULT_MAVLINK_URL,
         vehicle_starts=vehicle_starts(explicit) if vehicles == "mavlink-sim" else (),
