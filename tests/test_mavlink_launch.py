@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from launching import SWARM, children_gone, finish, launch_info, start
 
 from agents.vehicles.frames import ned_to_enu
 from agents.vehicles.mavlink_bridge import mavlink2, open_mavlink2
@@ -33,58 +34,10 @@ from tools.logs import open_log
 from tools.mavlink_vehicle import free_udp_port
 from tools.mavlink_vehicle.vehicle import px4_custom_mode
 
-SWARM = [sys.executable, "-m", "tools.cli"]
 PX4_HOLD = px4_custom_mode(4, 3)  # AUTO.LOITER, where PX4 goes when offboard setpoints stop
 
 
 # ----- helpers ------------------------------------------------------------------------------------
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ", 1)[1][0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def launch_info(cwd: Path, run: str, timeout: float = 30.0) -> dict[str, Any]:
-    path = cwd / "runs" / run / "launch.json"
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{path} never appeared")
-        time.sleep(0.05)
-    time.sleep(0.05)
-    return json.loads(path.read_text())
-
-
-def children_gone(info: dict[str, Any], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    left = [p for p in info["pids"].values() if alive(p)]
-    while left and time.monotonic() < deadline:
-        time.sleep(0.05)
-        left = [p for p in info["pids"].values() if alive(p)]
-    for pid in left:  # never leave them behind, even when the assertion fails
-        os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left running: {left}"
-
-
-def start(cwd: Path, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [*SWARM, "launch", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True,
-    )  # fmt: skip
-
-
-def finish(proc: subprocess.Popen[str], timeout: float) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()  # by its own pid; its children watch it and follow
-            proc.communicate()
-    return proc.returncode, out, err
 
 
 def launch_mavlink(

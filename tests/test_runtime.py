@@ -11,12 +11,12 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from launching import SWARM, children_gone, finish, launch_info, start
 
 from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve
@@ -24,58 +24,6 @@ from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AptMsg, Diag, decode
 from tools.logs import open_log
 from tools.simulate import simulate
-
-SWARM = [sys.executable, "-m", "tools.cli"]
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ", 1)[1][0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-def launch_info(cwd: Path, run: str, timeout: float = 30.0) -> dict:
-    path = cwd / "runs" / run / "launch.json"
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{path} never appeared")
-        time.sleep(0.05)
-    time.sleep(0.05)
-    return json.loads(path.read_text())
-
-
-def children_gone(info: dict, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    left = [p for p in info["pids"].values() if alive(p)]
-    while left and time.monotonic() < deadline:
-        time.sleep(0.05)
-        left = [p for p in info["pids"].values() if alive(p)]
-    for pid in left:  # never leave them behind, even when the assertion fails
-        os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left running: {left}"
-
-
-def start(cwd: Path, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [*SWARM, "launch", *args],
-        cwd=cwd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def finish(proc: subprocess.Popen[str], timeout: float = 120.0) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    return proc.returncode, out, err
 
 
 def run_launch(
