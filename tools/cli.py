@@ -265,8 +265,15 @@ def agent(
 
 @app.command()
 def demo() -> None:
-    """Launch the default scenario end to end and print its table (what `make demo` does)."""
-    launch()
+    """Launch the default scenario end to end and print its table (what `make demo` does).
+
+    Exits 0 when the run itself went through, whatever its verdict (the table says it); bad
+    input and runtime faults keep their codes 2 and 3."""
+    try:
+        launch()
+    except typer.Exit as done:
+        went_through = done.exit_code in (Exit.OK, Exit.MISSION_FAILED)
+        raise typer.Exit(0 if went_through else done.exit_code) from None
 
 
 __import__("tools.log_commands").log_commands.register(app)  # info, replay, analyze, plot
