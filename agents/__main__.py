@@ -63,10 +63,10 @@ class AgentShell:
         None if it cannot: no hull yet, or no fresh measurement of its own state (then the last
         command expires and the vehicle brakes: a braking hold, never flying blind). `state`:
         the agent's own measurement (MAVLink vehicle) instead of the world's from the inbox."""
-        k, inbox, now = self.keys, self.node.inbox, now_ns * 1e-9
+        k, now = self.keys, now_ns * 1e-9
 
         def newest(key: str) -> Message | None:
-            return inbox.latest(key, None if upto is None else upto.get(key), now)
+            return self.node.visible(key, upto, now)
 
         state = state if state is not None else newest(k.state(self.id))
         hull = newest(k.hull(self.id))

@@ -253,6 +253,19 @@ class Node:
         )
         self.put(key, msg, block=True)
 
+    def visible(self, key: str, upto: Mapping[str, int] | None, now: float) -> Message | None:
+        """The newest message on `key` this process may act on at run time `now`.
+
+        Under the sim clock `upto` is the tick's announcement: only what was published before
+        the tick counts (a key it does not announce has nothing yet, even if a faster sender's
+        newer message is already here). Under the wall clock (`upto` None) the newest delivered.
+        """
+        if upto is None:
+            return self.inbox.latest(key, None, now)
+        if key not in upto:
+            return None
+        return self.inbox.latest(key, upto[key], now)
+
     def complete(self, tick: ClockTick, keys: Iterable[str]) -> bool:
         """True when every key of `keys` announced by the tick has arrived up to its seq."""
         return not self.inbox.missing(tick.expect, keys)

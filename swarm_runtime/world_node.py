@@ -85,7 +85,7 @@ class WorldShell:
         """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
         for i in self.world.agent_ids:
             key = self.keys.cmd(i)
-            cmd = self.node.inbox.latest(key, None if upto is None else upto.get(key), now)
+            cmd = self.node.visible(key, upto, now)
             if isinstance(cmd, Command):
                 self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
 

@@ -52,7 +52,7 @@ def apts_from_log(path: Path) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
-@pytest.mark.parametrize("name", ["corridor-swap-2", "paper-static-10"])
+@pytest.mark.parametrize("name", ["corridor-swap-2", "paper-static-10", "paper-dynamic-12"])
 def test_launch_gives_the_same_trajectories_as_simulate(tmp_path: Path, name: str) -> None:
     log = tmp_path / "run.mcap"
     _, summary, _ = run_launch(tmp_path, name, "--out", str(log))

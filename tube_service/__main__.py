@@ -54,10 +54,10 @@ class TubeShell:
         return [k.state(i) for i in self.agents] + [k.obstacle(o) for o in self.obstacle_ids]
 
     def step(self, t_ns: int, upto: dict[str, int] | None) -> None:
-        k, inbox, now = self.keys, self.node.inbox, t_ns * 1e-9
+        k, now = self.keys, t_ns * 1e-9
 
         def newest(key: str) -> Message | None:
-            return inbox.latest(key, None if upto is None else upto.get(key), now)
+            return self.node.visible(key, upto, now)
 
         states = {i: m for i in self.agents if isinstance(m := newest(k.state(i)), AgentState)}
         obstacles = [
