@@ -9,6 +9,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,3 +63,33 @@ def finish(proc: subprocess.Popen[str], timeout: float = 120.0) -> tuple[int, st
             proc.kill()  # by its own pid; its children watch it and follow
             proc.communicate()
     return proc.returncode, out, err
+
+
+@dataclass
+class Launch:
+    """A running `swarm launch --json` and its launch.json."""
+
+    proc: subprocess.Popen[str]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def finish(self, timeout: float = 120.0) -> tuple[int, dict[str, Any]]:
+        """Wait for the launch to end: (exit code, its JSON summary)."""
+        code, out, err = finish(self.proc, timeout)
+        assert out.strip(), f"no summary; stderr: {err[-2000:]}"
+        return code, json.loads(out.strip().splitlines()[-1])
+
+
+@contextmanager
+def launched(cwd: Path, run: str, *args: str) -> Iterator[Launch]:
+    """`swarm launch ARGS --run RUN --json` in cwd; on leaving, it and every process it started
+    are gone (killed by pid if need be, and the test fails if any was left running)."""
+    launch = Launch(start(cwd, *args, "--run", run, "--json"))
+    try:
+        launch.info = launch_info(cwd, run)
+        yield launch
+    finally:
+        if launch.proc.poll() is None:
+            launch.proc.kill()
+            launch.proc.communicate()
+        if launch.info:
+            children_gone(launch.info)

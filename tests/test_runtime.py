@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from launching import SWARM, children_gone, finish, launch_info, start
+from launching import SWARM, launched
 
 from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve
@@ -30,18 +30,9 @@ def run_launch(
     cwd: Path, *args: str, timeout: float = 120.0, run: str | None = None
 ) -> tuple[int, dict, dict]:
     run = run or f"t{os.getpid()}-{time.monotonic_ns() % 10**9}"
-    proc = start(cwd, *args, "--run", run, "--json")
-    info: dict = {}
-    try:
-        info = launch_info(cwd, run)
-        code, out, err = finish(proc, timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if info:
-            children_gone(info)
-    assert out.strip(), err
-    return code, json.loads(out.strip().splitlines()[-1]), info
+    with launched(cwd, run, *args) as launch:
+        code, summary = launch.finish(timeout)
+    return code, summary, launch.info
 
 
 def apts_from_log(path: Path) -> dict[tuple[int, int], np.ndarray]:
@@ -101,40 +92,21 @@ def test_timeout_stops_everything(tmp_path: Path) -> None:
 
 
 def test_sigterm_to_the_launcher_stops_everything(tmp_path: Path) -> None:
-    run = "sigterm-test"
-    proc = start(tmp_path, "paper-dynamic-12", "--run", run, "--no-record", "--json")
-    info = {}
-    try:
-        info = launch_info(tmp_path, run)
+    with launched(tmp_path, "sigterm-test", "paper-dynamic-12", "--no-record") as launch:
         time.sleep(1.0)
-        proc.send_signal(signal.SIGTERM)
-        code, out, _ = finish(proc, 30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if info:
-            children_gone(info)
+        launch.proc.send_signal(signal.SIGTERM)
+        code, summary = launch.finish(30)
     assert code == 130
-    assert json.loads(out.strip().splitlines()[-1])["ended"] == "interrupted"
+    assert summary["ended"] == "interrupted"
 
 
 def test_dead_world_is_a_runtime_fault_and_dead_agent_is_reported(tmp_path: Path) -> None:
-    run = "kill-test"
-    proc = start(tmp_path, "paper-dynamic-12", "--run", run, "--no-record", "--json")
-    info = {}
-    try:
-        info = launch_info(tmp_path, run)
+    with launched(tmp_path, "kill-test", "paper-dynamic-12", "--no-record") as launch:
         time.sleep(4.0)  # past start-up: the swarm is flying
-        os.kill(info["pids"]["agent-3"], signal.SIGKILL)
+        os.kill(launch.info["pids"]["agent-3"], signal.SIGKILL)
         time.sleep(1.0)
-        os.kill(info["pids"]["world"], signal.SIGKILL)
-        code, out, _ = finish(proc, 60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if info:
-            children_gone(info)
-    summary = json.loads(out.strip().splitlines()[-1])
+        os.kill(launch.info["pids"]["world"], signal.SIGKILL)
+        code, summary = launch.finish(60)
     assert code == 3
     assert summary["ended"] == "child-died"
     assert summary["died"]["agent-3"] == -signal.SIGKILL
@@ -142,24 +114,12 @@ def test_dead_world_is_a_runtime_fault_and_dead_agent_is_reported(tmp_path: Path
 
 
 def test_a_killed_agent_is_reported_and_the_others_go_on(tmp_path: Path) -> None:
-    run = "agent-kill"
     log = tmp_path / "k.mcap"
-    proc = start(
-        tmp_path, "square-swap-4", "--run", run, "--out", str(log), "--json",
-        "--set", "run.duration=20",
-    )  # fmt: skip
-    info = {}
-    try:
-        info = launch_info(tmp_path, run)
+    args = ("square-swap-4", "--out", str(log), "--set", "run.duration=20")
+    with launched(tmp_path, "agent-kill", *args) as launch:
         _wait_for_ticks(log, 5)
-        os.kill(info["pids"]["agent-2"], signal.SIGKILL)
-        code, out, _ = finish(proc, 90)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if info:
-            children_gone(info)
-    summary = json.loads(out.strip().splitlines()[-1])
+        os.kill(launch.info["pids"]["agent-2"], signal.SIGKILL)
+        code, summary = launch.finish(90)
     assert summary["ended"] == "finished"
     assert summary["died"] == {"agent-2": -signal.SIGKILL}
     assert code == 1  # not all arrived: a failed mission, not a crash
@@ -190,31 +150,22 @@ def _wait_for_ticks(log: Path, n: int, timeout: float = 30.0) -> None:
 def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) -> None:
     run = "garbage-test"
     log = tmp_path / "g.mcap"
-    proc = start(tmp_path, "corridor-swap-2", "--run", run, "--out", str(log), "--json")
-    info = {}
     keys = Keys(run)
     bad = [b"\xff\x00garbage", b'{"v": 1, "stamp_ns": 1, "seq": 1}', b'{"v":1,"p":[NaN,0,0]}']
     targets = [
         *(keys.agent(i, kind) for i in (0, 1) for kind in ("state", "hull", "apt", "cmd", "diag")),
         keys.clock(), keys.ack("world"), keys.tube_state(), keys.obstacle(0), keys.event(),
     ]  # fmt: skip
-    try:
-        info = launch_info(tmp_path, run)
-        with Bus(BusConfig.member(info["endpoints"][:1]), "attacker") as bus:
+    with launched(tmp_path, run, "corridor-swap-2", "--out", str(log)) as launch:
+        with Bus(BusConfig.member(launch.info["endpoints"][:1]), "attacker") as bus:
             pubs = [bus.publisher(k) for k in targets]
             deadline = time.monotonic() + 60
-            while proc.poll() is None and time.monotonic() < deadline:
+            while launch.proc.poll() is None and time.monotonic() < deadline:
                 for pub in pubs:
                     for payload in bad:
                         pub.put(payload)
                 time.sleep(0.01)
-        _, out, _ = finish(proc, 60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if info:
-            children_gone(info)
-    summary = json.loads(out.strip().splitlines()[-1])
+        _, summary = launch.finish(60)
     assert summary["ended"] == "finished"
     assert summary["collisions"] == 0 and summary["arrived"] == 2
     rejected = {}
@@ -227,29 +178,21 @@ def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) 
 def test_an_agent_started_by_hand_joins_from_a_second_endpoint(tmp_path: Path) -> None:
     from swarm_runtime.bus import free_tcp_endpoint
 
-    run = "join-test"
     second = free_tcp_endpoint()
-    proc = start(
-        tmp_path, "corridor-swap-2", "--run", run, "--no-record", "--json",
-        "--listen", "tcp/127.0.0.1:0", "--listen", second, "--external-agent", "1",
-    )  # fmt: skip
-    info = {}
+    args = ("corridor-swap-2", "--no-record", "--listen", "tcp/127.0.0.1:0", "--listen", second,
+            "--external-agent", "1")  # fmt: skip
     agent = None
     try:
-        info = launch_info(tmp_path, run)
-        agent = subprocess.Popen(
-            [*SWARM, "agent", "--connect", second, "--run", run, "--id", "1"],
-            cwd=tmp_path,
-        )
-        _, out, _ = finish(proc, 90)
-        assert agent.wait(timeout=15) == 0  # it leaves when the launcher does
+        with launched(tmp_path, "join-test", *args) as launch:
+            agent = subprocess.Popen(
+                [*SWARM, "agent", "--connect", second, "--run", "join-test", "--id", "1"],
+                cwd=tmp_path,
+            )
+            _, summary = launch.finish(90)
+            assert agent.wait(timeout=15) == 0  # it leaves when the launcher does
     finally:
-        for p in (proc, agent):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-        if info:
-            children_gone(info)
-    summary = json.loads(out.strip().splitlines()[-1])
+        if agent is not None and agent.poll() is None:
+            agent.kill()
+            agent.wait()
     assert summary["ended"] == "finished"
     assert summary["arrived"] == 2
