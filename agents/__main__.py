@@ -179,18 +179,14 @@ def body_vehicle(node: Node, args: NodeArgs, shell: AgentShell) -> int:
     except (KeyError, IndexError, ValueError) as exc:
         print(f"agents: bad --vehicle-url {args.extra.vehicle_url!r}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    k, i = node.keys, shell.id
-    node.subscribe(k.hull(i), HullMsg)
-    node.subscribe(k.all_agents("apt"), AptMsg)
-    node.subscribe(k.clock(), ClockTick)
-    link = open_vehicle(node, args, i)
+    subscribe_inputs(node, shell.id, own_state=False, clock=True)  # the vehicle gives the state
+    link = open_vehicle(node, args, shell.id)
     try:
         declare_alive(node)
     except BaseException:
         link.close()
         raise
-    phase = args.extra.phase if args.extra.phase is not None else 0.0
-    return run_wall_vehicle(node, shell, link, args.scenario.planner.h, phase)
+    return run_wall_vehicle(node, shell, link, args.scenario.planner.h, args.extra.phase)
 
 
 def body(node: Node, args: NodeArgs) -> int:
@@ -201,24 +197,29 @@ def body(node: Node, args: NodeArgs) -> int:
     shell = AgentShell(node, args, i)
     if args.extra.vehicle_url:
         return body_vehicle(node, args, shell)
-    k = node.keys
-    node.subscribe(k.state(i), AgentState)
-    node.subscribe(k.hull(i), HullMsg)
-    node.subscribe(k.all_agents("apt"), AptMsg)
-    if args.clock == "sim":
-        node.subscribe(k.clock(), ClockTick)
+    subscribe_inputs(node, i, own_state=True, clock=args.clock == "sim")
     declare_alive(node)
     if args.clock == "sim":
         return run_sim(node, shell, args.scenario.faults.events)
-    h = args.scenario.planner.h
-    phase = args.extra.phase if args.extra.phase is not None else 0.0
-    return run_wall(node, shell, h, phase)
+    return run_wall(node, shell, args.scenario.planner.h, args.extra.phase)
+
+
+def subscribe_inputs(node: Node, i: int, own_state: bool, clock: bool) -> None:
+    """What agent i reads: its hull, every APT, and its state and the clock where they come from
+    the bus."""
+    k = node.keys
+    if own_state:
+        node.subscribe(k.state(i), AgentState)
+    node.subscribe(k.hull(i), HullMsg)
+    node.subscribe(k.all_agents("apt"), AptMsg)
+    if clock:
+        node.subscribe(k.clock(), ClockTick)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = base_parser("python -m agents", "One UAV agent process.")
     parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
-    parser.add_argument("--phase", type=float, default=None, help="wall clock: timer offset (s)")
+    parser.add_argument("--phase", type=float, default=0.0, help="wall clock: timer offset (s)")
     parser.add_argument(
         "--vehicle-url",
         default=None,

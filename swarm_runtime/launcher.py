@@ -172,6 +172,7 @@ class ProcessFaults:
         self.h = h
         self.done: dict[str, str] = {}
         self._fired: set[tuple[int, str, str]] = set()
+        self._known: list[str] = []  # the launch's process names (set once they are spawned)
 
     def caused(self, name: str, t: float) -> bool:
         """Whether the death of `name` around run time t is an injected kill or restart."""

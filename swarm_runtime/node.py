@@ -142,9 +142,7 @@ class Node:
     rejections: Rejections = field(default_factory=Rejections)
     published: dict[str, int] = field(default_factory=dict)
     _pubs: dict[str, Publisher] = field(default_factory=dict)
-    _subs: list[tuple[Subscription, Callable[[str], type[Message] | None]]] = field(
-        default_factory=list
-    )
+    _subs: list[tuple[Subscription, type[Message]]] = field(default_factory=list)
     _event_seq: int = 0
     _launcher: LivelinessWatch | None = None
     _launcher_seen: bool = False
@@ -182,12 +180,9 @@ class Node:
 
     # -- receiving -------------------------------------------------------------------------------
 
-    def subscribe(
-        self, key_expr: str, kind: type[Message] | Callable[[str], type[Message] | None]
-    ) -> None:
-        """Subscribe; `kind` is the message type, or a function of the key giving it."""
-        chooser = kind if not isinstance(kind, type) else (lambda _key, k=kind: k)
-        self._subs.append((self.bus.subscribe(key_expr, capacity=4096, fifo=True), chooser))
+    def subscribe(self, key_expr: str, kind: type[Message]) -> None:
+        """Subscribe to every key matching `key_expr`, each carrying messages of type `kind`."""
+        self._subs.append((self.bus.subscribe(key_expr, capacity=4096, fifo=True), kind))
 
     def pump(self, timeout: float = 0.0) -> list[tuple[str, Message]]:
         """Decode everything waiting (waiting up to `timeout` for the first), file it in the inbox.
@@ -220,11 +215,8 @@ class Node:
     def _drain(self) -> list[tuple[str, Message]]:
         self.check_launcher()
         out: list[tuple[str, Message]] = []
-        for sub, chooser in self._subs:
+        for sub, kind in self._subs:
             for key, data in sub.drain():
-                kind = chooser(key)
-                if kind is None:
-                    continue
                 msg = self.rejections.decode(key, kind, data)
                 if msg is None:
                     continue

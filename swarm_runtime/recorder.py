@@ -19,18 +19,9 @@ from pathlib import Path
 import swarm_runtime
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
-    Ack,
-    AgentState,
-    AptMsg,
-    ClockTick,
-    Command,
+    KIND_TYPES,
     DecodeError,
-    Diag,
-    Event,
-    HullMsg,
     Message,
-    ObstacleMsg,
-    TubeState,
     decode,
     json_schema,
 )
@@ -48,20 +39,6 @@ from swarm_runtime.recording import LogWriter
 from swarm_runtime.scene import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 
 NAME = "recorder"
-
-KIND_TYPES: dict[str, type[Message]] = {
-    "state": AgentState,
-    "truth": AgentState,
-    "cmd": Command,
-    "apt": AptMsg,
-    "hull": HullMsg,
-    "diag": Diag,
-    "tube_state": TubeState,
-    "obstacle": ObstacleMsg,
-    "clock": ClockTick,
-    "ack": Ack,
-    "event": Event,
-}
 
 
 def message_type(keys: Keys, key: str) -> type[Message] | None:

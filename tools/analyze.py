@@ -16,6 +16,7 @@ import numpy as np
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
+    KIND_TYPES,
     AgentState,
     AptMsg,
     Diag,
@@ -29,14 +30,7 @@ from tools.simulate import obstacle_distance, truth_clearance
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
 
-KINDS = {
-    "truth": AgentState,
-    "apt": AptMsg,
-    "diag": Diag,
-    "tube_state": TubeState,
-    "obstacle": ObstacleMsg,
-    "event": Event,
-}
+ANALYSED = frozenset({"truth", "apt", "diag", "tube_state", "obstacle", "event"})
 
 
 @dataclass
@@ -69,9 +63,9 @@ class RunAnalyzer:
             kind = self.keys.parse(key).kind
         except ValueError:
             return
-        cls = KINDS.get(kind)
-        if cls is None:
+        if kind not in ANALYSED:
             return
+        cls = KIND_TYPES[kind]
         msg = self.rejections.decode(key, cls, data)
         if msg is None:
             return

@@ -32,14 +32,6 @@ from tube_service.runner import TubeRunner
 NAME = "tube"
 
 
-def _kind(key: str) -> type[Message] | None:
-    if key.endswith("/state"):
-        return AgentState
-    if "/obstacle/" in key:
-        return ObstacleMsg
-    return None
-
-
 class TubeShell:
     def __init__(self, node: Node, args: NodeArgs) -> None:
         layout = build_layout(args.scenario)
@@ -101,8 +93,8 @@ def run_wall(node: Node, shell: TubeShell) -> int:
 def body(node: Node, args: NodeArgs) -> int:
     shell = TubeShell(node, args)
     k = node.keys
-    node.subscribe(k.all_agents("state"), _kind)
-    node.subscribe(k.all_obstacles(), _kind)
+    node.subscribe(k.all_agents("state"), AgentState)
+    node.subscribe(k.all_obstacles(), ObstacleMsg)
     if args.clock == "sim":
         node.subscribe(k.clock(), ClockTick)
     declare_alive(node)
