@@ -303,8 +303,8 @@ class Planner:
             np.zeros(rows[2].size + rows[3].size, bool),
         ]
         rows_all = np.concatenate(rows)
-        # Separation matters more than the tube's inner margin (the effective tube already keeps
-        # r'_min/2 from the wall): when both cannot hold, the tube gives way first.
+        # Tube and collision rows are priced alike by default (collision_slack_factor 1):
+        # neighbours share a violated separation, the wall does not move out of the way.
         weight = np.full(rows_all.size, cfg.slack_weight)
         is_coll = np.isin(rows_all, np.arange(self._coll.start, self._coll.stop))
         weight[is_coll] *= cfg.collision_slack_factor
@@ -325,6 +325,7 @@ class Planner:
         self._last_hull: tuple[np.ndarray, np.ndarray, float, float, np.ndarray] | None = None
         self._last_u = np.zeros(3)
         self._last_qp: tuple[np.ndarray, _Bounds] | None = None
+        self._filtered = 0  # measurements folded into the estimate since the last reset
         self.counters: dict[str, int] = {
             "rung1": 0,
             "rung2": 0,
@@ -413,18 +414,27 @@ class Planner:
         deviation beyond `state_reset` m resets to the measurement. L = 1 is the paper.
         """
         L = self.cfg.state_filter_gain
-        if L >= 1.0 or self._plan_apt is None or self._plan_vel is None or self._plan_t is None:
+        x_pred = self._predicted(t) if L < 1.0 else None
+        if x_pred is None or np.linalg.norm(x_meas[:3] - x_pred[:3]) > self.cfg.state_reset:
+            self._filtered = 1
             return x_meas
+        # Gain 1/n over the first measurements (the least-squares estimate of the offset the
+        # first, raw measurement left), never below L: a first measurement 2.5 sigma off would
+        # otherwise persist for 1/L steps and the plan would fly the true centre that far out.
+        self._filtered += 1
+        gain = max(L, 1.0 / self._filtered)
+        return x_pred + gain * (x_meas - x_pred)
+
+    def _predicted(self, t: float) -> np.ndarray | None:
+        """The previous plan's state at t, if t is one of its steps."""
+        if self._plan_apt is None or self._plan_vel is None or self._plan_t is None:
+            return None
         steps = (t - self._plan_t) / self.h
         shift = round(steps)
         if abs(steps - shift) > 1e-6 or not 1 <= shift <= self.K:
-            return x_meas
+            return None
         x_pred = np.concatenate([self._plan_apt.points[shift - 1], self._plan_vel[shift - 1]])
-        if not np.all(np.isfinite(x_pred)):
-            return x_meas
-        if np.linalg.norm(x_meas[:3] - x_pred[:3]) > self.cfg.state_reset:
-            return x_meas
-        return x_pred + L * (x_meas - x_pred)
+        return x_pred if np.all(np.isfinite(x_pred)) else None
 
     def _planar(self, band: float | None) -> bool:
         """Collision normals horizontal: always, never, or when the band is too low ("auto")."""

@@ -50,6 +50,7 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 class ProcessSpec:
     name: str
     argv: list[str]
+    link_url: str | None = None  # a vehicle's: the URL its agent connects to
 
 
 @dataclass(frozen=True)
@@ -143,7 +144,7 @@ class LaunchPlan:
                 "--id", str(i + 1), "--start=" + ",".join(repr(float(c)) for c in start),
                 "--v-max", repr(float(v_max)), "--a-max", repr(float(a_max)), "--exit-with-parent",
             ]  # fmt: skip
-            specs.append(ProcessSpec(f"vehicle-{i}", argv))
+            specs.append(ProcessSpec(f"vehicle-{i}", argv, link_url=urls[i]))
         return urls
 
 
@@ -290,11 +291,17 @@ class Launcher:
 
     def _spawn_all(self) -> None:
         specs = self.plan.processes(self.endpoint)
+        # Every agent's vehicle, hand-joined agents' included (they are told where theirs is).
         self.vehicle_urls = {
             int(spec.name.split("-")[1]): spec.argv[spec.argv.index("--vehicle-url") + 1]
             for spec in specs
             if spec.name.startswith("agent-") and "--vehicle-url" in spec.argv
         }
+        self.vehicle_urls.update(
+            (int(spec.name.split("-")[1]), spec.link_url)
+            for spec in specs
+            if spec.name.startswith("vehicle-") and spec.link_url is not None
+        )
         for spec in specs:
             self.specs[spec.name] = spec
             self.spawn(spec)

@@ -131,6 +131,9 @@ class HullMsg(Message, frozen=True):
     blocked: bool = False
     is_final: bool = False
     vertices: Vec2List = []
+    # The agent's exit slot as the tube service assigns it (tube_service.exits): the world
+    # detects arrival there. None from a service that does not say.
+    exit_slot: Vec3 | None = None
 
     def __post_init__(self) -> None:
         _shape(len(self.normals) == len(self.offsets), "normals and offsets differ in length")
@@ -363,7 +366,13 @@ class Rejections:
 # Conversion helpers between wire structs and the numpy objects of the pure cores.
 
 
-def hull_to_msg(h: HullConstraint, agent_id: int, stamp_ns: int, seq: int) -> HullMsg:
+def hull_to_msg(
+    h: HullConstraint,
+    agent_id: int,
+    stamp_ns: int,
+    seq: int,
+    exit_slot: np.ndarray | None = None,
+) -> HullMsg:
     """Wire form of a HullConstraint (its `stamp` in seconds is carried by `stamp_ns`)."""
     return HullMsg(
         stamp_ns=stamp_ns,
@@ -379,7 +388,13 @@ def hull_to_msg(h: HullConstraint, agent_id: int, stamp_ns: int, seq: int) -> Hu
         blocked=bool(h.blocked),
         is_final=bool(h.is_final),
         vertices=np.asarray(h.vertices, dtype=float).reshape(-1, 2).tolist(),
+        exit_slot=None if exit_slot is None else _vec3(exit_slot),
     )
+
+
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()
+    return (x, y, z)
 
 
 def hull_from_msg(m: HullMsg) -> HullConstraint:

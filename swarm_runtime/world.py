@@ -37,12 +37,22 @@ class WorldSnapshot:
     obstacles: tuple[Obstacle, ...]
 
 
+def set_exit(
+    slots: dict[int, np.ndarray], agent_id: int, slot: Sequence[float] | np.ndarray
+) -> None:
+    """Where an agent is to arrive from now on (the tube service hands exit slots out,
+    tube_service.exits). Misshapen or non-finite slots and unknown agents are ignored."""
+    arr = np.asarray(slot, dtype=float)
+    if agent_id in slots and arr.shape == (3,) and np.all(np.isfinite(arr)):
+        slots[agent_id] = arr.copy()
+
+
 @dataclass
 class World:
     """Plants, noise, obstacles and arrival detection for a whole swarm."""
 
     initial: Mapping[int, np.ndarray]  # (6,) initial [p; v] per agent
-    exit_slots: Mapping[int, np.ndarray]  # (3,) per agent
+    exit_slots: dict[int, np.ndarray]  # (3,) per agent, updated by set_exit
     obstacles: Sequence[Obstacle] = ()
     sigma: float = 0.0  # position noise standard deviation (m)
     seed: int = 0
@@ -61,6 +71,7 @@ class World:
         self._valid_until = {i: float("inf") for i in self._x}
         self._rng = {i: np.random.default_rng([self.seed, i]) for i in self._x}
         self._arrived_at = {}
+        self.exit_slots = {i: np.asarray(e, dtype=float).copy() for i, e in self.exit_slots.items()}
         self._check_arrivals()
 
     @property
@@ -79,6 +90,9 @@ class World:
         if u.shape == (3,) and np.all(np.isfinite(u)):
             self._u[agent_id] = u.copy()
             self._valid_until[agent_id] = valid_until
+
+    def set_exit(self, agent_id: int, slot: Sequence[float] | np.ndarray) -> None:
+        set_exit(self.exit_slots, agent_id, slot)
 
     def _input(self, i: int, x: np.ndarray, dt: float) -> np.ndarray:
         if self.t < self._valid_until[i] - 1e-12:

@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from swarm_runtime.clock import Barrier, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.delivery import restarts_due
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, state_arrays
+from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, HullMsg, state_arrays
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
     Node,
@@ -45,6 +46,7 @@ from swarm_runtime.world import (
     WorldSnapshot,
     obstacle_msg,
     obstacles_from_scenario,
+    set_exit,
     state_msg,
     world_from_scenario,
 )
@@ -56,6 +58,12 @@ STEP_TIMEOUT_S = 30.0  # a live member silent this long in one phase is a runtim
 
 def agent_name(i: int) -> str:
     return f"agent-{i}"
+
+
+class ExitTarget(Protocol):
+    exit_slots: dict[int, np.ndarray]
+
+    def set_exit(self, agent_id: int, slot: Sequence[float] | np.ndarray) -> None: ...
 
 
 class WorldShell:
@@ -80,6 +88,16 @@ class WorldShell:
                 self.node.put(key, state_msg(i, x, stamp_ns, self.node.next_seq(key)), block=True)
         for i in snap.newly_arrived:
             self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
+
+    def latch_exits(
+        self, now: float, upto: dict[str, int] | None = None, target: ExitTarget | None = None
+    ) -> None:
+        """Take each agent's exit slot from its newest hull (the tube service assigns them)."""
+        target = target or self.world
+        for i in sorted(target.exit_slots):
+            hull = self.node.visible(self.keys.hull(i), upto, now)
+            if isinstance(hull, HullMsg) and hull.exit_slot is not None:
+                target.set_exit(i, hull.exit_slot)
 
     def latch_commands(self, now: float, upto: dict[str, int] | None = None) -> None:
         """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
@@ -107,6 +125,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     alive = node.bus.watch_liveliness(k.all_alive())
     node.subscribe(k.all_acks(), Ack)
     node.subscribe(k.all_agents("cmd"), Command)
+    node.subscribe(k.all_agents("hull"), HullMsg)
     declare_alive(node)
     members = {"tube", *agents, *args.extra.wait_for}
     _wait_members(node, alive, members, k)
@@ -134,11 +153,15 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
             node.put(tick_key, tick, block=True)
             _wait_barrier(node, alive, barrier, k, t_ns)
         cmd_keys = [k.cmd(int(a.split("-")[1])) for a in agent_barrier.members]
+        hull_keys = [k.hull(i) for i in range(n)]
         deadline = time.monotonic() + STEP_TIMEOUT_S
-        while node.inbox.missing(agent_barrier.published, cmd_keys):
+        while node.inbox.missing(agent_barrier.published, cmd_keys) or node.inbox.missing(
+            tube_barrier.published, hull_keys
+        ):
             if time.monotonic() > deadline:
-                raise NodeError(f"step {step}: commands announced but not received")
+                raise NodeError(f"step {step}: commands or hulls announced but not received")
             node.pump(timeout=0.01)
+        shell.latch_exits(snap.t, tube_barrier.published)
         shell.latch_commands(snap.t, agent_barrier.published)
         step += 1
         snap = world.step(h, t_next=tick_s(step, h))
@@ -197,6 +220,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
     """Real time: integrate at rate_hz, publish every step, latch the newest commands."""
     s, k = args.scenario, node.keys
     node.subscribe(k.all_agents("cmd"), Command)
+    node.subscribe(k.all_agents("hull"), HullMsg)
     declare_alive(node)
     world, dt = shell.world, 1.0 / rate_hz
     snap = world.snapshot()
@@ -216,6 +240,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
             for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
                 if isinstance(msg, Command):
                     latency.command(msg.stamp_ns)
+        shell.latch_exits(snap.t)
         shell.latch_commands(snap.t)
         snap = world.step(dt)
 
@@ -231,12 +256,15 @@ class ExternalVehicles:
     position is unknown, not where it was last heard).
     """
 
-    exit_slots: Mapping[int, np.ndarray]
+    exit_slots: dict[int, np.ndarray]
     obstacles: Sequence[Obstacle] = ()
     arrival_tolerance: float = 0.15
     extrapolate_s: float = 0.1
     fresh_s: float = 0.5
     _arrived_at: dict[int, float] = field(default_factory=dict)
+
+    def set_exit(self, agent_id: int, slot: Sequence[float] | np.ndarray) -> None:
+        set_exit(self.exit_slots, agent_id, slot)
 
     def step(self, t: float, states: Mapping[int, AgentState]) -> WorldSnapshot:
         """What the world publishes at time t given each agent's newest state message."""
@@ -286,6 +314,7 @@ def run_external(
     n = s.swarm.agents
     node.subscribe(k.all_agents("state"), AgentState)
     node.subscribe(k.all_agents("cmd"), Command)
+    node.subscribe(k.all_agents("hull"), HullMsg)
     alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
     _wait_members(node, alive, {"tube", *map(agent_name, range(n)), *args.extra.wait_for}, k)
@@ -298,6 +327,7 @@ def run_external(
         node.put(tick_key, tick, block=True)
         newest = {i: node.inbox.latest(k.state(i), now=t_ns * 1e-9) for i in range(n)}
         states = {i: m for i, m in newest.items() if isinstance(m, AgentState)}
+        shell.latch_exits(t_ns * 1e-9, target=relay)
         snap = relay.step(t_ns * 1e-9, states)
         shell.publish(snap, t_ns, measured=False)
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == n:

@@ -1,10 +1,11 @@
 """Fault injection: the swarm stays safe under asynchronous, lossy communication and process faults.
 
 The suite runs in one process (tools.simulate applies the same receiver-side fault model and the
-same process schedule as the launched processes; test_fault_runtime.py checks that both agree),
-on paper-dynamic-12, each fault over three seeds: 0 collisions on true positions (every case),
-every agent arrives or the run names the ones that did not, and 0 tube violations (the cases in
-TUBE_VIOLATED do not hold it yet: a few agent-steps a few cm outside; they are strict xfails).
+same process schedule as the launched processes: test_faults.py checks the model's draws agree
+bit for bit across processes, test_runtime.py that launch and simulate fly alike), on
+paper-dynamic-12, each fault over three seeds: 0 collisions on true positions (every case), every
+agent arrives or the run names the ones that did not, and 0 tube violations (the cases in
+TUBE_VIOLATED do not hold it yet: a few agent-steps outside; they are strict xfails).
 """
 
 from __future__ import annotations
@@ -44,21 +45,8 @@ FAULTS: dict[str, list[str]] = {
 # Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults);
 # strict, so a fix shows up as a failure here and the entry must go.
 TUBE_VIOLATED: set[tuple[str, int]] = {
-    ("agent-frozen-2s", 0),
-    ("agent-frozen-2s", 1),
-    ("agent-frozen-2s", 2),
-    ("bursty-drop", 1),
-    ("bursty-drop", 2),
-    ("drop-10", 0),
-    ("drop-30", 0),
-    ("drop-30", 2),
-    ("latency-100ms", 1),
-    ("latency-100ms", 2),
     ("partition-halves-3s", 0),
     ("partition-halves-3s", 1),
-    ("tube-restarted", 0),
-    ("tube-restarted", 1),
-    ("tube-restarted", 2),
 }
 
 

@@ -447,20 +447,46 @@ def test_observer_plans_from_the_prediction_corrected_by_the_measurement() -> No
     planner = Planner(0, cfg)
     hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
     x = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
-    first = planner.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
-    pred = np.concatenate([first.positions[0], first.velocities[0]])
+    out = planner.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
     noise = np.array([0.04, -0.02, 0.03, 0.0, 0.0, 0.0])
-    second = planner.step(PlanInput(cfg.h, pred + noise, hull, [], first.u))
-    expect = pred + 0.25 * noise
-    free = expect[:3] + cfg.h * expect[3:] + 0.5 * cfg.h**2 * second.inputs[0]
-    np.testing.assert_allclose(second.positions[0], free, atol=1e-9)
+    # Gain 1/n over the first measurements (the mean of what has been seen), then the floor L.
+    for k, gain in enumerate([1 / 2, 1 / 3, 0.25, 0.25], start=1):
+        pred = np.concatenate([out.positions[0], out.velocities[0]])
+        out = planner.step(PlanInput(k * cfg.h, pred + noise, hull, [], out.u))
+        expect = pred + gain * noise
+        free = expect[:3] + cfg.h * expect[3:] + 0.5 * cfg.h**2 * out.inputs[0]
+        np.testing.assert_allclose(out.positions[0], free, atol=1e-9)
     # A deviation beyond state_reset is taken as it is (a real disturbance, not noise).
-    far = pred + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
     third = Planner(0, cfg)
-    third.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    first = third.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    pred = np.concatenate([first.positions[0], first.velocities[0]])
+    far = pred + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
     out = third.step(PlanInput(cfg.h, far, hull, [], first.u))
     p1 = far[:3] + cfg.h * far[3:] + 0.5 * cfg.h**2 * out.inputs[0]
     np.testing.assert_allclose(out.positions[0], p1, atol=1e-9)
+
+
+def test_a_first_measurement_off_by_its_noise_is_averaged_out() -> None:
+    """The first plan starts from one raw measurement; every later exact one halves, thirds ...
+    its error (least squares), where a constant gain would keep (1 - L)^n of it."""
+    cfg = PlannerConfig()
+    hull = box_hull(-3, 3, -3, 3, [3.0, 0.0, 1.0], z=(0.5, 1.5))
+    truth = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    offset = np.array([0.0, 0.0, 0.075, 0.0, 0.0, 0.0])  # 2.5 sigma, as seen on a start
+    planner = Planner(0, cfg)
+    out = planner.step(PlanInput(0.0, truth + offset, hull, [], np.zeros(3)))
+    for k in range(1, 5):  # the plant flies the plan exactly; measurements are now exact
+        truth = np.concatenate(
+            [
+                truth[:3] + cfg.h * truth[3:] + 0.5 * cfg.h**2 * out.u,
+                truth[3:] + cfg.h * out.u,
+            ]
+        )
+        out = planner.step(PlanInput(k * cfg.h, truth, hull, [], out.u))
+    # After 5 measurements the estimate is off by their mean error, 0.075 / 5.
+    predicted_truth = truth[:3] + cfg.h * truth[3:] + 0.5 * cfg.h**2 * out.u
+    error = out.positions[0] - predicted_truth
+    np.testing.assert_allclose(error, offset[:3] / 5, atol=1e-9)
 
 
 def test_tube_rows_are_tightened_by_eps_except_where_step_one_cannot_reach() -> None:

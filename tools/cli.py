@@ -251,15 +251,41 @@ def agent(
     scenario: Annotated[
         str | None, typer.Option(help="Explicit scenario file (default: ask the launcher).")
     ] = None,
+    vehicle_url: Annotated[
+        str | None,
+        typer.Option(
+            help="Fly this MAVLink vehicle (a URL, or a template with {port}, {id}, {sysid});"
+            " needs --clock wall and a launch with --vehicles mavlink."
+        ),
+    ] = None,
+    autopilot: Annotated[
+        str | None, typer.Option(help="px4 or ardupilot, if the heartbeat is unclear.")
+    ] = None,
+    phase: Annotated[float, typer.Option(help="Wall clock: timer offset (s).")] = 0.0,
 ) -> None:
     """Run one agent process by hand and join a running launch (e.g. from another host)."""
     from agents.__main__ import main as agent_main
+    from tools.launch import vehicles_problem
 
+    if vehicle_url is not None:
+        if clock is not Clock.wall:
+            raise fail("--vehicle-url needs --clock wall: MAVLink vehicles fly in real time")
+        problem = vehicles_problem("mavlink", clock.value, vehicle_url)
+        if problem:
+            raise fail(problem.replace("--mavlink-url", "--vehicle-url"))
+    if autopilot not in (None, "px4", "ardupilot"):
+        raise fail(f"--autopilot must be px4 or ardupilot, not {autopilot!r}")
     argv = ["--run", run_id, "--id", str(agent_id), "--clock", clock.value]
     for endpoint in connect:
         argv += ["--connect", endpoint]
     if scenario:
         argv += ["--scenario", scenario]
+    if vehicle_url is not None:
+        argv += ["--vehicle-url", vehicle_url]
+    if autopilot is not None:
+        argv += ["--autopilot", autopilot]
+    if phase:
+        argv += ["--phase", str(phase)]
     raise typer.Exit(agent_main(argv))
 
 

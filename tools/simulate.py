@@ -128,7 +128,7 @@ class SwarmSimulation:
             self.current_tube = tube_out.update.tube
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
-            self._send(keys.hull(i), hull, [f"agent-{i}"])
+            self._send(keys.hull(i), hull, [f"agent-{i}", "world"])
         outputs = {
             i: out
             for i in self.agents
@@ -141,6 +141,10 @@ class SwarmSimulation:
             d = out.diag
             self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         world_inbox = self.inboxes["world"]
+        for i in self.agents:  # as swarm_runtime.world_node.WorldShell.latch_exits
+            hull = world_inbox.latest(keys.hull(i), now=t)
+            if isinstance(hull, HullMsg) and hull.exit_slot is not None:
+                self.world.set_exit(i, hull.exit_slot)
         for i in self.agents:
             cmd = world_inbox.latest(keys.cmd(i), now=t)
             if isinstance(cmd, Command):

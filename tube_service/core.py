@@ -22,6 +22,7 @@ from swarm_runtime.config.tube import TubeConfig
 from swarm_runtime.geometry import HullConstraint
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
+from tube_service.exits import ExitAssigner
 from tube_service.hull import AgentTask, HullManager
 from tube_service.tube import Tube
 
@@ -33,6 +34,7 @@ class TubeUpdate:
     changed: bool
     blocked: tuple[tuple[float, float], ...]
     hulls: dict[int, HullConstraint]  # current hull of every agent
+    exits: dict[int, np.ndarray]  # every agent's current exit slot (3,)
     triggers: dict[int, str]  # agents whose hull was rebuilt this step, and why
 
 
@@ -43,6 +45,11 @@ class TubeServiceCore:
         self.cfg = cfg
         self.elastic = ElasticTube(nominal, cfg.elastic)
         self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in tasks.items()}
+        self.exits = (
+            ExitAssigner(nominal, tasks, cfg.exit_claim_distance, cfg.exit_park_distance)
+            if cfg.exits == "by_arrival"
+            else None
+        )
         self.default_tasks = 0  # agents that reported a position without a task
         self._built_on: dict[int, tuple[Tube, tuple[tuple[float, float], ...]]] = {}
         self._hull_poly: dict[int, tuple[HullConstraint, shapely.Polygon]] = {}
@@ -131,6 +138,10 @@ class TubeServiceCore:
         res = self.elastic.step(t, dt, obstacles)
         hull_tube = self.elastic.ahead(self.cfg.hull.wall_lookahead_steps * dt)
         triggers: dict[int, str] = {}
+        if self.exits is not None:
+            known = {a: p for a, p in agent_positions.items() if a in self.managers}
+            for aid, task in self.exits.step(known).items():
+                self.managers[aid].retask(task)
         for aid, p in agent_positions.items():
             p = np.asarray(p, dtype=float)
             mgr = self._manager(aid)
@@ -142,4 +153,5 @@ class TubeServiceCore:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, res.blocked)
         hulls = {aid: m.hull for aid, m in self.managers.items() if m.hull is not None}
-        return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, triggers)
+        exits = {aid: m.task.exit_slot for aid, m in self.managers.items()}
+        return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, exits, triggers)

@@ -58,6 +58,12 @@ def subgoal_point(tube: Tube, s_goal: float, task: AgentTask, cfg: HullConfig) -
     return np.array([xy[0], xy[1], z])
 
 
+def exit_s(tube: Tube, task: AgentTask) -> float:
+    """Arc length of the agent's exit slot: sub-goals go no further (an agent aiming past its
+    slot overshoots it into the rows beyond, which the agents still to arrive must cross)."""
+    return min(tube.project(task.exit_slot[:2]), tube.length)
+
+
 # --- geometry helpers -------------------------------------------------------------------------
 
 
@@ -375,11 +381,11 @@ def build_hull(
 ) -> HullConstraint:
     """The agent's local convex region of the effective tube and its sub-goal.
 
-    `s_goal` is the sub-goal's arc length on `tube`; at (or past) the tube end the sub-goal is the
-    exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal, which is
-    then placed `block_standoff` before it so the agent holds. `stop` (x-y of where the agent
-    would come to rest braking now) is kept in the hull where a choice allows it: a hull that
-    holds the position but not the braking path leaves the planner no feasible plan.
+    `s_goal` is the sub-goal's arc length on `tube`; at (or past) the exit slot's the sub-goal is
+    the exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal,
+    which is then placed `block_standoff` before it so the agent holds. `stop` (x-y of where the
+    agent would come to rest braking now) is kept in the hull where a choice allows it: a hull
+    that holds the position but not the braking path leaves the planner no feasible plan.
     """
     p = np.asarray(p, dtype=float)
     p_xy = p[:2]
@@ -394,7 +400,8 @@ def build_hull(
         if block[0] > s_a:
             s_end = block[0]
             s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
-    is_final = s_goal >= tube.length - 1e-9 and s_end >= tube.length
+    s_exit = exit_s(tube, task)
+    is_final = s_goal >= s_exit - 1e-9 and s_end >= s_exit
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
 
     centre = p_xy if np.linalg.norm(p_xy - anchor) < 0.5 * cfg.r_fov else anchor
@@ -490,17 +497,24 @@ class HullManager:
         self.hull: HullConstraint | None = None
         self.goal_station: float | None = None
         self.builds = 0
+        self._retasked = False
+
+    def retask(self, task: AgentTask) -> None:
+        """A new exit slot (tube_service.exits): the next update rebuilds the hull for it."""
+        self.task = task
+        self._retasked = True
 
     def _advance(self, tube: Tube, s_p: float) -> None:
-        s_new = min(s_p + self.cfg.subgoal_lookahead, tube.length)
+        s_new = min(s_p + self.cfg.subgoal_lookahead, exit_s(tube, self.task))
         u_new = tube.station(s_new)
-        self.goal_station = u_new if self.goal_station is None else max(self.goal_station, u_new)
+        keep = self.goal_station is not None and not self._retasked  # a new slot may be nearer
+        self.goal_station = max(self.goal_station, u_new) if keep else u_new
 
     def _reached(self, tube: Tube, p_xy: np.ndarray, s_p: float) -> bool:
         """The task trigger: near the tracked sub-goal (or already past it along the tube)."""
         assert self.goal_station is not None
         s_goal = tube.s_at_station(self.goal_station)
-        if s_goal >= tube.length - 1e-9:
+        if s_goal >= exit_s(tube, self.task) - 1e-9:
             return False  # the final sub-goal (exit slot) never advances
         goal = subgoal_point(tube, s_goal, self.task, self.cfg)
         near = float(np.linalg.norm(p_xy - goal[:2])) < self.cfg.subgoal_tolerance
@@ -523,13 +537,14 @@ class HullManager:
         if self.hull is None or self.goal_station is None:
             self._advance(tube, s_p)
             trigger = "init"
-        elif self._reached(tube, p[:2], s_p):
+        elif self._retasked or self._reached(tube, p[:2], s_p):
             self._advance(tube, s_p)
             trigger = "task"
         elif obstacles_changed_near:
             trigger = "obstacle"
         elif t - self.hull.stamp >= self.cfg.t_max - 1e-9:
             trigger = "time"
+        self._retasked = False
         if trigger is not None:
             assert self.goal_station is not None
             s_goal = tube.s_at_station(self.goal_station)

@@ -86,7 +86,10 @@ class TubeRunner:
         seen = [obstacle_from_msg(o, t) for o in sorted(obstacles, key=lambda o: o.obstacle_id)]
         update = self.core.step(t, dt, positions, seen)
         self.steps += 1
-        hulls = {i: hull_to_msg(h, i, t_ns, self.steps) for i, h in sorted(update.hulls.items())}
+        hulls = {
+            i: hull_to_msg(h, i, t_ns, self.steps, update.exits.get(i))
+            for i, h in sorted(update.hulls.items())
+        }
         tube_state = None
         if update.tube.version != self._last_version or self.steps % TUBE_STATE_EVERY == 1:
             self._last_version = update.tube.version

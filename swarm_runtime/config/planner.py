@@ -79,7 +79,11 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     osqp_eps_rel: float = 1e-4
     osqp_max_iter: int = 4000
     slack_weight: float = 1e4  # penalty on slack of tube rows (rung 2)
-    collision_slack_factor: float = 100.0  # collision rows cost this many times more to violate
+    # Collision rows cost this many times more to violate than tube rows. 1: neither gives way
+    # first. With 100 (collision first) a block of agents meeting a narrowing pushed its wall-side
+    # members up to 0.4 m out of the effective tube (paper-dynamic-12, 8 of 10 seeds violated);
+    # with 1 none did and no collision appeared (docs/REPRODUCTION.md).
+    collision_slack_factor: float = 1.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
     constraint_backoff: float = 1e-3
@@ -115,7 +119,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.comm_range > 0, "comm_range must be > 0"),
             (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
             (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
-            (self.slack_weight > 0 and self.collision_slack_factor >= 1, "slack weights"),
+            (self.slack_weight > 0 and self.collision_slack_factor > 0, "slack weights"),
             (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
             (self.tube_margin == "eps" or self.tube_margin >= 0, "tube_margin must be >= 0"),
         ]

@@ -6,6 +6,8 @@ are otherwise chosen and documented in docs/REPRODUCTION.md.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import msgspec
 
 
@@ -76,3 +78,16 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
 class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     hull: HullConfig = msgspec.field(default_factory=HullConfig)
     elastic: ElasticConfig = msgspec.field(default_factory=ElasticConfig)
+    # Not in the paper, whose exit goals are fixed: "by_arrival" hands the exit slots out in
+    # order of arrival (tube_service.exits), "fixed" keeps each agent's own slot.
+    exits: Literal["by_arrival", "fixed"] = "by_arrival"
+    # m of arc length before the nearest exit row: early enough that the swarm can still sort
+    # itself laterally (1 m left 7 of 10 paper-dynamic-12 seeds short of arriving, 3 m 1).
+    exit_claim_distance: float = 3.0
+    # An agent measured this close to its slot keeps it (m): more than the world's arrival
+    # tolerance (0.15 m, on true positions) plus the measurement noise.
+    exit_park_distance: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.exit_claim_distance < 0 or self.exit_park_distance <= 0:
+            raise ValueError("exit_claim_distance must be >= 0 and exit_park_distance > 0")

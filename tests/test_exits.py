@@ -1,0 +1,140 @@
+"""Exit slots handed out in order of arrival (tube_service.exits) and where arrival is detected."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+
+from swarm_runtime.config import scenario as scenarios
+from swarm_runtime.config.tube import HullConfig, TubeConfig
+from swarm_runtime.messages import AgentState
+from swarm_runtime.world import World
+from tools.simulate import simulate
+from tube_service.core import TubeServiceCore
+from tube_service.exits import ExitAssigner
+from tube_service.hull import AgentTask, HullManager
+from tube_service.layout import build_layout
+from tube_service.runner import TubeRunner
+from tube_service.tube import Tube
+
+TUBE = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, (0.5, 1.5), 0.4)
+LANES = (-0.55, 0.0, 0.55)
+
+
+def _rows() -> dict[int, AgentTask]:
+    """Two exit rows of three, the deep one at x = 9.5 (agents 0-2), the other at 9.0 (3-5)."""
+    slots = [(9.5, y) for y in LANES] + [(9.0, y) for y in LANES]
+    return {i: AgentTask(y, np.array([x, y, 1.0])) for i, (x, y) in enumerate(slots)}
+
+
+def _at(x: float, y: float) -> np.ndarray:
+    return np.array([x, y, 1.0])
+
+
+def test_agents_away_from_the_exit_keep_their_slots() -> None:
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    assert exits.step({i: _at(3.0, y) for i, y in enumerate(LANES * 2)}) == {}
+    assert exits.holds == {}
+
+
+def test_the_agents_ahead_take_the_deep_row_in_lateral_order() -> None:
+    """The back row's agents (3-5) got ahead: they take the far row, each its own side."""
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    pos = {3: _at(7.6, 0.5), 4: _at(7.6, -0.5), 5: _at(7.6, 0.0)}  # reordered laterally too
+    new = exits.step(pos)
+    got = {a: tuple(t.exit_slot[:2]) for a, t in new.items()}
+    assert got == {3: (9.5, 0.55), 4: (9.5, -0.55), 5: (9.5, 0.0)}
+    assert new[4].lane == -0.55
+    # Then the others arrive behind them: the near row is all that is left.
+    behind = {0: _at(7.0, -0.5), 1: _at(7.0, 0.0), 2: _at(7.0, 0.5)}
+    new = exits.step({**pos, **behind})
+    assert {a: tuple(t.exit_slot[:2]) for a, t in new.items()} == {
+        0: (9.0, -0.55),
+        1: (9.0, 0.0),
+        2: (9.0, 0.55),
+    }
+
+
+def test_an_agent_overtaken_on_the_way_gives_its_deep_slot_up() -> None:
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    exits.step({0: _at(7.5, 0.0)})
+    assert tuple(exits.slots[exits.holds[0]][:2]) == (9.5, 0.0)
+    pos = {0: _at(7.8, 0.0), 1: _at(7.75, 0.55), 2: _at(7.7, -0.55)}
+    exits.step(pos)
+    assert {exits._row[j] for j in exits.holds.values()} == {0}  # three agents, three deep slots
+    # A fourth, further ahead than all of them: the last of the three moves to the near row.
+    new = exits.step({**pos, 3: _at(8.4, 0.0)})
+    assert exits._row[exits.holds[3]] == 0
+    assert set(new) >= {2, 3} and new[2].exit_slot[0] == 9.0
+    assert {a for a, j in exits.holds.items() if exits._row[j] == 0} == {0, 1, 3}
+
+
+def test_a_parked_agent_keeps_its_slot_for_good() -> None:
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    exits.step({0: _at(7.5, 0.0)})
+    exits.step({0: _at(9.4, 0.05)})  # within park_distance of (9.5, 0)
+    assert 0 in exits.parked
+    # Pushed back out of it, with another agent nearer the slot: the slot stays 0's.
+    new = exits.step({0: _at(8.8, 0.0), 1: _at(9.3, 0.0)})
+    assert 0 not in new and tuple(exits.slots[exits.holds[0]][:2]) == (9.5, 0.0)
+    assert tuple(new[1].exit_slot[:2]) != (9.5, 0.0)
+
+
+def test_fixed_exits_never_change_and_hulls_name_the_slot() -> None:
+    tasks = _rows()
+    for mode, moved in (("fixed", False), ("by_arrival", True)):
+        cfg = TubeConfig(exits=mode, exit_claim_distance=2.0)
+        runner = TubeRunner(TubeServiceCore(TUBE, tasks, cfg))
+        states = {
+            i: AgentState(stamp_ns=0, seq=1, agent_id=i, p=(8.5, y, 1.0), vel=(0.0, 0.0, 0.0))
+            for i, y in zip((3, 4, 5), LANES, strict=True)
+        }
+        out = runner.step(0, 0.2, states, [])
+        slots = {i: tuple(out.hulls[i].exit_slot or ()) for i in states}
+        own = {i: tuple(tasks[i].exit_slot) for i in states}
+        assert (slots != own) == moved
+
+
+def test_world_arrives_at_the_slot_it_was_given() -> None:
+    world = World(
+        initial={0: np.array([9.0, 0.0, 1.0, 0.0, 0.0, 0.0])},
+        exit_slots={0: np.array([9.5, 0.0, 1.0])},
+    )
+    assert world.step(0.2).arrived == frozenset()
+    world.set_exit(0, np.array([np.nan, 0.0, 1.0]))  # refused
+    world.set_exit(7, np.array([9.0, 0.0, 1.0]))  # no such agent
+    assert world.step(0.2).arrived == frozenset()
+    world.set_exit(0, (9.0, 0.0, 1.0))
+    assert world.step(0.2).arrived == frozenset({0})
+
+
+def test_a_retasked_manager_aims_at_its_new_nearer_slot_and_stops_there() -> None:
+    cfg = HullConfig()
+    mgr = HullManager(0, AgentTask(0.0, np.array([9.5, 0.0, 1.0])), cfg)
+    mgr.update(0.0, _at(8.0, 0.0), TUBE, False)
+    mgr.retask(AgentTask(0.55, np.array([8.5, 0.55, 1.0])))
+    hull, trigger = mgr.update(0.2, _at(8.1, 0.0), TUBE, False)
+    assert trigger == "task" and hull.is_final
+    np.testing.assert_array_equal(hull.subgoal, [8.5, 0.55, 1.0])
+
+
+def test_subgoals_never_pass_the_agents_slot() -> None:
+    cfg = HullConfig()
+    slot = np.array([6.0, 0.3, 1.0])
+    mgr = HullManager(0, AgentTask(0.3, slot), cfg)
+    for k in range(40):
+        hull, _ = mgr.update(0.2 * k, _at(min(0.2 * k, 6.0), 0.3), TUBE, False)
+        assert TUBE.project(hull.subgoal[:2]) <= 6.0 + 1e-9
+    assert hull.is_final and np.array_equal(hull.subgoal, slot)
+
+
+def test_a_reordered_swarm_still_all_arrives() -> None:
+    """paper-dynamic-12, seed 8: the obstacles reorder the swarm; with fixed slots one agent
+    ends boxed in behind a full row of parked agents, by arrival all twelve park."""
+    s = scenarios.resolve("paper-dynamic-12", ["run.seed=8"])
+    m = simulate(s).metrics
+    assert m.arrived == m.agents == 12 and m.collisions == 0 and m.tube_violations == 0
+    layout = build_layout(s)
+    assert len({tuple(t.exit_slot) for t in layout.tasks.values()}) == 12
+    fixed = msgspec.structs.replace(s, tube=msgspec.structs.replace(s.tube, exits="fixed"))
+    assert simulate(fixed).metrics.arrived < 12

@@ -1,0 +1,94 @@
+"""Exit slots handed out in order of arrival.
+
+The layout pairs start rows with exit rows so that nobody has to overtake (tube_service.layout),
+but obstacles and neighbours reorder a swarm on the way. Rows of parked agents 0.55 m apart leave
+no gap an agent of r'_min = 0.4 m can pass, so an agent that reaches the exit behind its own slot's
+row is boxed in for good (paper-dynamic-12: one seed in three before this). With `exits =
+"by_arrival"`, every step, the agents within `claim_distance` of the exit rows that have not
+parked share the free slots row by row from the far end, the agents furthest ahead the deepest
+row (so rows fill from the far end and nobody parks in front of someone still to pass), and
+within a row by the assignment of least total squared distance (scipy's linear_sum_assignment),
+which keeps their lateral order, so their straight paths to the slots do not cross (Turpin et
+al., CAPT); re-solving every step follows the swarm when it reorders. An agent measured within
+`park_distance` of its slot has parked and keeps it for good: the world detects arrival at the
+slot the hull names (HullMsg.exit_slot) from true positions within 0.15 m, which the measurement
+(sigma 0.03 m) puts inside 0.3 m, so an arrived agent's slot does not change under it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from tube_service.hull import AgentTask
+from tube_service.tube import Tube
+
+_ROW_TOLERANCE = 0.05  # m of arc length: slots closer than this along the tube share a row
+
+
+class ExitAssigner:
+    """The pool of exit slots and who holds which; `step` reassigns the unparked ones."""
+
+    def __init__(
+        self,
+        tube: Tube,
+        tasks: Mapping[int, AgentTask],
+        claim_distance: float,
+        park_distance: float,
+    ) -> None:
+        self.tube = tube
+        self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())])
+        s = np.array([tube.project(p[:2]) for p in self.slots])
+        self._lateral = np.array([self._offset(p) for p in self.slots])
+        # Row index per slot, 0 the deepest: slots sorted by arc length, grouped by tolerance.
+        self._row = np.zeros(len(self.slots), dtype=int)
+        row, prev = 0, None
+        for j in np.argsort(-s, kind="stable"):
+            if prev is not None and s[prev] - s[j] > _ROW_TOLERANCE:
+                row += 1
+            self._row[j], prev = row, j
+        self.s_claim = float(s.min()) - claim_distance if len(s) else float("inf")
+        self.park_distance = park_distance
+        self.holds: dict[int, int] = {}  # agent id -> slot index
+        self.parked: set[int] = set()  # agents that reached their slot: it is theirs for good
+
+    def _offset(self, p: np.ndarray) -> float:
+        s = self.tube.project(p[:2])
+        return float(np.dot(p[:2] - self.tube.point_at(s), self.tube.normal_at(s)))
+
+    def task(self, j: int) -> AgentTask:
+        return AgentTask(lane=float(self._lateral[j]), exit_slot=self.slots[j].copy())
+
+    def step(self, positions: Mapping[int, np.ndarray]) -> dict[int, AgentTask]:
+        """The agents whose slot changed this step, with their new task."""
+        pos = {a: np.asarray(p, dtype=float)[:3] for a, p in sorted(positions.items())}
+        for a, j in self.holds.items():
+            if a in pos and np.linalg.norm(pos[a] - self.slots[j]) <= self.park_distance:
+                self.parked.add(a)
+        movers = [
+            a
+            for a, p in pos.items()
+            if a not in self.parked and self.tube.project(p[:2]) >= self.s_claim
+        ]
+        taken = {self.holds[a] for a in self.parked}
+        free = [j for j in range(len(self.slots)) if j not in taken]
+        if not movers or not free:
+            return {}
+        # Row by row from the far end, the agents furthest ahead fill the free slots; within
+        # a row, the assignment of least total squared distance keeps their lateral order.
+        movers.sort(key=lambda a: (-self.tube.project(pos[a][:2]), a))
+        changed: dict[int, AgentTask] = {}
+        for row in sorted({int(self._row[j]) for j in free}):
+            if not movers:
+                break
+            slots = [j for j in free if self._row[j] == row]
+            group, movers = movers[: len(slots)], movers[len(slots) :]
+            cost = np.array([[np.sum((pos[a] - self.slots[j]) ** 2) for j in slots] for a in group])
+            for r, c in zip(*linear_sum_assignment(cost), strict=True):
+                a, j = group[r], slots[c]
+                if self.holds.get(a) != j:
+                    self.holds[a] = j
+                    changed[a] = self.task(j)
+        return changed
