@@ -16,6 +16,7 @@ offboard and armed; a vehicle that does not answer is a runtime fault (exit 3).
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from collections.abc import Sequence
@@ -109,6 +110,9 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
     then skips ahead instead of bunching steps."""
     period = step_ns(h) * 1e-9
     key = shell.keys.state(shell.id)
+    # What start-up allocated (modules, the planner's matrices) is never garbage: kept out of
+    # the collector's full passes, which otherwise land on a planning step now and then.
+    gc.freeze()
     next_at = time.monotonic() + phase
     while True:
         while time.monotonic() < next_at:

@@ -14,10 +14,13 @@ gone in under 10 ms either way. A peer mesh stays available (`BusConfig.member(.
 Multicast scouting is always off and only explicit endpoints are used, so the same configuration
 works with remote endpoints.
 
-Handlers are zenoh channels (RingChannel by default: the newest `capacity` samples are kept and a
-slow consumer never blocks Zenoh's network threads; FifoChannel on request, e.g. for the recorder).
-Waiting is done by polling `try_recv` with a short back-off, so a waiting process stays responsive
-to signals and to its own deadlines.
+Subscriptions keep the newest `capacity` samples in a ring (a slow consumer never blocks Zenoh's
+network threads) filled by a callback that only files the payload's bytes and rings the bus's
+`Doorbell`, so a waiting process wakes the moment a sample arrives (decoding stays in the main
+loop). Polling a channel with a back-off instead added up to its 2 ms pause per hop to every
+state-to-command round trip, and cost each idle process about 1-2 % of a core. A FifoChannel that
+never drops (and makes Zenoh wait when full) stays available for the recorder, which polls.
+Every wait has a timeout, so a waiting process stays responsive to signals and to its deadlines.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import socket
 import threading
 import time
 import weakref
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from types import FrameType, TracebackType
@@ -139,19 +143,53 @@ class Publisher:
         _quiet(self._pub.undeclare)
 
 
-class Subscription:
-    """A subscriber whose samples wait in a zenoh channel; yields (key, payload bytes)."""
+class Doorbell:
+    """Rung by a bus's subscriptions when a sample arrives; a waiting consumer wakes at once."""
 
-    def __init__(self, sub: zenoh.Subscriber, key_expr: str) -> None:
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def ring(self) -> None:
+        self._event.set()
+
+    def wait(self, timeout: float | None) -> bool:
+        """Until rung or `timeout` (True if rung). Re-arms the bell: drain after waiting, so a
+        sample arriving while draining rings it again and the next wait returns at once."""
+        rung = self._event.wait(timeout)
+        self._event.clear()
+        return rung
+
+
+class Subscription:
+    """A subscriber whose samples wait in a ring (rung on a doorbell) or a zenoh FIFO channel;
+    yields (key, payload bytes)."""
+
+    def __init__(
+        self,
+        sub: zenoh.Subscriber,
+        key_expr: str,
+        ring: deque[tuple[str, bytes]] | None = None,
+        bell: Doorbell | None = None,
+    ) -> None:
         self._sub = sub
         self.key_expr = key_expr
         self.received = 0
         self._closed = False
+        self._ring = ring
+        self.bell = bell  # None: a channel, to be polled
+        self.overflowed = 0  # ring only: samples pushed out unread by newer ones
 
     def try_recv(self) -> tuple[str, bytes] | None:
         """The oldest waiting sample, or None at once if there is none."""
         if self._closed:
             return None
+        if self._ring is not None:
+            try:
+                item = self._ring.popleft()
+            except IndexError:
+                return None
+            self.received += 1
+            return item
         sample = self._sub.try_recv()
         if sample is None:
             return None
@@ -186,11 +224,13 @@ def poll(
 ) -> tuple[Subscription, tuple[str, bytes]] | None:
     """Wait for a sample on any of `subs`; (subscription, (key, payload)) or None on timeout.
 
-    Polls try_recv with a back-off from 0.1 ms to `max_pause` (2 ms): the added latency is at
-    most `max_pause`, signals and deadlines are honoured, and an idle waiter costs about 1-2 %
-    of a core (measured); raise `max_pause` where latency matters less than CPU.
+    Subscriptions that share one doorbell are waited on it (woken at once); otherwise try_recv
+    is polled with a back-off from 0.1 ms to `max_pause` (2 ms), the latency it may add. Either
+    way each wait lasts at most `max_pause`, so signals and deadlines are honoured.
     """
     deadline = None if timeout is None else time.monotonic() + timeout
+    bells = {s.bell for s in subs}
+    bell = bells.pop() if len(bells) == 1 else None
     pause = _POLL_MIN_S
     while True:
         for s in subs:
@@ -201,8 +241,11 @@ def poll(
         if deadline is not None and now >= deadline:
             return None
         wait = pause if deadline is None else min(pause, deadline - now)
-        time.sleep(wait)
-        pause = min(pause * 2.0, max_pause)
+        if bell is not None:
+            bell.wait(max_pause if deadline is None else min(max_pause, deadline - now))
+        else:
+            time.sleep(wait)
+            pause = min(pause * 2.0, max_pause)
 
 
 @dataclass
@@ -278,6 +321,7 @@ class Bus:
         self._closed = False
         self._pubs: list[Publisher] = []
         self._subs: list[Subscription] = []
+        self.doorbell = Doorbell()
         self._watches: list[LivelinessWatch] = []
         self._tokens: list[zenoh.LivelinessToken] = []
         self._queryables: list[zenoh.Queryable] = []
@@ -323,20 +367,50 @@ class Bus:
         return p
 
     def subscribe(self, key_expr: str, capacity: int = 256, *, fifo: bool = False) -> Subscription:
-        """Subscribe to `key_expr` into a bounded channel of `capacity` samples.
+        """Subscribe to `key_expr`, keeping up to `capacity` unread samples.
 
-        Default RingChannel: when full, the oldest samples are dropped (fresh state matters, and
-        Zenoh is never blocked). `fifo=True`: a FifoChannel that never drops but, when full,
-        makes Zenoh wait for this process (use a large capacity, e.g. the recorder)."""
+        Default: a ring on the bus's doorbell; when full the oldest sample goes (counted in
+        `overflowed`; fresh state matters, and Zenoh is never blocked). `fifo=True`: a zenoh
+        FifoChannel, polled, that never drops but, when full, makes Zenoh wait for this process
+        (use a large capacity, e.g. the recorder)."""
         self._check_open()
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
-        chan = (
-            zenoh.handlers.FifoChannel(capacity) if fifo else zenoh.handlers.RingChannel(capacity)
-        )
-        s = Subscription(self._session.declare_subscriber(key_expr, chan), key_expr)
+        if fifo:
+            chan = zenoh.handlers.FifoChannel(capacity)
+            s = Subscription(self._session.declare_subscriber(key_expr, chan), key_expr)
+        else:
+            s = self._ring_subscription(key_expr, capacity)
         self._subs.append(s)
         return s
+
+    def _ring_subscription(self, key_expr: str, capacity: int) -> Subscription:
+        ring: deque[tuple[str, bytes]] = deque(maxlen=capacity)  # append drops the oldest
+        bell = self.doorbell
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            # Only file the bytes and ring: decoding and validation stay in the main loop.
+            if len(ring) == capacity:
+                out.overflowed += 1  # the oldest goes
+            ring.append((str(sample.key_expr), sample.payload.to_bytes()))
+            bell.ring()
+
+        # indirect=False: called on Zenoh's own thread (no extra Python thread and hop); it only
+        # takes the GIL for an append.
+        sub = self._session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
+        )
+        out = Subscription(sub, key_expr, ring, bell)
+        return out
+
+    def wait(self, timeout: float) -> None:
+        """Until a subscription of this bus gets a sample, or `timeout` (s). With a channel among
+        the subscriptions (they ring no bell) this sleeps at most POLL_MAX_S: the caller polls."""
+        timeout = max(timeout, 0.0)
+        if any(s.bell is None for s in self._subs):
+            time.sleep(min(timeout, POLL_MAX_S))
+        else:
+            self.doorbell.wait(timeout)
 
     def serve(self, key: str, data: bytes) -> None:
         """Answer every query on `key` with `data` (e.g. the launcher serving the scenario to a

@@ -57,10 +57,9 @@ ENV_CONNECT = "SWARM_CONNECT"
 ENV_SCENARIO = "SWARM_SCENARIO"
 ENV_CLOCK = "SWARM_CLOCK"
 FETCH_TIMEOUT_S = 10.0
-# Longest sleep between polls while waiting for messages: the latency a waiting process adds.
-# 0.5 ms instead did not lower the 12-agent state-to-command latency (p50 7.4 vs 7.7 ms): that is
-# CPU contention on two cores, not polling.
-PUMP_MAX_PAUSE_S = 2e-3
+# Longest wait on the bus's doorbell before the loop looks again at what has no doorbell (the
+# launcher's liveliness): a sample wakes the wait at once.
+PUMP_MAX_WAIT_S = 0.02
 
 
 class NodeError(RuntimeError):
@@ -182,7 +181,9 @@ class Node:
 
     def subscribe(self, key_expr: str, kind: type[Message]) -> None:
         """Subscribe to every key matching `key_expr`, each carrying messages of type `kind`."""
-        self._subs.append((self.bus.subscribe(key_expr, capacity=4096, fifo=True), kind))
+        # A ring on the doorbell (woken at once), deep enough that nothing of a tick is pushed
+        # out unread (a lockstep tick carries ~100 messages at 50 agents).
+        self._subs.append((self.bus.subscribe(key_expr, capacity=1 << 14), kind))
 
     def pump(self, timeout: float = 0.0) -> list[tuple[str, Message]]:
         """Decode everything waiting (waiting up to `timeout` for the first), file it in the inbox.
@@ -190,13 +191,14 @@ class Node:
         Malformed payloads are counted per key by `rejections` and dropped.
         """
         deadline = time.monotonic() + timeout
-        pause = 1e-4
         while True:
             out = self._drain()
-            if out or time.monotonic() >= deadline:
+            now = time.monotonic()
+            if out or now >= deadline:
                 return out
-            time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
-            pause = min(pause * 2, PUMP_MAX_PAUSE_S)
+            # Woken by the doorbell as a sample arrives; at most PUMP_MAX_WAIT_S, so the
+            # launcher watch (a liveliness channel, no doorbell) is still checked often.
+            self.bus.wait(min(deadline - now, PUMP_MAX_WAIT_S))
 
     def watch_launcher(self) -> None:
         """Exit (code 0) when the run's launcher goes away: it ended the run, or it died and

@@ -75,17 +75,19 @@ class WorldShell:
         self.keys = node.keys
 
     def publish(self, snap: WorldSnapshot, stamp_ns: int, measured: bool = True) -> None:
-        """Obstacles, truth and (unless the agents measure themselves) the measured states."""
+        """The measured states (unless the agents measure themselves), then truth and obstacles:
+        the states first, as the agents wait for them to plan (state-to-command latency)."""
         k = self.keys
+        kinds = [(k.state, snap.measured)] if measured else []
+        for key_of, values in [*kinds, (k.truth, snap.truth)]:
+            for i in sorted(values):
+                key = key_of(i)
+                self.node.put(
+                    key, state_msg(i, values[i], stamp_ns, self.node.next_seq(key)), block=True
+                )
         for o in snap.obstacles:
             key = k.obstacle(o.obstacle_id)
             self.node.put(key, obstacle_msg(o, snap.t, stamp_ns, self.node.next_seq(key)))
-        for i in sorted(snap.truth):
-            pairs = [(k.truth(i), snap.truth[i])]
-            if measured:
-                pairs.append((k.state(i), snap.measured[i]))
-            for key, x in pairs:
-                self.node.put(key, state_msg(i, x, stamp_ns, self.node.next_seq(key)), block=True)
         for i in snap.newly_arrived:
             self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
 

@@ -8,6 +8,8 @@ every planning step h on its own timer with the newest states and obstacles it h
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -30,6 +32,7 @@ from tube_service.layout import build_layout
 from tube_service.runner import TubeRunner
 
 NAME = "tube"
+WALL_NICE = 5  # wall clock: niceness added to the service (see run_wall)
 
 
 class TubeShell:
@@ -71,6 +74,11 @@ def run_sim(node: Node, shell: TubeShell, events: Sequence[ProcessEvent]) -> int
 
 
 def run_wall(node: Node, shell: TubeShell) -> int:
+    # Below the agents in CPU priority: a hull stays valid for up to t_max (1 s), while an
+    # agent's state-to-command path is what must not wait for a core. The service rebuilds
+    # every hull in one burst per step (about 30 ms of CPU at 12 agents), which otherwise lands
+    # on the agents' planning on two cores.
+    _lower_priority(WALL_NICE)
     period = step_ns(shell.h) * 1e-9
     t0 = time.monotonic()
     n = 0
@@ -88,6 +96,11 @@ def run_wall(node: Node, shell: TubeShell) -> int:
         if stamps:
             shell.step(max(stamps), None)
     return EXIT_OK
+
+
+def _lower_priority(increment: int) -> None:
+    with contextlib.suppress(OSError):  # not permitted here: run at the normal priority
+        os.nice(increment)
 
 
 def body(node: Node, args: NodeArgs) -> int:
