@@ -45,7 +45,10 @@ def test_the_agents_ahead_take_the_deep_row_in_lateral_order() -> None:
     got = {a: tuple(t.exit_slot[:2]) for a, t in new.items()}
     assert got == {3: (9.5, 0.55), 4: (9.5, -0.55), 5: (9.5, 0.0)}
     assert new[4].lane == -0.55
-    # Then the others arrive behind them: the near row is all that is left.
+    assert all(t.wait_s is None for t in new.values())  # the deep row is open
+    # Then the others arrive behind them: the near row is what is left, and they wait short of
+    # it (0.5 m) until the deep row is parked, so that nobody parks in front of someone still
+    # to pass.
     behind = {0: _at(7.0, -0.5), 1: _at(7.0, 0.0), 2: _at(7.0, 0.5)}
     new = exits.step({**pos, **behind})
     assert {a: tuple(t.exit_slot[:2]) for a, t in new.items()} == {
@@ -53,6 +56,10 @@ def test_the_agents_ahead_take_the_deep_row_in_lateral_order() -> None:
         1: (9.0, 0.0),
         2: (9.0, 0.55),
     }
+    assert {t.wait_s for t in new.values()} == {8.5}
+    parked = {3: _at(9.5, 0.55), 4: _at(9.5, -0.55), 5: _at(9.45, 0.0)}
+    new = exits.step({**parked, **behind})
+    assert set(new) == {0, 1, 2} and all(t.wait_s is None for t in new.values())
 
 
 def test_an_agent_overtaken_on_the_way_gives_its_deep_slot_up() -> None:
@@ -116,6 +123,18 @@ def test_a_retasked_manager_aims_at_its_new_nearer_slot_and_stops_there() -> Non
     hull, trigger = mgr.update(0.2, _at(8.1, 0.0), TUBE, False)
     assert trigger == "task" and hull.is_final
     np.testing.assert_array_equal(hull.subgoal, [8.5, 0.55, 1.0])
+
+
+def test_a_waiting_agent_holds_short_of_its_row() -> None:
+    cfg = HullConfig()
+    slot = np.array([9.0, 0.0, 1.0])
+    mgr = HullManager(0, AgentTask(0.0, slot, wait_s=8.5), cfg)
+    for k in range(60):
+        hull, _ = mgr.update(0.2 * k, _at(min(0.2 * k, 8.5), 0.0), TUBE, False)
+        assert TUBE.project(hull.subgoal[:2]) <= 8.5 + 1e-9 and not hull.is_final
+    mgr.retask(AgentTask(0.0, slot))  # released
+    hull, trigger = mgr.update(12.0, _at(8.5, 0.0), TUBE, False)
+    assert trigger == "task" and hull.is_final and np.array_equal(hull.subgoal, slot)
 
 
 def test_subgoals_never_pass_the_agents_slot() -> None:

@@ -1,18 +1,21 @@
-"""Exit slots handed out in order of arrival.
+"""Exit slots handed out in order of arrival, one row at a time.
 
 The layout pairs start rows with exit rows so that nobody has to overtake (tube_service.layout),
 but obstacles and neighbours reorder a swarm on the way. Rows of parked agents 0.55 m apart leave
-no gap an agent of r'_min = 0.4 m can pass, so an agent that reaches the exit behind its own slot's
-row is boxed in for good (paper-dynamic-12: one seed in three before this). With `exits =
-"by_arrival"`, every step, the agents within `claim_distance` of the exit rows that have not
-parked share the free slots row by row from the far end, the agents furthest ahead the deepest
-row (so rows fill from the far end and nobody parks in front of someone still to pass), and
-within a row by the assignment of least total squared distance (scipy's linear_sum_assignment),
-which keeps their lateral order, so their straight paths to the slots do not cross (Turpin et
-al., CAPT); re-solving every step follows the swarm when it reorders. An agent measured within
-`park_distance` of its slot has parked and keeps it for good: the world detects arrival at the
-slot the hull names (HullMsg.exit_slot) from true positions within 0.15 m, which the measurement
-(sigma 0.03 m) puts inside 0.3 m, so an arrived agent's slot does not change under it.
+no gap an agent of r'_min = 0.4 m can pass, so an agent that reaches the exit behind its own
+slot's row is boxed in for good (paper-dynamic-12: one seed in ten with fixed slots; 4 in 20 when
+slots were handed out by arrival but rows could park in any order). With `exits = "by_arrival"`,
+every step, the agents within `claim_distance` of the exit rows that have not parked are ranked
+by progress along the tube and fill the free slots row by row from the far end, within a row by
+the assignment of least total squared distance (scipy's linear_sum_assignment), which keeps
+their lateral order so that their straight paths to the slots do not cross (Turpin et al.,
+CAPT). Only the deepest row with a free slot is open: the agents given a slot in a row nearer
+the entrance wait `wait_standoff` short of it (AgentTask.wait_s) until the rows beyond are
+parked, so nobody parks in front of someone still to pass. Re-ranking every step follows the
+swarm when it reorders. An agent measured within `park_distance` of its slot has parked and
+keeps it for good: the world detects arrival at the slot the hull names (HullMsg.exit_slot)
+from true positions within 0.15 m, which the measurement (sigma 0.03 m) puts inside 0.3 m, so
+an arrived agent's slot does not change under it.
 """
 
 from __future__ import annotations
@@ -37,10 +40,11 @@ class ExitAssigner:
         tasks: Mapping[int, AgentTask],
         claim_distance: float,
         park_distance: float,
+        wait_standoff: float = 0.5,
     ) -> None:
         self.tube = tube
         self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())])
-        s = np.array([tube.project(p[:2]) for p in self.slots])
+        s = self._s = np.array([tube.project(p[:2]) for p in self.slots])
         self._lateral = np.array([self._offset(p) for p in self.slots])
         # Row index per slot, 0 the deepest: slots sorted by arc length, grouped by tolerance.
         self._row = np.zeros(len(self.slots), dtype=int)
@@ -51,6 +55,8 @@ class ExitAssigner:
             self._row[j], prev = row, j
         self.s_claim = float(s.min()) - claim_distance if len(s) else float("inf")
         self.park_distance = park_distance
+        self.wait_standoff = wait_standoff
+        self._waits: dict[int, float | None] = {}
         self.holds: dict[int, int] = {}  # agent id -> slot index
         self.parked: set[int] = set()  # agents that reached their slot: it is theirs for good
 
@@ -58,8 +64,10 @@ class ExitAssigner:
         s = self.tube.project(p[:2])
         return float(np.dot(p[:2] - self.tube.point_at(s), self.tube.normal_at(s)))
 
-    def task(self, j: int) -> AgentTask:
-        return AgentTask(lane=float(self._lateral[j]), exit_slot=self.slots[j].copy())
+    def task(self, j: int, wait_s: float | None = None) -> AgentTask:
+        return AgentTask(
+            lane=float(self._lateral[j]), exit_slot=self.slots[j].copy(), wait_s=wait_s
+        )
 
     def step(self, positions: Mapping[int, np.ndarray]) -> dict[int, AgentTask]:
         """The agents whose slot changed this step, with their new task."""
@@ -77,10 +85,12 @@ class ExitAssigner:
         if not movers or not free:
             return {}
         # Row by row from the far end, the agents furthest ahead fill the free slots; within
-        # a row, the assignment of least total squared distance keeps their lateral order.
+        # a row, the assignment of least total squared distance keeps their lateral order. Only
+        # the deepest row with a free slot is open: the others' agents wait short of their row.
         movers.sort(key=lambda a: (-self.tube.project(pos[a][:2]), a))
+        rows = sorted({int(self._row[j]) for j in free})
         changed: dict[int, AgentTask] = {}
-        for row in sorted({int(self._row[j]) for j in free}):
+        for row in rows:
             if not movers:
                 break
             slots = [j for j in free if self._row[j] == row]
@@ -88,7 +98,8 @@ class ExitAssigner:
             cost = np.array([[np.sum((pos[a] - self.slots[j]) ** 2) for j in slots] for a in group])
             for r, c in zip(*linear_sum_assignment(cost), strict=True):
                 a, j = group[r], slots[c]
-                if self.holds.get(a) != j:
-                    self.holds[a] = j
-                    changed[a] = self.task(j)
+                wait = None if row == rows[0] else float(self._s[j]) - self.wait_standoff
+                if self.holds.get(a) != j or self._waits.get(a) != wait:
+                    self.holds[a], self._waits[a] = j, wait
+                    changed[a] = self.task(j, wait)
         return changed

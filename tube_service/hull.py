@@ -34,6 +34,9 @@ class AgentTask:
 
     lane: float  # signed lateral offset of the agent's lane from the centreline (m)
     exit_slot: np.ndarray  # (3,) the agent's final goal, past/at the tube end
+    # Hold at this arc length, short of the slot, until told otherwise (tube_service.exits: a
+    # row is entered only once the rows beyond it are full). None: go to the slot.
+    wait_s: float | None = None
 
     def __post_init__(self) -> None:
         slot = np.asarray(self.exit_slot, dtype=float).reshape(-1)
@@ -59,9 +62,11 @@ def subgoal_point(tube: Tube, s_goal: float, task: AgentTask, cfg: HullConfig) -
 
 
 def exit_s(tube: Tube, task: AgentTask) -> float:
-    """Arc length of the agent's exit slot: sub-goals go no further (an agent aiming past its
-    slot overshoots it into the rows beyond, which the agents still to arrive must cross)."""
-    return min(tube.project(task.exit_slot[:2]), tube.length)
+    """Arc length of the agent's exit slot, or of where it is to wait: sub-goals go no further
+    (an agent aiming past its slot overshoots it into the rows beyond, which the agents still
+    to arrive must cross)."""
+    s = min(tube.project(task.exit_slot[:2]), tube.length)
+    return s if task.wait_s is None else min(s, task.wait_s)
 
 
 # --- geometry helpers -------------------------------------------------------------------------
@@ -401,7 +406,7 @@ def build_hull(
             s_end = block[0]
             s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
     s_exit = exit_s(tube, task)
-    is_final = s_goal >= s_exit - 1e-9 and s_end >= s_exit
+    is_final = task.wait_s is None and s_goal >= s_exit - 1e-9 and s_end >= s_exit
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
 
     centre = p_xy if np.linalg.norm(p_xy - anchor) < 0.5 * cfg.r_fov else anchor
