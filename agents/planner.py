@@ -40,6 +40,7 @@ from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.geometry import HullConstraint
 
 INF = np.inf
+STALE_STEPS = 1.5  # a neighbour's APT older than this many steps is stale (synchronous: 1)
 
 
 @dataclass(frozen=True)
@@ -592,11 +593,22 @@ class Planner:
             fallback_normals(self.agent_id, ids[sel]),
             directions,
         )
+        # Rows of a neighbour whose plan is stale or who does not cooperate are scaled up, which
+        # multiplies their price in the slack QP (the hard QP is unchanged): such a neighbour
+        # may not be where, or avoid us as, we assume, so its separation must give way last.
+        age = t - np.array([valid[s].t0 for s in sel])
+        stale = ~coop[sel] | (age > STALE_STEPS * self.h)
+        C = C * np.where(stale, cfg.stale_collision_price, 1.0)[:, None, None]
+        rhs = rhs * np.where(stale, cfg.stale_collision_price, 1.0)[:, None]
         t_rows, _, t_axis, t_coef = lay.coll_t
         n_act = sel.size
         start = lay.coll_start
         lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
-        low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff
+        low = (
+            rhs
+            - np.einsum("skd,kd->sk", C, P0)
+            + self.backoff * np.where(stale, cfg.stale_collision_price, 1.0)[:, None]
+        )
         low[:, 1:] += cfg.collision_buffer
         first = np.maximum(k_risk[sel] - cfg.risk_lead, 0)
         low[np.arange(self.K)[None, :] < first[:, None]] = -INF

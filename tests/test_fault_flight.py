@@ -42,10 +42,18 @@ FAULTS: dict[str, list[str]] = {
     "tube-restarted": ['faults.events=[{at=5.0, process="tube", action="restart", duration=3.0}]'],
 }
 
-# Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults);
-# strict, so a fix shows up as a failure here and the entry must go.
+# Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults):
+# 1-6 cm for a few agent-steps, 0.22 m in the partition; the price of keeping stale neighbours'
+# separation dearer than the tube (PlannerConfig.stale_collision_price), without which the fault
+# frontier has collisions from 200 ms / 30 % drop on. Strict, so a fix shows up as a failure here
+# and the entry must go.
 TUBE_VIOLATED: set[tuple[str, int]] = {
-    ("partition-halves-3s", 0),
+    ("agent-frozen-2s", 2),
+    ("bursty-drop", 0),
+    ("bursty-drop", 1),
+    ("bursty-drop", 2),
+    ("drop-10", 0),
+    ("latency-200ms", 2),
     ("partition-halves-3s", 1),
 }
 

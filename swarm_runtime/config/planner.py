@@ -84,6 +84,10 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # members up to 0.4 m out of the effective tube (paper-dynamic-12, 8 of 10 seeds violated);
     # with 1 none did and no collision appeared (docs/REPRODUCTION.md).
     collision_slack_factor: float = 1.0
+    # ... except against a neighbour whose APT is stale (older than 1.5 steps) or who does not
+    # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
+    # scaled). With 1 the fault frontier had collisions from 200 ms / 30 % drop on.
+    stale_collision_price: float = 10.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
     constraint_backoff: float = 1e-3
@@ -121,6 +125,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
             (self.slack_weight > 0 and self.collision_slack_factor > 0, "slack weights"),
             (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
+            (self.stale_collision_price >= 1, "stale_collision_price must be >= 1"),
             (self.tube_margin == "eps" or self.tube_margin >= 0, "tube_margin must be >= 0"),
         ]
         for ok, message in checks:
