@@ -503,3 +503,25 @@ def test_tube_rows_are_tightened_by_eps_except_where_step_one_cannot_reach() -> 
     assert out.diag.rung == 1
     assert out.positions[0, 1] <= 0.5 - cfg.constraint_backoff + 1e-7
     assert np.all(out.positions[2:, 1] <= 0.5 - cfg.eps - cfg.constraint_backoff + 1e-7)
+
+
+def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
+    """A neighbour's APT older than 1.5 steps: its collision rows are scaled by
+    stale_collision_price (dearer to violate in the slack QP), the constraint they state is the
+    same, so the hard plan is too."""
+    cfg = PlannerConfig()
+    hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
+    x = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
+    qps, plans = [], []
+    for t0 in (-cfg.h, -3 * cfg.h):  # one step old (fresh), three (stale)
+        planner = Planner(0, cfg)
+        neighbour = hold_apt(1, np.array([0.7, 0.0, 1.0]), cfg, t0=t0)
+        plans.append(planner.step(PlanInput(0.0, x, hull, [neighbour], np.zeros(3))))
+        qps.append(planner.export_qp())
+    (_, _, G1, l1, u1), (_, _, G2, l2, u2) = qps
+    assert G1.shape == G2.shape
+    changed = ~np.all(np.isclose(G1, G2), axis=1)
+    assert changed.any()
+    np.testing.assert_allclose(G2[changed], cfg.stale_collision_price * G1[changed])
+    np.testing.assert_allclose(l2[changed], cfg.stale_collision_price * l1[changed])
+    np.testing.assert_allclose(plans[0].positions, plans[1].positions, atol=1e-6)
