@@ -234,9 +234,9 @@ def test_hw_static_4_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
         f"{reference['tube_violations']} tube violations, {reference['arrived']}/4 arrived)"
     )
     assert m["ended"] == "finished" and m["died"] == {}, m
-    # Separation holds in every run. Zero tube violations and all arrivals in real time are the
-    # scenario's open targets (issue 4): a few cm-deep violations occur in some wall-clock runs,
-    # with or without MAVLink, so they are reported here, not asserted.
+    # Separation holds in every run. Zero tube violations in real time is issue 8's open target:
+    # hw-static-4 had none in the runs of the second session, hw-dynamic-3 up to 1.8 cm in two
+    # runs of three (docs/REPRODUCTION.md), so they are reported here, not asserted.
     assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], f"{m} {note}"
     assert code in (0, 1), f"{m} {note}"
 
@@ -246,7 +246,7 @@ def test_hw_dynamic_3_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
     assert_mavlink_traffic(records(tmp_path, "mvd3"), 3)
     assert m["ended"] == "finished" and m["died"] == {}, m
     assert m["min_obstacle_distance_m"] is not None  # the obstacle moved and was measured
-    assert m["min_obstacle_distance_m"] > 0, m
+    assert m["min_obstacle_distance_m"] > m["r_min_m"] / 2, m  # never touches the vehicle
     assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], m  # see the note above
     assert code in (0, 1), m
 

@@ -518,7 +518,7 @@ def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
         neighbour = hold_apt(1, np.array([0.7, 0.0, 1.0]), cfg, t0=t0)
         plans.append(planner.step(PlanInput(0.0, x, hull, [neighbour], np.zeros(3))))
         qps.append(planner.export_qp())
-    (_, _, G1, l1, u1), (_, _, G2, l2, u2) = qps
+    (_, _, G1, l1, _), (_, _, G2, l2, _) = qps
     assert G1.shape == G2.shape
     changed = ~np.all(np.isclose(G1, G2), axis=1)
     assert changed.any()
