@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+SILENT_STEPS = 5  # planning steps without a plan before an agent counts as silent
+MOVING_MPS = 0.05  # slower than this at the end: stopped
+BOXED_MARGIN_M = 0.1  # a neighbour within r'_min + this of a stopped agent boxes it in
 TUBE_TOLERANCE_M = 1e-3  # a true centre this far outside the effective tube counts as a violation
 
 
@@ -43,6 +46,7 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     fallbacks: dict[str, int]  # rung -> count ("1" hard, "2" slack, "3" braking)
     mean_live_rows: float
     holding: list[int] = []  # agents that did not arrive
+    holding_why: dict[str, str] = {}  # agent id -> why it is holding, as far as the truth says
 
     @property
     def success(self) -> bool:
@@ -87,6 +91,9 @@ class MetricsAccumulator:
     qp_ms: list[float] = field(default_factory=list)
     live_rows: list[int] = field(default_factory=list)
     rungs: dict[str, int] = field(default_factory=lambda: {"1": 0, "2": 0, "3": 0})
+    last_truth: dict[int, np.ndarray] = field(default_factory=dict)
+    plan_steps: int = 0  # record_plans calls so far
+    last_planned: dict[int, int] = field(default_factory=dict)  # agent -> plan_steps of its last
 
     def record_truth(
         self,
@@ -95,6 +102,7 @@ class MetricsAccumulator:
         obstacle_distance: float | None = None,
     ) -> None:
         """One sample of the true state: separation, tube clearance, obstacle distance."""
+        self.last_truth = {i: np.asarray(x, dtype=float) for i, x in truth.items()}
         points = np.array([truth[i][:3] for i in sorted(truth)])
         d = pair_distances(points, self.theta_z)
         if d.size:
@@ -108,6 +116,8 @@ class MetricsAccumulator:
             self.min_obstacle = min(self.min_obstacle, obstacle_distance)
 
     def record_plans(self, first_points: Mapping[int, np.ndarray]) -> None:
+        self.plan_steps += 1
+        self.last_planned.update(dict.fromkeys(first_points, self.plan_steps))
         points = np.array([first_points[i] for i in sorted(first_points)])
         self.d_min_planned = min(self.d_min_planned, pairwise_min(points, self.theta_z))
 
@@ -148,4 +158,28 @@ class MetricsAccumulator:
             fallbacks={k: v for k, v in self.rungs.items() if k != "1"},
             mean_live_rows=float(np.mean(self.live_rows)) if self.live_rows else 0.0,
             holding=sorted(set(self.agent_ids) - set(arrival_times)),
+            holding_why={
+                str(i): self.why_holding(i) for i in set(self.agent_ids) - set(arrival_times)
+            },
         )
+
+    def why_holding(self, i: int) -> str:
+        """What the end of the run says about an agent that did not arrive."""
+        silent = self.plan_steps - self.last_planned.get(i, 0)
+        if silent > SILENT_STEPS:
+            return f"no plan in its last {silent} steps: process down, frozen or cut off"
+        x = self.last_truth.get(i)
+        if x is None:
+            return "no state at the end of the run"
+        speed = float(np.linalg.norm(x[3:6])) if x.size >= 6 else 0.0
+        others = [y[:3] for j, y in self.last_truth.items() if j != i]
+        nearest = (
+            float(pair_distances(np.array([x[:3], *others]), self.theta_z)[: len(others)].min())
+            if others
+            else float("inf")
+        )
+        if speed >= MOVING_MPS:
+            return f"still flying at {speed:.2f} m/s"
+        if nearest < self.r_safe + BOXED_MARGIN_M:
+            return f"stopped, boxed in (nearest neighbour {nearest:.2f} m)"
+        return f"stopped in the open (nearest neighbour {nearest:.2f} m)"

@@ -74,6 +74,9 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     killed = {5} if fault == "agent-killed" else set()
     assert m.arrived == m.agents - len(killed) or m.holding, "holding agents are named"
     assert set(m.holding) >= killed
+    assert set(m.holding_why) == {str(i) for i in m.holding}, "and why"
+    for i in killed:
+        assert m.holding_why[str(i)].startswith("no plan in its last"), m.holding_why
 
 
 def _known(fault: str, seed: int) -> pytest.MarkDecorator | tuple[()]:

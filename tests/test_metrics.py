@@ -35,3 +35,25 @@ def test_accumulator_counts_and_summarises() -> None:
     assert m.arrived == 1 and m.t_finish_s is None and m.holding == [1]
     assert m.s_margin_pct == pytest.approx(100 * (0.1 - 0.4) / 0.4)
     assert not m.success
+
+
+def test_holding_agents_are_named_with_the_reason() -> None:
+    acc = MetricsAccumulator("x", 0, "risk", [0, 1, 2, 3], r_min=0.2, r_safe=0.4, theta_z=2.0)
+    truth = {
+        0: np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]),  # stopped next to 1: boxed in
+        1: np.array([0.42, 0.0, 1.0, 0.0, 0.0, 0.0]),  # silent: it stopped planning
+        2: np.array([5.0, 0.0, 1.0, 0.3, 0.0, 0.0]),  # still flying
+        3: np.array([9.0, 0.0, 1.0, 0.0, 0.0, 0.0]),  # arrived
+    }
+    for step in range(10):
+        acc.record_truth(truth, dict.fromkeys(truth, 0.1))
+        planned = {i: truth[i][:3] for i in (0, 2, 3)}
+        if step < 3:
+            planned[1] = truth[1][:3]
+        acc.record_plans(planned)
+    m = acc.finish({3: 8.0}, t_end=10.0)
+    assert m.holding == [0, 1, 2]
+    assert m.holding_why["0"].startswith("stopped, boxed in")
+    assert m.holding_why["1"].startswith("no plan in its last 7 steps")
+    assert m.holding_why["2"] == "still flying at 0.30 m/s"
+    assert "3" not in m.holding_why

@@ -51,7 +51,7 @@ def metrics_table(m: Metrics, title: str | None = None) -> Table:
         table.add_row(label, _fmt(getattr(m, key), pattern), _fmt(paper.get(key), pattern))
     fallbacks = ", ".join(f"rung {k}: {v}" for k, v in sorted(m.fallbacks.items())) or "none"
     table.add_row("fallbacks", fallbacks, "")
-    if m.holding:
-        table.add_row("not arrived", ", ".join(map(str, m.holding)), "")
+    for i in m.holding:
+        table.add_row(f"not arrived: {i}", m.holding_why.get(str(i), ""), "")
     table.add_row("verdict", "[green]success[/]" if m.success else "[red]failed[/]", "")
     return table
