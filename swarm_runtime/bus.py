@@ -403,6 +403,11 @@ class Bus:
         out = Subscription(sub, key_expr, ring, bell)
         return out
 
+    @property
+    def overflowed(self) -> int:
+        """Samples pushed out of full subscription rings before they were read."""
+        return sum(s.overflowed for s in self._subs)
+
     def wait(self, timeout: float) -> None:
         """Until a subscription of this bus gets a sample, or `timeout` (s). With a channel among
         the subscriptions (they ring no bell) this sleeps at most POLL_MAX_S: the caller polls."""

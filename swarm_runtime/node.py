@@ -294,6 +294,8 @@ def run_node(
         print(f"{name}: {exc}", file=sys.stderr)
         code = EXIT_FAULT
     finally:
+        if lost := bus.overflowed:  # a ring dropped samples unread: say so, never silently
+            print(f"{name}: {lost} samples pushed out of full subscription rings", file=sys.stderr)
         bus.close()
     return code
 

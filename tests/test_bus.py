@@ -208,3 +208,19 @@ def test_child_exits_after_normal_return_without_explicit_close(hub: Bus) -> Non
         assert watch.wait_for(keys.alive("peer-c"), False, 2.0) is not None
     finally:
         _end(proc)
+
+
+def test_a_full_ring_drops_the_oldest_and_counts_it() -> None:
+    with Bus(BusConfig.hub(), "hub") as hub:
+        endpoint = hub.locators()[0]
+        with Bus(BusConfig.member([endpoint]), "sub") as member:
+            sub = member.subscribe("ring/test", capacity=3)
+            pub = hub.publisher("ring/test", block=True)
+            time.sleep(0.3)  # let the subscription reach the router
+            for k in range(5):
+                pub.put(str(k).encode())
+            deadline = time.monotonic() + 5.0
+            while member.overflowed < 2 and time.monotonic() < deadline:
+                member.wait(0.05)
+            assert [data for _key, data in sub.drain()] == [b"2", b"3", b"4"]
+            assert sub.overflowed == member.overflowed == 2
