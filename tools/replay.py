@@ -130,6 +130,9 @@ def bus_config(connect: Sequence[str], listen: Sequence[str]) -> BusConfig:
     return BusConfig.hub(listen or ("tcp/127.0.0.1:0",))
 
 
+OTHER_KEYS_WAIT_S = 1.0  # after the first key has a subscriber, how long the others may take
+
+
 def _has_subscriber(pub: Publisher) -> bool:
     """Whether Zenoh knows a subscriber matching this publisher (bus.Publisher does not expose
     the matching status yet, hence the private attribute)."""
@@ -172,8 +175,20 @@ def replay_on_bus(
             return pub
 
         def wait(key: str) -> None:
-            if wait_s > 0 and not wait_for_subscriber(publisher(key), wait_s):
+            # Every key's publisher now, not at its first message: a publisher declared just
+            # before a put may not know its subscribers yet, and Zenoh then sends nothing (seen:
+            # 77 of 119 messages arrived in a loaded test run).
+            keys = [rewrite_key(c.key, options.run) for c in reader.info().channels]
+            for k in keys:
+                publisher(k)
+            if wait_s <= 0:
+                return
+            if not wait_for_subscriber(publisher(key), wait_s):
                 print(f"replay: no subscriber after {wait_s:g} s; sending anyway", file=err)
+                return
+            deadline = time.monotonic() + min(wait_s, OTHER_KEYS_WAIT_S)
+            for k in keys:  # those the same subscriber wants learn of it in a moment
+                wait_for_subscriber(publisher(k), max(0.0, deadline - time.monotonic()))
 
         def publish(key: str, data: bytes) -> None:
             publisher(key).put(data)
