@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-SILENT_STEPS = 5  # planning steps without a plan before an agent counts as silent
+SILENT_S = 1.0  # this long without a plan at the end of the run: the agent counts as silent
 MOVING_MPS = 0.05  # slower than this at the end: stopped
 BOXED_MARGIN_M = 0.1  # a neighbour within r'_min + this of a stopped agent boxes it in
 TUBE_TOLERANCE_M = 1e-3  # a true centre this far outside the effective tube counts as a violation
@@ -92,8 +92,8 @@ class MetricsAccumulator:
     live_rows: list[int] = field(default_factory=list)
     rungs: dict[str, int] = field(default_factory=lambda: {"1": 0, "2": 0, "3": 0})
     last_truth: dict[int, np.ndarray] = field(default_factory=dict)
-    plan_steps: int = 0  # record_plans calls so far
-    last_planned: dict[int, int] = field(default_factory=dict)  # agent -> plan_steps of its last
+    last_planned: dict[int, float] = field(default_factory=dict)  # agent -> time of its last plan
+    t_end: float = 0.0  # set by finish
 
     def record_truth(
         self,
@@ -115,9 +115,9 @@ class MetricsAccumulator:
         if obstacle_distance is not None:
             self.min_obstacle = min(self.min_obstacle, obstacle_distance)
 
-    def record_plans(self, first_points: Mapping[int, np.ndarray]) -> None:
-        self.plan_steps += 1
-        self.last_planned.update(dict.fromkeys(first_points, self.plan_steps))
+    def record_plans(self, first_points: Mapping[int, np.ndarray], t: float) -> None:
+        """The first planned point of the agents that planned at time t (s)."""
+        self.last_planned.update(dict.fromkeys(first_points, t))
         points = np.array([first_points[i] for i in sorted(first_points)])
         self.d_min_planned = min(self.d_min_planned, pairwise_min(points, self.theta_z))
 
@@ -128,6 +128,7 @@ class MetricsAccumulator:
         self.rungs[str(rung)] = self.rungs.get(str(rung), 0) + 1
 
     def finish(self, arrival_times: Mapping[int, float], t_end: float) -> Metrics:
+        self.t_end = t_end
         solve = np.array(self.solve_ms) if self.solve_ms else np.zeros(1)
         all_arrived = len(arrival_times) == len(self.agent_ids)
         return Metrics(
@@ -165,9 +166,10 @@ class MetricsAccumulator:
 
     def why_holding(self, i: int) -> str:
         """What the end of the run says about an agent that did not arrive."""
-        silent = self.plan_steps - self.last_planned.get(i, 0)
-        if silent > SILENT_STEPS:
-            return f"no plan in its last {silent} steps: process down, frozen or cut off"
+        silent = self.t_end - self.last_planned.get(i, float("-inf"))
+        if silent > SILENT_S:
+            since = "the whole run" if silent == float("inf") else f"its last {silent:.1f} s"
+            return f"no plan in {since}: process down, frozen or cut off"
         x = self.last_truth.get(i)
         if x is None:
             return "no state at the end of the run"

@@ -76,7 +76,7 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     assert set(m.holding) >= killed
     assert set(m.holding_why) == {str(i) for i in m.holding}, "and why"
     for i in killed:
-        assert m.holding_why[str(i)].startswith("no plan in its last"), m.holding_why
+        assert m.holding_why[str(i)].startswith("no plan in"), m.holding_why
 
 
 def _known(fault: str, seed: int) -> pytest.MarkDecorator | tuple[()]:

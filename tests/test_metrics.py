@@ -50,10 +50,10 @@ def test_holding_agents_are_named_with_the_reason() -> None:
         planned = {i: truth[i][:3] for i in (0, 2, 3)}
         if step < 3:
             planned[1] = truth[1][:3]
-        acc.record_plans(planned)
-    m = acc.finish({3: 8.0}, t_end=10.0)
+        acc.record_plans(planned, t=0.2 * step)
+    m = acc.finish({3: 8.0}, t_end=1.8)
     assert m.holding == [0, 1, 2]
     assert m.holding_why["0"].startswith("stopped, boxed in")
-    assert m.holding_why["1"].startswith("no plan in its last 7 steps")
+    assert m.holding_why["1"].startswith("no plan in its last 1.4 s")
     assert m.holding_why["2"] == "still flying at 0.30 m/s"
     assert "3" not in m.holding_why

@@ -116,7 +116,7 @@ class RunAnalyzer:
             ]
             acc.record_truth(truth, clearances, obstacle_distance(seen, truth, t))
         for t0 in sorted(self.first_points):
-            acc.record_plans(self.first_points[t0])
+            acc.record_plans(self.first_points[t0], t0 * 1e-9)
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         t_end = (
