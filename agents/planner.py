@@ -598,17 +598,13 @@ class Planner:
         # may not be where, or avoid us as, we assume, so its separation must give way last.
         age = t - np.array([valid[s].t0 for s in sel])
         stale = ~coop[sel] | (age > STALE_STEPS * self.h)
-        C = C * np.where(stale, cfg.stale_collision_price, 1.0)[:, None, None]
-        rhs = rhs * np.where(stale, cfg.stale_collision_price, 1.0)[:, None]
+        scale = np.where(stale, cfg.stale_collision_price, 1.0)[:, None]  # (n_act, 1)
+        C, rhs = C * scale[..., None], rhs * scale
         t_rows, _, t_axis, t_coef = lay.coll_t
         n_act = sel.size
         start = lay.coll_start
         lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
-        low = (
-            rhs
-            - np.einsum("skd,kd->sk", C, P0)
-            + self.backoff * np.where(stale, cfg.stale_collision_price, 1.0)[:, None]
-        )
+        low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff * scale
         low[:, 1:] += cfg.collision_buffer
         first = np.maximum(k_risk[sel] - cfg.risk_lead, 0)
         low[np.arange(self.K)[None, :] < first[:, None]] = -INF

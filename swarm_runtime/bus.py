@@ -240,11 +240,10 @@ def poll(
         now = time.monotonic()
         if deadline is not None and now >= deadline:
             return None
-        wait = pause if deadline is None else min(pause, deadline - now)
         if bell is not None:
             bell.wait(max_pause if deadline is None else min(max_pause, deadline - now))
         else:
-            time.sleep(wait)
+            time.sleep(pause if deadline is None else min(pause, deadline - now))
             pause = min(pause * 2.0, max_pause)
 
 

@@ -388,13 +388,8 @@ def hull_to_msg(
         blocked=bool(h.blocked),
         is_final=bool(h.is_final),
         vertices=np.asarray(h.vertices, dtype=float).reshape(-1, 2).tolist(),
-        exit_slot=None if exit_slot is None else _vec3(exit_slot),
+        exit_slot=None if exit_slot is None else vec(exit_slot),  # type: ignore[arg-type]
     )
-
-
-def _vec3(v: np.ndarray) -> tuple[float, float, float]:
-    x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()
-    return (x, y, z)
 
 
 def hull_from_msg(m: HullMsg) -> HullConstraint:

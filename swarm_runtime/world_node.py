@@ -136,6 +136,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     snap = world.snapshot()
     step = 0
     barrier_of = {"tube": tube_barrier, **{a: agent_barrier for a in agents}}
+    hull_keys = [k.hull(i) for i in range(n)]
     while True:
         t_ns = tick_ns(step, h)
         for ev in restarts_due(s.faults.events, snap.t - h, snap.t):
@@ -155,7 +156,6 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
             node.put(tick_key, tick, block=True)
             _wait_barrier(node, alive, barrier, k, t_ns)
         cmd_keys = [k.cmd(int(a.split("-")[1])) for a in agent_barrier.members]
-        hull_keys = [k.hull(i) for i in range(n)]
         deadline = time.monotonic() + STEP_TIMEOUT_S
         while node.inbox.missing(agent_barrier.published, cmd_keys) or node.inbox.missing(
             tube_barrier.published, hull_keys

@@ -93,3 +93,15 @@ def launched(cwd: Path, run: str, *args: str) -> Iterator[Launch]:
             launch.proc.communicate()
         if launch.info:
             children_gone(launch.info)
+
+
+@contextmanager
+def hand_started_agent(cwd: Path, *args: str) -> Iterator[subprocess.Popen[bytes]]:
+    """`swarm agent ARGS` started by hand; on leaving it is gone (killed by pid if need be)."""
+    agent = subprocess.Popen([*SWARM, "agent", *args], cwd=cwd)
+    try:
+        yield agent
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()

@@ -21,7 +21,15 @@ from typing import Any
 
 import numpy as np
 import pytest
-from launching import SWARM, children_gone, finish, launch_info, launched, start
+from launching import (
+    SWARM,
+    children_gone,
+    finish,
+    hand_started_agent,
+    launch_info,
+    launched,
+    start,
+)
 
 from agents.vehicles.frames import ned_to_enu
 from agents.vehicles.mavlink_bridge import mavlink2, open_mavlink2
@@ -197,23 +205,16 @@ def test_an_agent_without_its_vehicle_exits_3_with_a_clear_error(tmp_path: Path)
 def test_an_agent_started_by_hand_flies_its_own_vehicle(tmp_path: Path) -> None:
     """`swarm agent --vehicle-url` joins a MAVLink launch: the launcher spawned vehicle 2 and
     wrote where it listens (launch.json); agent 2, started by hand, connects to it and flies."""
-    agent = None
     args = ("hw-dynamic-3", "--vehicles", "mavlink-sim", "--clock", "wall",
             "--external-agent", "2", "--timeout", "90")  # fmt: skip
-    try:
-        with launched(tmp_path, "mvjoin", *args) as launch:
-            url = launch.info["vehicle_urls"]["2"]
-            agent = subprocess.Popen(
-                [*SWARM, "agent", "--connect", launch.info["endpoints"][0], "--run", "mvjoin",
-                 "--id", "2", "--clock", "wall", "--vehicle-url", url],
-                cwd=tmp_path,
-            )  # fmt: skip
+    with launched(tmp_path, "mvjoin", *args) as launch:
+        url = launch.info["vehicle_urls"]["2"]
+        endpoint = launch.info["endpoints"][0]
+        agent_args = ("--connect", endpoint, "--run", "mvjoin", "--id", "2", "--clock", "wall",
+                      "--vehicle-url", url)  # fmt: skip
+        with hand_started_agent(tmp_path, *agent_args) as agent:
             _code, m = launch.finish(120)
             assert agent.wait(timeout=15) == 0  # it leaves when the launcher does
-    finally:
-        if agent is not None and agent.poll() is None:
-            agent.kill()
-            agent.wait()
     assert m["ended"] == "finished" and m["arrived"] == 3, m
     assert m["collisions"] == 0, m
     assert_mavlink_traffic(records(tmp_path, "mvjoin"), 3)

@@ -10,13 +10,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from launching import SWARM, launched
+from launching import hand_started_agent, launched
 
 from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve
@@ -181,18 +180,10 @@ def test_an_agent_started_by_hand_joins_from_a_second_endpoint(tmp_path: Path) -
     second = free_tcp_endpoint()
     args = ("corridor-swap-2", "--no-record", "--listen", "tcp/127.0.0.1:0", "--listen", second,
             "--external-agent", "1")  # fmt: skip
-    agent = None
-    try:
-        with launched(tmp_path, "join-test", *args) as launch:
-            agent = subprocess.Popen(
-                [*SWARM, "agent", "--connect", second, "--run", "join-test", "--id", "1"],
-                cwd=tmp_path,
-            )
+    with launched(tmp_path, "join-test", *args) as launch:
+        agent_args = ("--connect", second, "--run", "join-test", "--id", "1")
+        with hand_started_agent(tmp_path, *agent_args) as agent:
             _, summary = launch.finish(90)
             assert agent.wait(timeout=15) == 0  # it leaves when the launcher does
-    finally:
-        if agent is not None and agent.poll() is None:
-            agent.kill()
-            agent.wait()
     assert summary["ended"] == "finished"
     assert summary["arrived"] == 2

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from tube_service.hull import AgentTask
+from tube_service.layout import lateral_offset
 from tube_service.tube import Tube
 
 _ROW_TOLERANCE = 0.05  # m of arc length: slots closer than this along the tube share a row
@@ -45,7 +46,7 @@ class ExitAssigner:
         self.tube = tube
         self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())])
         s = self._s = np.array([tube.project(p[:2]) for p in self.slots])
-        self._lateral = np.array([self._offset(p) for p in self.slots])
+        self._lateral = np.array([lateral_offset(tube, p) for p in self.slots])
         # Row index per slot, 0 the deepest: slots sorted by arc length, grouped by tolerance.
         self._row = np.zeros(len(self.slots), dtype=int)
         row, prev = 0, None
@@ -59,10 +60,6 @@ class ExitAssigner:
         self._waits: dict[int, float | None] = {}
         self.holds: dict[int, int] = {}  # agent id -> slot index
         self.parked: set[int] = set()  # agents that reached their slot: it is theirs for good
-
-    def _offset(self, p: np.ndarray) -> float:
-        s = self.tube.project(p[:2])
-        return float(np.dot(p[:2] - self.tube.point_at(s), self.tube.normal_at(s)))
 
     def task(self, j: int, wait_s: float | None = None) -> AgentTask:
         return AgentTask(
