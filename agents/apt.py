@@ -25,6 +25,9 @@ class APT:
     points: np.ndarray  # (K, 3)
     cooperative: bool = True  # False: silent, dead or an obstacle -> the receiver takes it all
     margin: float = 0.0  # extra separation (m) the receiver keeps from this neighbour
+    # (K,) or None: more (m) to keep at each point's time, what the sender's plan gave up of
+    # its half of the receiver's separation (agents.planner.Planner._shortfalls).
+    shortfall: np.ndarray | None = None
 
     def at(self, times: np.ndarray) -> np.ndarray:
         """Positions (n, 3) at the given run times (linear interpolation, ends held)."""
@@ -64,6 +67,18 @@ def evaluate_apts(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:
     return out
 
 
+def shortfalls_at(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:
+    """Every APT's shortfall (0 where it has none) at the given times, by time as `at`: (N, n)."""
+    times = np.asarray(times, dtype=float)
+    out = np.zeros((len(apts), times.shape[0]))
+    for idx, apt in enumerate(apts):
+        if apt.shortfall is not None:
+            values = apt.shortfall[None, :, None]
+            t0, h = np.array([apt.t0]), np.array([apt.h])
+            out[idx] = _interpolate(values, t0, h, times)[0, :, 0]
+    return out
+
+
 def check_apt(apt: object, K_expected: int | None = None) -> str | None:
     """None if the APT can be used, else a short reason; a refused APT is counted, never used."""
     if not isinstance(apt, APT):
@@ -87,4 +102,10 @@ def check_apt(apt: object, K_expected: int | None = None) -> str | None:
         return "time"
     if not math.isfinite(margin) or margin < 0:
         return "margin"
+    shortfall = apt.shortfall
+    if shortfall is not None:
+        if not isinstance(shortfall, np.ndarray) or shortfall.shape != (points.shape[0],):
+            return "shape"
+        if not np.all(np.isfinite(shortfall)) or np.any(shortfall < 0):
+            return "margin"
     return None

@@ -112,8 +112,9 @@ def halfspaces(
     """Half-spaces c' p_i,k >= rhs for every neighbour and step: c (N, K, 3), rhs (N, K).
 
     own (K, 3) and others (N, K, 3) are APT points at the same times; cooperative (N,) bool;
-    margin (N,) extra metres; fallback (N, 3) unit directions used where the APTs coincide (they
-    must be antisymmetric between i and j, e.g. signed by agent id, so the halves still add up).
+    margin (N,) or (N, K) extra metres; fallback (N, 3) unit directions used where the APTs
+    coincide (they must be antisymmetric between i and j, e.g. signed by agent id, so the halves
+    still add up).
     `directions` (N, K, 3), if given, replaces p_bar_i,k - p_bar_j,k as the direction the normal
     is taken along (see held_directions); it must be antisymmetric between i and j too.
     """
@@ -126,7 +127,8 @@ def halfspaces(
     c = n * inv  # n' Theta_r^-1 as a row acting on p
     coop = cooperative[:, None]
     anchor = np.where(coop[..., None], 0.5 * (own[None] + others), others)
-    share = np.where(coop, 0.5 * r_safe, r_safe) + margin[:, None]
+    extra = margin[:, None] if margin.ndim == 1 else margin
+    share = np.where(coop, 0.5 * r_safe, r_safe) + extra
     rhs = np.einsum("nkd,nkd->nk", c, anchor) + share
     return c, rhs
 

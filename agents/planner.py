@@ -13,6 +13,8 @@ bounds): velocity limits, acceleration limits, altitude band (lower, upper), hul
 Ladder: (1) the hard QP; (2) the same QP with penalised slack on every tube and collision row (a
 second problem, also allocated once; see agents.qp.SoftRows); (3) the previous plan shifted by one
 step with a braking tail. A step never raises: any exception lands on rung 3, named in the status.
+Before the ladder, an agent's first step after a (re)start only announces a braking plan (rung 0,
+PlannerConfig.announce_first_step): its neighbours hear where it is before it moves.
 """
 
 from __future__ import annotations
@@ -20,13 +22,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import HalfspaceIntersection
 
-from agents.apt import APT, check_apt, evaluate_apts
+from agents.apt import APT, check_apt, evaluate_apts, shortfalls_at
 from agents.collision import (
     fallback_normals,
     halfspaces,
@@ -59,7 +61,7 @@ class PlanDiagnostics:
     total_ms: float
     status: str  # solver status text (with the reason when a rung was skipped)
     iterations: int
-    rung: int  # 1 hard QP, 2 slack QP, 3 shifted previous plan + braking tail
+    rung: int  # 0 first-step announcement, 1 hard QP, 2 slack QP, 3 shifted plan + braking
     active: tuple[tuple[int, int], ...]  # (neighbour id, k_risk 1-based) of imposed neighbours
     live_rows: int  # constraint rows with a finite bound this step
     rejected_apts: int  # APTs refused by check_apt this step
@@ -74,6 +76,9 @@ class PlanOutput:
     velocities: np.ndarray  # (K, 3)
     inputs: np.ndarray  # (K, 3)
     diag: PlanDiagnostics
+    # Neighbour id -> (K,) how far (m) each planned point falls short of its half of their
+    # separation (slack rung only; sent with the APT, see Planner._shortfalls).
+    shortfalls: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,6 +284,11 @@ class Planner:
         self._alt_hi = slice(lay.r_alt_hi, lay.r_alt_hi + self.K)
         self._hull = slice(lay.r_hull, lay.r_hull + lay.M * self.K)
         self._coll = slice(lay.r_coll, lay.r_coll + lay.N * self.K)
+        # Per imposed collision row block, the neighbour and the factor its rows were scaled
+        # by (stale price): to read a shortfall back in metres, per neighbour.
+        self._coll_scale = np.ones(lay.N * self.K)
+        self._no_ids = np.zeros(0, dtype=np.intp)
+        self._coll_ids = self._no_ids
         self._theta_v = np.array(cfg.theta_v)
         self._theta_u = np.array(cfg.theta_u)
 
@@ -309,6 +319,10 @@ class Planner:
         weight = np.full(rows_all.size, cfg.slack_weight)
         is_coll = np.isin(rows_all, np.arange(self._coll.start, self._coll.stop))
         weight[is_coll] *= cfg.collision_slack_factor
+        # Step-1 separation rows: the step the command flies and the planned distance is
+        # judged at; later steps are planned again before they are flown.
+        first = is_coll & ((rows_all - self._coll.start) % self.K == 0)
+        weight[first] *= cfg.first_step_collision_price
         soft = SoftRows(rows_all, np.concatenate(lower), weight)
         self.slack: QPSolver = make_solver(cfg.solver, P, q, self.A_hard, l1, u1, settings, soft)
 
@@ -328,6 +342,7 @@ class Planner:
         self._last_qp: tuple[np.ndarray, _Bounds] | None = None
         self._filtered = 0  # measurements folded into the estimate since the last reset
         self.counters: dict[str, int] = {
+            "rung0": 0,
             "rung1": 0,
             "rung2": 0,
             "rung3": 0,
@@ -352,6 +367,10 @@ class Planner:
         if not (math.isfinite(t) and np.all(np.isfinite(x0))):
             return self._fallback(t, None, t_start, "non-finite state or time")
         x0 = self._estimate(t, x0)
+        if self._plan_apt is None and self.cfg.announce_first_step:
+            U = self._braking_plan(x0, np.zeros((0, 3))).ravel()
+            note = "first step: announcing a braking plan"
+            return self._output(t, x0, U, 0, note, None, (), 0, 0.0, 0.0, 0, t_start)
         u_prev = np.asarray(inp.u_prev, dtype=float).reshape(3)
         if not np.all(np.isfinite(u_prev)):
             u_prev = self._last_u
@@ -524,6 +543,19 @@ class Planner:
             note = note or "hull: invalid sub-goal, holding"
         return A, b, z_lo, z_hi, g, note
 
+    def _given_up(self, apts: Sequence[APT], t: float) -> np.ndarray:
+        """(N, K): what each neighbour's plan gave up of its half of our separation, at our
+        step times t + h .. t + Kh; kept on top of our half if shortfall_margin is on."""
+        if not self.cfg.shortfall_margin:
+            return np.zeros((len(apts), self.K))
+        given = shortfalls_at(apts, t + self._kh[1:])
+        # Only from a neighbour that planned with our latest plan (one step old: it answers
+        # it). A stale one's rows are priced up already (stale_collision_price); its shortfall
+        # on top would push us out of the tube for a squeeze that may be long over.
+        fresh = np.array([a.cooperative and t - a.t0 <= STALE_STEPS * self.h for a in apts])
+        given[~fresh] = 0.0
+        return given
+
     def _collision_rows(
         self,
         neighbours: Sequence[APT],
@@ -536,6 +568,7 @@ class Planner:
     ):
         """Validate APTs, activate, and write the collision half-spaces of the active set."""
         cfg, lay = self.cfg, self.lay
+        self._coll_ids = self._no_ids
         valid: list[APT] = []
         rejected = 0
         for apt in neighbours:
@@ -550,6 +583,7 @@ class Planner:
         in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
         ids = np.array([a.agent_id for a in valid])
         margin = np.array([float(a.margin) for a in valid])
+        given = self._given_up(valid, t)  # (N, K)
         coop = np.array([bool(a.cooperative) for a in valid])
         others = pts[:, 1:]
         if cfg.activation == "always":
@@ -557,7 +591,10 @@ class Planner:
             active, k_risk = in_range, np.zeros(len(valid), dtype=np.intp)
         else:
             act = risk_activation(
-                own, others, self.r_safe + margin + cfg.activation_margin, cfg.theta_z
+                own,
+                others,
+                self.r_safe + margin + given.max(axis=1) + cfg.activation_margin,
+                cfg.theta_z,
             )
             active, k_risk, d_min = act.active & in_range, act.k_risk, act.min_distance
         sel = np.flatnonzero(active)
@@ -589,7 +626,7 @@ class Planner:
             self.r_safe,
             cfg.theta_z,
             coop[sel],
-            margin[sel],
+            margin[sel, None] + given[sel],
             fallback_normals(self.agent_id, ids[sel]),
             directions,
         )
@@ -605,10 +642,12 @@ class Planner:
         start = lay.coll_start
         lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
         low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff * scale
-        low[:, 1:] += cfg.collision_buffer
+        low[:, 1:] += cfg.collision_buffer * scale  # in metres, as the row is scaled
         first = np.maximum(k_risk[sel] - cfg.risk_lead, 0)
         low[np.arange(self.K)[None, :] < first[:, None]] = -INF
         l[self._coll.start : self._coll.start + n_act * self.K] = low.ravel()
+        self._coll_scale[: n_act * self.K] = np.repeat(scale[:, 0], self.K)
+        self._coll_ids = ids[sel]
         active_ids = tuple((int(ids[s]), int(k_risk[s]) + 1) for s in sel)
         return active_ids, rejected, True
 
@@ -741,8 +780,34 @@ class Planner:
             max_violation=self._violation(U, bounds),
         )
         return PlanOutput(
-            u=u_cmd, apt=apt, positions=positions, velocities=velocities, inputs=inputs, diag=diag
+            u=u_cmd,
+            apt=apt,
+            positions=positions,
+            velocities=velocities,
+            inputs=inputs,
+            diag=diag,
+            shortfalls=self._shortfalls(U, bounds) if rung == 2 else {},
         )
+
+    def _shortfalls(self, U: np.ndarray, bounds: _Bounds | None) -> dict[int, np.ndarray]:
+        """How far (m) each planned point falls short of its half of a neighbour's separation.
+
+        On the slack rung an agent may give up part of its half of a separation; a neighbour
+        that keeps only its own half would then plan closer than r'_min. Sent with the APT, the
+        shortfall makes that neighbour keep as much more at the same times on its next step (a
+        squeeze lasts longer than a step), so the pair's plans add up to r'_min again; bounded
+        by r'_min / 2, where the neighbour keeps it all.
+        """
+        ids = self._coll_ids
+        if bounds is None or not self.cfg.shortfall_margin or ids.size == 0:
+            return {}
+        rows = slice(self._coll.start, self._coll.start + ids.size * self.K)
+        low = bounds.l[rows]
+        with np.errstate(invalid="ignore"):
+            gap = (low - self._A_dense[rows] @ U) / self._coll_scale[: low.size] - self.backoff
+        gap = np.clip(np.where(np.isfinite(low), gap, 0.0), 0.0, 0.5 * self.r_safe)
+        gap = gap.reshape(ids.size, self.K)
+        return {int(j): g for j, g in zip(ids, gap, strict=True) if g.max() > 0}
 
     @staticmethod
     def _live_rows(bounds: _Bounds | None) -> int:

@@ -88,7 +88,9 @@ class AgentRunner:
         d = out.diag
         ages = {j: max(0.0, (t_ns - m.t0_ns) * 1e-6) for j, m in neighbours.items()}
         return AgentOutput(
-            apt=apt_to_msg(self.agent_id, out.apt.points, t_ns, h, t_ns, seq),
+            apt=apt_to_msg(
+                self.agent_id, out.apt.points, t_ns, h, t_ns, seq, shortfalls=out.shortfalls
+            ),
             cmd=Command(
                 stamp_ns=t_ns, seq=seq, agent_id=self.agent_id, u=vec(out.u),  # type: ignore[arg-type]
                 valid_until_ns=t_ns + round(COMMAND_VALID_STEPS * h * 1e9),
@@ -123,14 +125,17 @@ class AgentRunner:
             cached = self._points[j] = (m.seq, apt_points(m))
         r, h = self.robustness, self.config.h
         t0 = m.t0_ns * 1e-9
+        # What its plan gave up of its half of our separation, we keep (Planner._shortfalls).
+        given = m.shortfalls.get(self.agent_id)
+        given_up = None if given is None else np.asarray(given, dtype=float)
         if not r.delay_handling:
             t0 = t_ns * 1e-9 - h
-            return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin)
+            return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin, given_up)
         extra = max(0.0, (t_ns - m.t0_ns) * 1e-9 - h)
         margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
         if m.cooperative and extra + h <= r.silent_after:
-            return APT(m.agent_id, t0, m.h, cached[1], True, margin)
-        return APT(m.agent_id, t0, m.h, self._stopped(cached[1], m.h), False, margin)
+            return APT(m.agent_id, t0, m.h, cached[1], True, margin, given_up)
+        return APT(m.agent_id, t0, m.h, self._stopped(cached[1], m.h), False, margin, given_up)
 
     def _stopped(self, points: np.ndarray, h: float) -> np.ndarray:
         """A silent neighbour's APT as far as it can still be true: its last command expired

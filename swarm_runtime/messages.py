@@ -115,6 +115,14 @@ class AptMsg(Message, frozen=True):
     points: Vec3List
     cooperative: bool = True
     margin: NonNeg = 0.0
+    # Neighbour id -> how far (m) each point of this plan falls short of its half of their
+    # separation (one value per point): the neighbour keeps that much more
+    # (agents.planner.Planner._shortfalls).
+    shortfalls: Annotated[dict[Id, NonNegList], _Max] = {}
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        _shape(all(len(s) == n for s in self.shortfalls.values()), "shortfalls != points")
 
 
 class HullMsg(Message, frozen=True):
@@ -433,6 +441,7 @@ def apt_to_msg(
     seq: int,
     cooperative: bool = True,
     margin: float = 0.0,
+    shortfalls: dict[int, np.ndarray] | None = None,
 ) -> AptMsg:
     """AptMsg from a (K, 3) array of predicted positions."""
     return AptMsg(
@@ -444,4 +453,7 @@ def apt_to_msg(
         points=np.asarray(points, dtype=float).reshape(-1, 3).tolist(),
         cooperative=cooperative,
         margin=float(margin),
+        shortfalls={
+            int(j): np.asarray(s, dtype=float).tolist() for j, s in (shortfalls or {}).items()
+        },
     )

@@ -8,7 +8,7 @@ first point of each agent's new plan (where it commits to be one step later).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 
 import msgspec
@@ -115,13 +115,23 @@ class MetricsAccumulator:
         if obstacle_distance is not None:
             self.min_obstacle = min(self.min_obstacle, obstacle_distance)
 
-    def record_plans(self, first_points: Mapping[int, np.ndarray], t: float) -> None:
-        """The first planned point of the agents that planned at time t (s)."""
+    def record_plans(
+        self,
+        first_points: Mapping[int, np.ndarray],
+        t: float,
+        announced: Collection[int] = (),
+    ) -> None:
+        """The first planned point of the agents that planned at time t (s). `announced`:
+        agents whose step was a first-step announcement (rung 0), their measured position and
+        not a plan made with the neighbours', so not counted in the planned separation."""
         self.last_planned.update(dict.fromkeys(first_points, t))
-        points = np.array([first_points[i] for i in sorted(first_points)])
+        points = np.array([p for i, p in sorted(first_points.items()) if i not in announced])
+        points = points.reshape(-1, 3)
         self.d_min_planned = min(self.d_min_planned, pairwise_min(points, self.theta_z))
 
     def record_solve(self, total_ms: float, qp_ms: float, rung: int, live_rows: int) -> None:
+        if rung == 0:  # a first step's announcement: no QP was solved (PlannerConfig)
+            return
         self.solve_ms.append(total_ms)
         self.qp_ms.append(qp_ms)
         self.live_rows.append(live_rows)

@@ -87,6 +87,21 @@ def test_a_parked_agent_keeps_its_slot_for_good() -> None:
     assert tuple(new[1].exit_slot[:2]) != (9.5, 0.0)
 
 
+def test_an_agent_that_reaches_its_slot_while_told_to_wait_parks_and_is_released() -> None:
+    """paper-static-10, seed 1: an agent given a near-row slot with a wait was already at the
+    slot; it parked there, the wait stayed on its task and pulled it back out for good."""
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    near = exits.step({0: _at(8.95, 0.0)})  # deep row free: the near row waits
+    assert near[0].exit_slot[0] == 9.5 and near[0].wait_s is None
+    ahead = {1: _at(9.3, 0.0), 2: _at(9.3, 0.55), 3: _at(9.3, -0.55)}
+    new = exits.step({0: _at(8.95, 0.0), **ahead})
+    assert tuple(new[0].exit_slot[:2]) == (9.0, 0.0) and new[0].wait_s == 8.5
+    new = exits.step({0: _at(9.0, 0.05), **ahead})  # it is at its slot already
+    assert 0 in exits.parked
+    assert new[0].wait_s is None and tuple(new[0].exit_slot[:2]) == (9.0, 0.0)
+    assert 0 not in exits.step({0: _at(9.0, 0.05), **ahead})  # told once
+
+
 def test_fixed_exits_never_change_and_hulls_name_the_slot() -> None:
     tasks = _rows()
     for mode, moved in (("fixed", False), ("by_arrival", True)):
@@ -148,9 +163,9 @@ def test_subgoals_never_pass_the_agents_slot() -> None:
 
 
 def test_a_reordered_swarm_still_all_arrives() -> None:
-    """paper-dynamic-12, seed 8: the obstacles reorder the swarm; with fixed slots one agent
+    """paper-dynamic-12, seed 3: the obstacles reorder the swarm; with fixed slots one agent
     ends boxed in behind a full row of parked agents, by arrival all twelve park."""
-    s = scenarios.resolve("paper-dynamic-12", ["run.seed=8"])
+    s = scenarios.resolve("paper-dynamic-12", ["run.seed=3"])
     m = simulate(s).metrics
     assert m.arrived == m.agents == 12 and m.collisions == 0 and m.tube_violations == 0
     layout = build_layout(s)

@@ -43,18 +43,14 @@ FAULTS: dict[str, list[str]] = {
 }
 
 # Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults):
-# 1-6 cm for a few agent-steps, 0.22 m in the partition; the price of keeping stale neighbours'
-# separation dearer than the tube (PlannerConfig.stale_collision_price), without which the fault
-# frontier has collisions from 200 ms / 30 % drop on. Strict, so a fix shows up as a failure here
-# and the entry must go.
+# a few agent-steps 2 mm (a frozen neighbour, non-cooperative, pushes agent 5 back against a
+# wall the obstacles move in) and 7 cm (200 ms: every neighbour's APT is stale, its rows priced
+# above the tube's, PlannerConfig.stale_collision_price, without which the fault frontier has
+# collisions from 200 ms / 30 % drop on). Strict, so a fix shows up as a failure here and the
+# entry must go.
 TUBE_VIOLATED: set[tuple[str, int]] = {
-    ("agent-frozen-2s", 2),
-    ("bursty-drop", 0),
-    ("bursty-drop", 1),
-    ("bursty-drop", 2),
-    ("drop-10", 0),
+    ("agent-frozen-2s", 1),
     ("latency-200ms", 2),
-    ("partition-halves-3s", 1),
 }
 
 

@@ -72,7 +72,8 @@ def test_info_json_lists_channels_metadata_and_the_scene(launched: tuple[Path, d
     scene = by_key[f"swarm/{run_id}/scene"]
     assert scene["schema"] == "foxglove.SceneUpdate"
     assert scene["count"] >= summary["t_end_s"] / 0.2  # at least 5 Hz of run time
-    assert by_key[f"swarm/{run_id}/agent/0/apt"]["count"] == summary["solves"] // 2
+    # One APT per step: each solved step's, and the first step's announcement (no solve).
+    assert by_key[f"swarm/{run_id}/agent/0/apt"]["count"] == summary["solves"] // 2 + 1
     table = _swarm("info", str(log))
     assert table.returncode == 0 and "complete" in table.stdout and "scenario" in table.stdout
 

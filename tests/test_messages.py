@@ -54,6 +54,7 @@ SAMPLES: list[Message] = [
         points=[(0.0, 0.0, 1.0), (0.1, 0.0, 1.0)],
         cooperative=False,
         margin=0.05,
+        shortfalls={4: [0.0, 0.03]},
     ),
     HullMsg(
         **COMMON,
@@ -264,8 +265,9 @@ def test_inconsistent_lengths_are_shape() -> None:
 
 def test_oversize_list_and_payload() -> None:
     too_many = [[0.0, 0.0, 1.0]] * (MAX_ARRAY + 1)
-    assert _kind(AptMsg, _raw(APT, points=too_many)) == "oversize"
-    assert decode(AptMsg, _raw(APT, points=too_many[:MAX_ARRAY])).points[0] == (0.0, 0.0, 1.0)
+    assert _kind(AptMsg, _raw(APT, points=too_many, shortfalls={})) == "oversize"
+    fits = _raw(APT, points=too_many[:MAX_ARRAY], shortfalls={})
+    assert decode(AptMsg, fits).points[0] == (0.0, 0.0, 1.0)
     assert _kind(Event, _raw(SAMPLES[10], source="x" * 10_000)) == "oversize"
     huge = b'{"pad":"' + b"x" * MAX_PAYLOAD + b'"}'
     assert _kind(AgentState, huge) == "oversize"
@@ -361,3 +363,16 @@ def test_structs_are_frozen() -> None:
     with pytest.raises(AttributeError):
         STATE.seq = 8  # type: ignore[misc]
     assert isinstance(STATE, msgspec.Struct)
+
+
+def test_apt_shortfalls_have_one_value_per_point() -> None:
+    base = apt_to_msg(2, np.zeros((3, 3)), 0, 0.2, 0, 1, shortfalls={5: np.array([0, 0.1, 0])})
+    assert decode(AptMsg, encode(base)).shortfalls == {5: [0.0, 0.1, 0.0]}
+    raw = json.loads(encode(base))
+    raw["shortfalls"] = {"5": [0.1, 0.1]}  # two values for three points
+    with pytest.raises(DecodeError) as err:
+        decode(AptMsg, json.dumps(raw).encode())
+    assert err.value.kind == "shape"
+    raw["shortfalls"] = {"5": [0.1, -0.1, 0.0]}
+    with pytest.raises(DecodeError):
+        decode(AptMsg, json.dumps(raw).encode())

@@ -57,3 +57,19 @@ def test_holding_agents_are_named_with_the_reason() -> None:
     assert m.holding_why["1"].startswith("no plan in its last 1.4 s")
     assert m.holding_why["2"] == "still flying at 0.30 m/s"
     assert "3" not in m.holding_why
+
+
+def test_announcements_are_neither_solves_nor_plans() -> None:
+    """A first step's announcement (rung 0) is the agent's measured position: it is not timed
+    as a solve, and the planned separation is taken between plans made with the neighbours'."""
+    acc = MetricsAccumulator("x", 0, "risk", [0, 1, 2], r_min=0.2, r_safe=0.4, theta_z=2.0)
+    acc.record_solve(0.01, 0.0, 0, 0)
+    acc.record_solve(1.0, 0.5, 1, 10)
+    close = {0: np.zeros(3), 1: np.array([0.3, 0, 0]), 2: np.array([2.0, 0, 0])}
+    acc.record_plans(close, t=0.0, announced={1})
+    acc.record_plans({0: np.zeros(3)}, t=0.2, announced={1})
+    m = acc.finish({0: 1.0, 1: 1.0, 2: 1.0}, t_end=1.0)
+    assert m.solve_mean_ms == pytest.approx(1.0) and m.fallbacks == {"2": 0, "3": 0}
+    assert m.d_min_planned_m == pytest.approx(2.0)
+    acc.record_plans(close, t=0.4)
+    assert acc.finish({}, t_end=1.0).d_min_planned_m == pytest.approx(0.3)

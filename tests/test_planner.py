@@ -490,7 +490,7 @@ def test_a_first_measurement_off_by_its_noise_is_averaged_out() -> None:
 
 
 def test_tube_rows_are_tightened_by_eps_except_where_step_one_cannot_reach() -> None:
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(announce_first_step=False)  # the first step solves
     planner = Planner(0, cfg)
     hull = box_hull(-3, 3, -0.5, 0.5, [3.0, 0.45, 1.0], z=(0.5, 1.5))  # sub-goal at the wall
     x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -509,7 +509,7 @@ def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
     """A neighbour's APT older than 1.5 steps: its collision rows are scaled by
     stale_collision_price (dearer to violate in the slack QP), the constraint they state is the
     same, so the hard plan is too."""
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(announce_first_step=False)  # the first step solves
     hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
     x = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
     qps, plans = [], []
@@ -525,3 +525,78 @@ def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
     np.testing.assert_allclose(G2[changed], cfg.stale_collision_price * G1[changed])
     np.testing.assert_allclose(l2[changed], cfg.stale_collision_price * l1[changed])
     np.testing.assert_allclose(plans[0].positions, plans[1].positions, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------- start-up
+
+
+def test_the_first_step_announces_a_braking_plan_then_solves() -> None:
+    """No neighbour's APT is known on a first step: the agent publishes where it will be while
+    braking (here, at rest: where it is) and solves from the next step on."""
+    cfg = PlannerConfig(time_budget_ms=math.inf)
+    planner = Planner(0, cfg)
+    hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    first = planner.step(PlanInput(0.0, x, hull, [], np.zeros(3)))
+    assert first.diag.rung == 0 and planner.counters["rung0"] == 1
+    np.testing.assert_allclose(first.u, 0.0)
+    np.testing.assert_allclose(first.apt.points, np.tile(x[:3], (cfg.K, 1)), atol=1e-12)
+    second = planner.step(PlanInput(cfg.h, x, hull, [], first.u))
+    assert second.diag.rung == 1 and second.u[0] > 0
+    # Moving when it (re)starts: the announcement brakes within the limits and stops.
+    moving = Planner(1, cfg).step(PlanInput(0.0, np.r_[0, 0, 1, 0.8, 0, 0], hull, [], np.zeros(3)))
+    assert moving.diag.rung == 0 and -cfg.a_max - 1e-9 <= moving.u[0] < 0
+    assert np.linalg.norm(moving.velocities[-1]) < 1e-9
+
+
+# --------------------------------------------------------------------------------- shortfalls
+
+
+def _squeezed(cfg: PlannerConfig, given: np.ndarray | None = None, age_steps: float = 1.0):
+    """Agent 0 against the wall x <= 0.05 with neighbour 1 held at x = 0.2: its half of the
+    separation (x <= 0.1 - 0.2 = -0.1 in the paper's rule) is out of the hull's reach."""
+    hull = box_hull(-0.05, 3.0, -3, 3, [0.0, 0.0, 1.0])
+    neighbour = hold_apt(1, np.array([0.2, 0.0, 1.0]), cfg, t0=-age_steps * cfg.h)
+    if given is not None:
+        neighbour = APT(1, neighbour.t0, cfg.h, neighbour.points, shortfall=given)
+    planner = Planner(0, cfg)
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    return planner, planner.step(PlanInput(0.0, x, hull, [neighbour], np.zeros(3)))
+
+
+def test_a_plan_that_gives_up_part_of_its_half_says_how_much_per_step() -> None:
+    cfg = paper_config(shortfall_margin=True, first_step_collision_price=1.0)
+    _, out = _squeezed(cfg)
+    assert out.diag.rung == 2 and set(out.shortfalls) == {1}
+    got = out.shortfalls[1]
+    assert got.shape == (cfg.K,) and got.max() > 0.01
+    # The same figure from the plan itself: how far each point is from its half-space
+    # x <= (x_bar_0 + 0.2) / 2 - 0.2, with x_bar_0 the own free response (at rest: 0).
+    want = np.clip(out.positions[:, 0] - (0.0 + 0.2) / 2 + 0.2, 0.0, None)
+    np.testing.assert_allclose(got, want, atol=2e-3)
+    assert np.all(got <= cfg.r_safe / 2)
+    roomy = box_hull(-3, 3, -3, 3, [-1, 0, 1])
+    free = Planner(0, cfg).step(PlanInput(0.0, np.r_[-1, 0, 1, 0, 0, 0], roomy, [], np.zeros(3)))
+    assert free.diag.rung == 1 and free.shortfalls == {}
+
+
+def test_a_neighbours_shortfall_is_kept_on_top_of_our_half_if_fresh() -> None:
+    """Rows against a neighbour that gave up s_k at our step times ask s_k more; from a stale
+    APT they do not (its rows are priced up instead), nor with shortfall_margin off."""
+    cfg = PlannerConfig(announce_first_step=False, time_budget_ms=math.inf)
+    given = np.linspace(0.0, 0.14, cfg.K)
+    rows = {}
+    for name, c, g, age in [
+        ("none", cfg, None, 1.0),
+        ("fresh", cfg, given, 1.0),
+        ("stale", cfg, given, 3.0),
+        ("off", msgspec.structs.replace(cfg, shortfall_margin=False), given, 1.0),
+        ("stale-none", cfg, None, 3.0),
+    ]:
+        planner, _ = _squeezed(c, g, age)
+        rows[name] = planner.export_qp()[3][-cfg.K :]  # the neighbour's rows are the last
+    # One step old, point k+1 of its APT is our step k: the shortfall shifts by one.
+    expected = np.r_[given[1:], given[-1]]
+    np.testing.assert_allclose(rows["fresh"] - rows["none"], expected, atol=1e-12)
+    np.testing.assert_allclose(rows["off"], rows["none"])
+    np.testing.assert_allclose(rows["stale"], rows["stale-none"])

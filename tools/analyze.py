@@ -115,8 +115,12 @@ class RunAnalyzer:
                 obstacle_from_msg(m, t) for _, m in sorted(self.obstacles.get(t_ns, {}).items())
             ]
             acc.record_truth(truth, clearances, obstacle_distance(seen, truth, t))
+        announced: dict[int, set[int]] = defaultdict(set)
+        for d in self.diags:
+            if d.rung == 0:
+                announced[d.stamp_ns].add(d.agent_id)
         for t0 in sorted(self.first_points):
-            acc.record_plans(self.first_points[t0], t0 * 1e-9)
+            acc.record_plans(self.first_points[t0], t0 * 1e-9, announced.get(t0, ()))
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         t_end = (

@@ -150,7 +150,10 @@ class SwarmSimulation:
             if isinstance(cmd, Command):
                 self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
         apts = {i: out.apt for i, out in outputs.items()}
-        self.metrics.record_plans({i: np.asarray(m.points[0]) for i, m in apts.items()}, t)
+        announced = {i for i, out in outputs.items() if out.diag.rung == 0}
+        self.metrics.record_plans(
+            {i: np.asarray(m.points[0]) for i, m in apts.items()}, t, announced
+        )
         record = StepRecord(t_ns=t_ns, truth=snap.truth, apts=apts)
         self.k += 1
         self.snapshot = self.world.step(h, t_next=tick_s(self.k, h))

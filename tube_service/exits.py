@@ -69,9 +69,17 @@ class ExitAssigner:
     def step(self, positions: Mapping[int, np.ndarray]) -> dict[int, AgentTask]:
         """The agents whose slot changed this step, with their new task."""
         pos = {a: np.asarray(p, dtype=float)[:3] for a, p in sorted(positions.items())}
+        changed: dict[int, AgentTask] = {}
         for a, j in self.holds.items():
-            if a in pos and np.linalg.norm(pos[a] - self.slots[j]) <= self.park_distance:
+            if a in self.parked or a not in pos:
+                continue
+            if np.linalg.norm(pos[a] - self.slots[j]) <= self.park_distance:
                 self.parked.add(a)
+                # An agent told to wait can reach its slot anyway (it was there before its row
+                # closed): it parks, and a wait left on its task would pull it back out for good.
+                if self._waits.get(a) is not None:
+                    self._waits[a] = None
+                    changed[a] = self.task(j)
         movers = [
             a
             for a, p in pos.items()
@@ -80,13 +88,12 @@ class ExitAssigner:
         taken = {self.holds[a] for a in self.parked}
         free = [j for j in range(len(self.slots)) if j not in taken]
         if not movers or not free:
-            return {}
+            return changed
         # Row by row from the far end, the agents furthest ahead fill the free slots; within
         # a row, the assignment of least total squared distance keeps their lateral order. Only
         # the deepest row with a free slot is open: the others' agents wait short of their row.
         movers.sort(key=lambda a: (-self.tube.project(pos[a][:2]), a))
         rows = sorted({int(self._row[j]) for j in free})
-        changed: dict[int, AgentTask] = {}
         for row in rows:
             if not movers:
                 break

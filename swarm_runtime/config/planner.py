@@ -88,6 +88,19 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
     # scaled). With 1 the fault frontier had collisions from 200 ms / 30 % drop on.
     stale_collision_price: float = 10.0
+    # An agent on the slack rung publishes, as its APT margin, how far its plan falls short of
+    # its halves of the separations; its neighbours keep that much more next step, so a pair's
+    # plans still add up to r'_min when one of them could not keep its half. False: the paper.
+    shortfall_margin: bool = True
+    # An agent's first step after a (re)start publishes a braking plan (a hover, from rest)
+    # instead of solving: it has no neighbour's APT yet, and a plan made without them may close
+    # in on a neighbour it has not heard from (hw-static-4, seed 27: 0.391 m planned on the
+    # first step). False: the paper's start, where every agent knows the others' positions.
+    announce_first_step: bool = True
+    # Step-1 separation rows cost this many times more to violate than the rest: step 1 is
+    # flown before the next plan and the planned separation is judged there; a later step's
+    # shortfall can still be planned away (and is sent to the neighbour, above).
+    first_step_collision_price: float = 10.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
     constraint_backoff: float = 1e-3
@@ -100,8 +113,10 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     altitude_margin_share: float = 0.25  # the band is tightened by at most this share of its height
     # Collision rows from step 2 on keep this much (m) more than r'_min/2: at the next step they
     # are the step-1 rows, which the new, noisy measurement must still be able to satisfy (an
-    # infeasible step 1 sends the step to the slack QP and the planned distance below r'_min).
-    collision_buffer: float = 0.0
+    # infeasible step 1 sends the step to the slack QP and the planned distance below r'_min:
+    # 0.395 m on paper-dynamic-12 seed 8 with 0; none below 0.404 m over 30 seeds of it and of
+    # hw-static-4 with 0.02). 0 is the paper.
+    collision_buffer: float = 0.02
 
     def __post_init__(self) -> None:
         checks = [
@@ -126,6 +141,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             (self.slack_weight > 0 and self.collision_slack_factor > 0, "slack weights"),
             (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
             (self.stale_collision_price >= 1, "stale_collision_price must be >= 1"),
+            (self.first_step_collision_price >= 1, "first_step_collision_price must be >= 1"),
             (self.tube_margin == "eps" or self.tube_margin >= 0, "tube_margin must be >= 0"),
         ]
         for ok, message in checks:
@@ -146,6 +162,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             tube_margin=0.0,
             collision_buffer=0.0,
             state_filter_gain=1.0,
+            shortfall_margin=False,
+            announce_first_step=False,
         )
 
     @property
