@@ -90,10 +90,8 @@ def check_apt(apt: object, K_expected: int | None = None) -> str | None:
         return "shape"
     if not np.issubdtype(points.dtype, np.number):
         return "dtype"
-    if np.isnan(points).any():
-        return "nan"
-    if np.isinf(points).any():
-        return "inf"
+    if not np.isfinite(points).all():  # one pass in the usual case; which kind only if bad
+        return "nan" if np.isnan(points).any() else "inf"
     try:
         t0, h, margin = float(apt.t0), float(apt.h), float(apt.margin)
     except (TypeError, ValueError):

@@ -680,7 +680,8 @@ class Planner:
             statuses.append("hull outside: tube rows softened")
         else:
             t_solve = time.perf_counter()
-            self.hard.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data if a_dirty else None)
+            Ax = self.A_hard.data if a_dirty else None
+            self.hard.update(q=f, l=bounds.l, u=bounds.u, Ax=Ax, A_dense=self._A_dense)
             self.hard.warm_start(warm)
             result = self.hard.solve(self._remaining(t_start, budget))
             solve_ms += (time.perf_counter() - t_solve) * 1e3  # update (refactorisation) included
@@ -731,7 +732,7 @@ class Planner:
 
     def _solve_slack(self, f, bounds: _Bounds, warm: np.ndarray, remaining: float) -> QPResult:
         """Rung 2: the same rows, tube and collision rows relaxed by penalised slack >= 0."""
-        self.slack.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data)
+        self.slack.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data, A_dense=self._A_dense)
         self.slack.warm_start(warm)
         return self.slack.solve(remaining)
 

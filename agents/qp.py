@@ -68,7 +68,10 @@ class QPSolver:
         l: np.ndarray | None = None,
         u: np.ndarray | None = None,
         Ax: np.ndarray | None = None,
+        A_dense: np.ndarray | None = None,
     ) -> None:
+        """New data; Ax the constraint values in the pattern's CSC order. `A_dense`, with Ax:
+        the same matrix dense, if the caller keeps one (a dense backend then skips its scatter)."""
         raise NotImplementedError
 
     def warm_start(self, x: np.ndarray) -> None:
@@ -136,7 +139,7 @@ class OSQPSolver(QPSolver):
             np.concatenate([u, self._u_tail]),
         )
 
-    def update(self, q=None, l=None, u=None, Ax=None) -> None:
+    def update(self, q=None, l=None, u=None, Ax=None, A_dense=None) -> None:
         kwargs: dict[str, np.ndarray] = {}
         aug = self._soft is not None
         if q is not None:
@@ -186,7 +189,14 @@ _DAQP_SOFT = 8  # sense flag: the row may be violated at the price set by soft_w
 
 
 class DAQPSolver(QPSolver):
-    """DAQP (dense). Soft rows use DAQP's own soft constraints: no extra variables."""
+    """DAQP (dense). Soft rows use DAQP's own soft constraints: no extra variables.
+
+    DAQP works on the least-distance form: with H = R'R it keeps M = A R^-1, which it
+    recomputes with a row-by-row triangular solve whenever A changes (0.2 ms for the planner's
+    540 x 45 rows, most of a step's solver time). The problem is handed to it already in the
+    variable z = R U instead (H = I, f_z = R^-T f, A_z = A R^-1 for the rows that changed, by
+    one BLAS product); U = R^-1 z. The rows, their bounds and prices are the same.
+    """
 
     name = "daqp"
 
@@ -197,20 +207,24 @@ class DAQPSolver(QPSolver):
             raise RuntimeError("daqp is not installed")
         P = sp.triu(P_upper).toarray()
         self._H = np.ascontiguousarray(P + np.triu(P, 1).T)
+        R = np.linalg.cholesky(self._H).T  # H = R'R, R upper triangular
+        self._R_inv = np.ascontiguousarray(np.linalg.inv(R))
         # Scatter map from the CSC data order into the dense matrix, fixed with the pattern.
         A = sp.csc_matrix(A)
         cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
         self._flat = A.indices.astype(np.intp) * A.shape[1] + cols
         self._A = np.ascontiguousarray(A.toarray())
+        self._A_z = self._A @ self._R_inv
+        self._A_last = self._A.copy()  # the A that _A_z was last computed from
         self._sense = np.zeros(A.shape[0], dtype=np.int32)
         self._model = daqp.Model()
         self._model.settings = {"iter_limit": settings.max_iter, "primal_tol": 1e-6}
         if soft is not None:
             self._sense[soft.rows] = _DAQP_SOFT
         self._setup_flag = self._model.setup(
-            self._H,
-            np.asarray(q, float),
-            self._A,
+            np.eye(self._H.shape[0]),
+            self._R_inv.T @ np.asarray(q, float),
+            self._A_z,
             np.asarray(u, float),
             np.asarray(l, float),
             self._sense.copy(),
@@ -225,12 +239,22 @@ class DAQPSolver(QPSolver):
         self._time_limit = 0.0
         self._bad_update = self._setup_flag < 0
 
-    def update(self, q=None, l=None, u=None, Ax=None) -> None:
+    def update(self, q=None, l=None, u=None, Ax=None, A_dense=None) -> None:
         A = None
         if Ax is not None:
-            self._A.ravel()[self._flat] = Ax
-            A = self._A
-        flag = self._model.update(f=q, A=A, bupper=u, blower=l)
+            if A_dense is None:
+                self._A.ravel()[self._flat] = Ax
+                A_dense = self._A
+            # Only the rows that changed (a step changes the active neighbours' rows, and the
+            # hull's when a new one came): a third of the product, or less.
+            changed = np.flatnonzero((A_dense != self._A_last).any(axis=1))
+            if changed.size:
+                rows = A_dense[changed]
+                self._A_last[changed] = rows
+                self._A_z[changed] = rows @ self._R_inv
+            A = self._A_z
+        f = None if q is None else self._R_inv.T @ q
+        flag = self._model.update(f=f, A=A, bupper=u, blower=l)
         # A refused update leaves stale data behind: remember it so solve() reports a failure.
         self._bad_update = self._bad_update or flag < 0
 
@@ -260,7 +284,7 @@ class DAQPSolver(QPSolver):
                 self._model.update(sense=self._sense.copy())
         ms = (time.perf_counter() - t0) * 1e3
         return QPResult(
-            x=np.array(x) if ok else None,
+            x=self._R_inv @ x if ok else None,
             ok=ok,
             status=_DAQP_STATUS.get(int(flag), f"exitflag {flag}"),
             iterations=iters,

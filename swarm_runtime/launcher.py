@@ -28,6 +28,7 @@ from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
+from swarm_runtime.threads import child_environment
 
 STOP_GRACE_S = 5.0
 # Without these the run cannot go on; an agent, the tube service or the recorder that dies is
@@ -313,7 +314,7 @@ class Launcher:
             logs.mkdir(parents=True, exist_ok=True)
             stderr = open(logs / f"{spec.name}.log", "wb")  # noqa: SIM115
             self._log_files.append(stderr)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = child_environment(dict(os.environ, PYTHONUNBUFFERED="1"))
         self.children[spec.name] = subprocess.Popen(  # spawned (posix_spawn/vfork+exec), no fork
             spec.argv, env=env, stdin=subprocess.DEVNULL, stderr=stderr
         )

@@ -45,6 +45,7 @@ from swarm_runtime.messages import (
     Rejections,
     encode,
 )
+from swarm_runtime.threads import single_threaded_blas
 
 log = logging.getLogger("swarm.node")
 
@@ -272,6 +273,7 @@ def run_node(
 ) -> int:
     """Open the bus, declare liveliness, run `body`, close everything on every exit path."""
     exit_on_signals()
+    single_threaded_blas()
     keys = Keys(args.run)
     config = BusConfig.member(args.connect, lease_ms=args.lease_ms)
     try:

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from swarm_runtime.config import scenario as scenarios
+from swarm_runtime.threads import single_threaded_blas
 
 app = typer.Typer(
     name="swarm",
@@ -306,6 +307,7 @@ __import__("tools.log_commands").log_commands.register(app)  # info, replay, ana
 
 
 def main() -> None:
+    single_threaded_blas()
     app()
 
 

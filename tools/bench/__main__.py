@@ -13,6 +13,7 @@ import pkgutil
 import sys
 
 import tools.bench as bench_pkg
+from swarm_runtime.threads import single_threaded_blas
 
 
 def available() -> list[str]:
@@ -26,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("name", choices=available())
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args, rest = parser.parse_known_args(argv)
+    single_threaded_blas()  # figures of a single-threaded runtime, whatever the BLAS
     module = importlib.import_module(f"tools.bench.{args.name}")
     result = module.run(as_json=args.json, argv=rest)
     if args.json:
