@@ -235,11 +235,9 @@ def test_hw_static_4_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
         f"{reference['tube_violations']} tube violations, {reference['arrived']}/4 arrived)"
     )
     assert m["ended"] == "finished" and m["died"] == {}, m
-    # Separation holds in every run. Zero tube violations in real time is issue 8's open target:
-    # hw-static-4 had none in the runs of the second session, hw-dynamic-3 up to 1.8 cm in two
-    # runs of three (docs/REPRODUCTION.md), so they are reported here, not asserted.
     assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], f"{m} {note}"
-    assert code in (0, 1), f"{m} {note}"
+    assert m["tube_violations"] == 0 and m["arrived"] == 4, f"{m} {note}"
+    assert code == 0, f"{m} {note}"
 
 
 def test_hw_dynamic_3_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
@@ -248,8 +246,12 @@ def test_hw_dynamic_3_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
     assert m["ended"] == "finished" and m["died"] == {}, m
     assert m["min_obstacle_distance_m"] is not None  # the obstacle moved and was measured
     assert m["min_obstacle_distance_m"] > m["r_min_m"] / 2, m  # never touches the vehicle
-    assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], m  # see the note above
-    assert code in (0, 1), m
+    assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], m
+    # In real time the hull a UAV plans with may be older than in the lockstep: the scenario
+    # refreshes it twice a step (tube.wall_updates_per_step), without which 5 of 10 runs had
+    # 1-6 agent-steps up to 2.1 cm out of the tube next to the intruding vehicle.
+    assert m["tube_violations"] == 0 and m["arrived"] == 3, m
+    assert code == 0, m
 
 
 def test_setpoint_loss_holds_the_vehicle_and_neighbours_keep_clear(tmp_path: Path) -> None:

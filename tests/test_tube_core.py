@@ -70,3 +70,21 @@ def test_stationary_agents_rebuild_on_time_only() -> None:
         for k in range(11)
     ]
     assert [w.get(0) for w in whys if w] == ["init", "time", "time"]
+
+
+def test_walls_are_looked_ahead_by_planning_steps_when_updates_come_faster() -> None:
+    """Under the wall clock the service may update twice a step (wall_updates_per_step): the
+    walls' look-ahead stays `wall_lookahead_steps` planning steps, not as many updates."""
+    nominal, obstacles = paper_dynamic_tube()
+    _, tasks = _agents(nominal, 3)
+    asked: dict[str, list[float]] = {"fast": [], "lockstep": []}
+    for name, planning_step in (("fast", H), ("lockstep", None)):
+        core = TubeServiceCore(nominal, tasks, TubeConfig(), planning_step=planning_step)
+        real = core.elastic.ahead
+        core.elastic.ahead = lambda s, real=real, name=name: asked[name].append(s) or real(s)
+        pos = {i: np.array([*nominal.point_at(1.0 + i), 1.5]) for i in tasks}
+        for k in range(4):
+            core.step(k * H / 2, H / 2, pos, obstacles)
+    lookahead = TubeConfig().hull.wall_lookahead_steps
+    assert set(asked["fast"]) == {lookahead * H}
+    assert set(asked["lockstep"]) == {lookahead * H / 2}

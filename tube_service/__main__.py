@@ -41,8 +41,13 @@ class TubeShell:
         self.node, self.keys = node, node.keys
         self.agents = sorted(layout.tasks)
         self.obstacle_ids = sorted(o.id for o in args.scenario.obstacles)
-        self.runner = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, args.scenario.tube))
         self.h = args.scenario.planner.h
+        tube = args.scenario.tube
+        # Under the wall clock the service may update more often than agents plan.
+        self.updates = tube.wall_updates_per_step if args.clock == "wall" else 1
+        self.dt = self.h / self.updates
+        core = TubeServiceCore(layout.tube, layout.tasks, tube, planning_step=self.h)
+        self.runner = TubeRunner(core)
 
     def input_keys(self) -> list[str]:
         k = self.keys
@@ -58,7 +63,7 @@ class TubeShell:
         obstacles = [
             m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
         ]
-        out = self.runner.step(t_ns, self.h, states, obstacles)
+        out = self.runner.step(t_ns, self.dt, states, obstacles)
         for i, hull in out.hulls.items():
             self.node.put(k.hull(i), hull, block=True)
         if out.tube_state is not None:
@@ -79,7 +84,7 @@ def run_wall(node: Node, shell: TubeShell) -> int:
     # every hull in one burst per step (about 30 ms of CPU at 12 agents), which otherwise lands
     # on the agents' planning on two cores.
     _lower_priority(WALL_NICE)
-    period = step_ns(shell.h) * 1e-9
+    period = step_ns(shell.h) * 1e-9 / shell.updates
     t0 = time.monotonic()
     n = 0
     while True:

@@ -41,8 +41,17 @@ class TubeUpdate:
 class TubeServiceCore:
     """Elastic tube plus one HullManager per agent."""
 
-    def __init__(self, nominal: Tube, tasks: Mapping[int, AgentTask], cfg: TubeConfig) -> None:
+    def __init__(
+        self,
+        nominal: Tube,
+        tasks: Mapping[int, AgentTask],
+        cfg: TubeConfig,
+        planning_step: float | None = None,
+    ) -> None:
         self.cfg = cfg
+        # The agents' h, if updates come more often than they plan: the walls' look-ahead is
+        # counted in planning steps (None: one update per step, as under the sim clock).
+        self.planning_step = planning_step
         self.elastic = ElasticTube(nominal, cfg.elastic)
         self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in tasks.items()}
         self.exits = (
@@ -136,7 +145,8 @@ class TubeServiceCore:
     ) -> TubeUpdate:
         """Deform the tube for time t and refresh the hulls of the agents that need it."""
         res = self.elastic.step(t, dt, obstacles)
-        hull_tube = self.elastic.ahead(self.cfg.hull.wall_lookahead_steps * dt)
+        ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt)
+        hull_tube = self.elastic.ahead(ahead_s)
         triggers: dict[int, str] = {}
         if self.exits is not None:
             known = {a: p for a, p in agent_positions.items() if a in self.managers}

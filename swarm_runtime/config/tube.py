@@ -87,7 +87,13 @@ class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # An agent measured this close to its slot keeps it (m): more than the world's arrival
     # tolerance (0.15 m, on true positions) plus the measurement noise.
     exit_park_distance: float = 0.3
+    # Under the wall clock the service runs on its own timer, so the hull an agent plans with is
+    # up to this period old (under the sim clock it is always fresh): more updates per planning
+    # step keep hulls at moving walls fresher, for more CPU. hw-dynamic-3 (h = 0.5 s) uses 2.
+    wall_updates_per_step: int = 1
 
     def __post_init__(self) -> None:
         if self.exit_claim_distance < 0 or self.exit_park_distance <= 0:
             raise ValueError("exit_claim_distance must be >= 0 and exit_park_distance > 0")
+        if self.wall_updates_per_step < 1:
+            raise ValueError("wall_updates_per_step must be >= 1")
