@@ -129,6 +129,11 @@ class MetricsAccumulator:
         points = points.reshape(-1, 3)
         self.d_min_planned = min(self.d_min_planned, pairwise_min(points, self.theta_z))
 
+    def record_planned_distance(self, distance: float) -> None:
+        """A planned separation found by another pairing of plans (tools.analyze: across the
+        agents' own planning times under the wall clock)."""
+        self.d_min_planned = min(self.d_min_planned, float(distance))
+
     def record_solve(self, total_ms: float, qp_ms: float, rung: int, live_rows: int) -> None:
         if rung == 0:  # a first step's announcement: no QP was solved (PlannerConfig)
             return

@@ -24,6 +24,7 @@ from swarm_runtime.messages import (
     ObstacleMsg,
     Rejections,
     TubeState,
+    apt_points,
 )
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
 from tools.simulate import obstacle_distance, truth_clearance
@@ -41,6 +42,10 @@ class RunAnalyzer:
     truth: dict[int, dict[int, np.ndarray]] = field(default_factory=lambda: defaultdict(dict))
     first_points: dict[int, dict[int, np.ndarray]] = field(
         default_factory=lambda: defaultdict(dict)
+    )
+    # agent -> its APTs as (t0_ns, h, points): planned separation across planning times
+    apts: dict[int, list[tuple[int, float, np.ndarray]]] = field(
+        default_factory=lambda: defaultdict(list)
     )
     diags: list[Diag] = field(default_factory=list)
     tubes: list[TubeState] = field(default_factory=list)
@@ -74,6 +79,7 @@ class RunAnalyzer:
             self.truth[msg.stamp_ns][msg.agent_id] = np.array([*msg.p, *msg.vel])
         elif isinstance(msg, AptMsg) and msg.points:
             self.first_points[msg.t0_ns][msg.agent_id] = np.asarray(msg.points[0])
+            self.apts[msg.agent_id].append((msg.t0_ns, msg.h, apt_points(msg)))
         elif isinstance(msg, Diag):
             self.diags.append(msg)
         elif isinstance(msg, TubeState):
@@ -121,6 +127,7 @@ class RunAnalyzer:
                 announced[d.stamp_ns].add(d.agent_id)
         for t0 in sorted(self.first_points):
             acc.record_plans(self.first_points[t0], t0 * 1e-9, announced.get(t0, ()))
+        acc.record_planned_distance(self._planned_across_times(announced, cfg.theta_z))
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         t_end = (
@@ -129,6 +136,45 @@ class RunAnalyzer:
             else max(self.truth, default=0) * 1e-9
         )
         return acc.finish(self.arrivals, t_end)
+
+    def _planned_across_times(self, announced: dict[int, set[int]], theta_z: float) -> float:
+        """Smallest distance between an agent's new plan and each neighbour's plan in force
+        when it was made (the neighbour's newest APT from no later), at the plan's first point.
+
+        Under the sim clock every agent plans at the same times, and this is the pairing of
+        `record_plans`; under the wall clock each agent plans on its own phase and no two APTs
+        share a t0, so this is the only pairing there is. Announcements (rung 0) are left out."""
+        series = {}
+        for a, items in self.apts.items():
+            skip = announced.get
+            kept = [
+                e
+                for e in sorted(items, key=lambda e: e[0])
+                if a not in skip(e[0], ()) and np.all(np.isfinite(e[2]))
+            ]
+            if kept and len({e[2].shape for e in kept}) == 1:
+                t0 = np.array([e[0] for e in kept], dtype=np.int64)
+                h = np.array([e[1] for e in kept])
+                series[a] = (t0, h, np.stack([e[2] for e in kept]))
+        inv = np.array([1.0, 1.0, 1.0 / theta_z])
+        best = float("inf")
+        for a, (t0a, ha, pa) in series.items():
+            t_first = t0a * 1e-9 + ha  # the time of each plan's first point
+            for b, (t0b, hb, pb) in series.items():
+                i = np.searchsorted(t0b, t0a, side="right") - 1  # b's newest APT by then
+                ok = i >= 0
+                if b == a or not ok.any():
+                    continue
+                i = i[ok]
+                K = pb.shape[1]
+                s = np.clip((t_first[ok] - t0b[i] * 1e-9) / hb[i] - 1.0, 0.0, K - 1.0)
+                lo = np.minimum(s.astype(np.intp), max(K - 2, 0))
+                frac = (s - lo)[:, None]
+                hi = np.minimum(lo + 1, K - 1)
+                other = pb[i, lo] + frac * (pb[i, hi] - pb[i, lo])
+                d = np.linalg.norm((pa[ok, 0] - other) * inv, axis=1)
+                best = min(best, float(d.min()))
+        return best
 
 
 class _TubeTimeline:
