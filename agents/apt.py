@@ -32,16 +32,16 @@ class APT:
     def at(self, times: np.ndarray) -> np.ndarray:
         """Positions (n, 3) at the given run times (linear interpolation, ends held)."""
         times = np.atleast_1d(np.asarray(times, dtype=float))
-        return _interpolate(self.points[None], np.array([self.t0]), np.array([self.h]), times)[0]
+        return interpolate(self.points[None], np.array([self.t0]), np.array([self.h]), times)[0]
 
 
-def _interpolate(
-    points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.ndarray
-) -> np.ndarray:
-    """Batched `APT.at`: points (N, K, 3), t0 (N,), h (N,), times (n,) -> (N, n, 3)."""
+def interpolate(points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Batched `APT.at`: points (N, K, D), t0 (N,), h (N,), times (n,) shared by all or (N, n)
+    one row per APT -> (N, n, D)."""
     K = points.shape[1]
+    times = times[None, :] if times.ndim == 1 else times
     # Fractional index of each time into points: time t0 + (s + 1) h is points[s].
-    s = (times[None, :] - t0[:, None]) / h[:, None] - 1.0
+    s = (times - t0[:, None]) / h[:, None] - 1.0
     s = np.clip(s, 0.0, K - 1.0)
     i0 = np.minimum(s.astype(np.intp), K - 2) if K > 1 else np.zeros_like(s, dtype=np.intp)
     frac = (s - i0)[..., None]
@@ -63,7 +63,7 @@ def evaluate_apts(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:
         pts = np.stack([apts[i].points for i in idxs])
         t0 = np.array([apts[i].t0 for i in idxs], dtype=float)
         h = np.array([apts[i].h for i in idxs], dtype=float)
-        out[idxs] = _interpolate(pts, t0, h, times)
+        out[idxs] = interpolate(pts, t0, h, times)
     return out
 
 
@@ -75,7 +75,7 @@ def shortfalls_at(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:
         if apt.shortfall is not None:
             values = apt.shortfall[None, :, None]
             t0, h = np.array([apt.t0]), np.array([apt.h])
-            out[idx] = _interpolate(values, t0, h, times)[0, :, 0]
+            out[idx] = interpolate(values, t0, h, times)[0, :, 0]
     return out
 
 

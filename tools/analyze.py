@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.apt import interpolate
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
@@ -166,12 +167,7 @@ class RunAnalyzer:
                 if b == a or not ok.any():
                     continue
                 i = i[ok]
-                K = pb.shape[1]
-                s = np.clip((t_first[ok] - t0b[i] * 1e-9) / hb[i] - 1.0, 0.0, K - 1.0)
-                lo = np.minimum(s.astype(np.intp), max(K - 2, 0))
-                frac = (s - lo)[:, None]
-                hi = np.minimum(lo + 1, K - 1)
-                other = pb[i, lo] + frac * (pb[i, hi] - pb[i, lo])
+                other = interpolate(pb[i], t0b[i] * 1e-9, hb[i], t_first[ok][:, None])[:, 0]
                 d = np.linalg.norm((pa[ok, 0] - other) * inv, axis=1)
                 best = min(best, float(d.min()))
         return best

@@ -88,9 +88,10 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
     # scaled). With 1 the fault frontier had collisions from 200 ms / 30 % drop on.
     stale_collision_price: float = 10.0
-    # An agent on the slack rung publishes, as its APT margin, how far its plan falls short of
-    # its halves of the separations; its neighbours keep that much more next step, so a pair's
-    # plans still add up to r'_min when one of them could not keep its half. False: the paper.
+    # An agent on the slack rung sends with its APT, per neighbour and point, how far its plan
+    # falls short of its half of their separation (AptMsg.shortfalls); that neighbour keeps as
+    # much more at the same times on its next step (if the APT is fresh), so a pair's plans
+    # still add up to r'_min when one of them could not keep its half. False: the paper.
     shortfall_margin: bool = True
     # An agent's first step after a (re)start publishes a braking plan (a hover, from rest)
     # instead of solving: it has no neighbour's APT yet, and a plan made without them may close
