@@ -248,7 +248,7 @@ def test_hw_dynamic_3_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
     assert m["min_obstacle_distance_m"] > m["r_min_m"] / 2, m  # never touches the vehicle
     assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], m
     # In real time the hull a UAV plans with may be older than in the lockstep: the scenario
-    # refreshes it twice a step (tube.wall_updates_per_step), without which 5 of 10 runs had
+    # is refreshed twice a step (tube.wall_updates_per_step), without which 5 of 10 runs had
     # 1-6 agent-steps up to 2.1 cm out of the tube next to the intruding vehicle.
     assert m["tube_violations"] == 0 and m["arrived"] == 3, m
     assert code == 0, m

@@ -88,9 +88,12 @@ class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # tolerance (0.15 m, on true positions) plus the measurement noise.
     exit_park_distance: float = 0.3
     # Under the wall clock the service runs on its own timer, so the hull an agent plans with is
-    # up to this period old (under the sim clock it is always fresh): more updates per planning
-    # step keep hulls at moving walls fresher, for more CPU. hw-dynamic-3 (h = 0.5 s) uses 2.
-    wall_updates_per_step: int = 1
+    # up to one period old (under the sim clock it is always fresh): updates twice per planning
+    # step keep hulls at moving walls fresher, for twice the service's CPU. With 1, 5 of 10
+    # hw-dynamic-3 MAVLink runs left the tube by up to 2.1 cm and 4 of 19 wall-clock
+    # paper-dynamic-12 runs by 2-13 agent-steps; with 2, 0 of 12 and 0 of 8, and the
+    # state-to-command latency the same (docs/BENCHMARKS.md).
+    wall_updates_per_step: int = 2
 
     def __post_init__(self) -> None:
         if self.exit_claim_distance < 0 or self.exit_park_distance <= 0:
