@@ -131,6 +131,7 @@ def bus_config(connect: Sequence[str], listen: Sequence[str]) -> BusConfig:
 
 
 OTHER_KEYS_WAIT_S = 1.0  # after the first key has a subscriber, how long the others may take
+CLOSE_LINGER_S = 0.3  # after the last put, before the session closes
 
 
 def _has_subscriber(pub: Publisher) -> bool:
@@ -193,4 +194,9 @@ def replay_on_bus(
         def publish(key: str, data: bytes) -> None:
             publisher(key).put(data)
 
-        return replay(reader, publish, options, before_first=wait)
+        stats = replay(reader, publish, options, before_first=wait)
+        # At --rate 0 the whole log is put in milliseconds; the session is not promised to send
+        # what is still queued when it closes (a clean-clone CI run received 96 of 119), so it
+        # lingers a moment first, as a socket's SO_LINGER would.
+        time.sleep(CLOSE_LINGER_S)
+        return stats
