@@ -736,10 +736,17 @@ class Planner:
         self.slack.warm_start(warm)
         return self.slack.solve(remaining)
 
-    def _violation(self, U: np.ndarray, bounds: _Bounds | None) -> float:
+    def _row_values(self, U: np.ndarray, bounds: _Bounds | None) -> np.ndarray | None:
+        """A U for the returned plan (None without rows or a finite plan): one product shared
+        by the violation check and the shortfalls."""
         if bounds is None or not np.all(np.isfinite(U)):
+            return None
+        return self._A_dense @ U
+
+    @staticmethod
+    def _violation(r: np.ndarray | None, bounds: _Bounds | None) -> float:
+        if r is None or bounds is None:
             return math.nan
-        r = self._A_dense @ U
         with np.errstate(invalid="ignore"):
             worst = max(float(np.max(bounds.l - r)), float(np.max(r - bounds.u)), 0.0)
         return worst
@@ -767,6 +774,7 @@ class Planner:
         self._plan_vel = velocities
         u_cmd = inputs[0].copy()
         self._last_u = u_cmd
+        r = self._row_values(U, bounds)
         self.counters[f"rung{rung}"] += 1
         diag = PlanDiagnostics(
             assembly_ms=assembly_ms,
@@ -778,7 +786,7 @@ class Planner:
             active=tuple(active),
             live_rows=self._live_rows(bounds),
             rejected_apts=rejected,
-            max_violation=self._violation(U, bounds),
+            max_violation=self._violation(r, bounds),
         )
         return PlanOutput(
             u=u_cmd,
@@ -787,10 +795,10 @@ class Planner:
             velocities=velocities,
             inputs=inputs,
             diag=diag,
-            shortfalls=self._shortfalls(U, bounds) if rung == 2 else {},
+            shortfalls=self._shortfalls(r, bounds) if rung == 2 else {},
         )
 
-    def _shortfalls(self, U: np.ndarray, bounds: _Bounds | None) -> dict[int, np.ndarray]:
+    def _shortfalls(self, r: np.ndarray | None, bounds: _Bounds | None) -> dict[int, np.ndarray]:
         """How far (m) each planned point falls short of its half of a neighbour's separation.
 
         On the slack rung an agent may give up part of its half of a separation; a neighbour
@@ -800,12 +808,12 @@ class Planner:
         by r'_min / 2, where the neighbour keeps it all.
         """
         ids = self._coll_ids
-        if bounds is None or not self.cfg.shortfall_margin or ids.size == 0:
+        if r is None or bounds is None or not self.cfg.shortfall_margin or ids.size == 0:
             return {}
         rows = slice(self._coll.start, self._coll.start + ids.size * self.K)
         low = bounds.l[rows]
         with np.errstate(invalid="ignore"):
-            gap = (low - self._A_dense[rows] @ U) / self._coll_scale[: low.size] - self.backoff
+            gap = (low - r[rows]) / self._coll_scale[: low.size] - self.backoff
         gap = np.clip(np.where(np.isfinite(low), gap, 0.0), 0.0, 0.5 * self.r_safe)
         gap = gap.reshape(ids.size, self.K)
         return {int(j): g for j, g in zip(ids, gap, strict=True) if g.max() > 0}

@@ -14,7 +14,6 @@ import sys
 import time
 from collections.abc import Sequence
 
-from swarm_runtime.clock import step_ns
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, ClockTick, Message, ObstacleMsg
 from swarm_runtime.node import (
@@ -84,7 +83,7 @@ def run_wall(node: Node, shell: TubeShell) -> int:
     # every hull in one burst per step (about 30 ms of CPU at 12 agents), which otherwise lands
     # on the agents' planning on two cores.
     _lower_priority(WALL_NICE)
-    period = step_ns(shell.h) * 1e-9 / shell.updates
+    period = shell.dt  # the update period: h / wall_updates_per_step
     t0 = time.monotonic()
     n = 0
     while True:
