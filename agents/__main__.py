@@ -27,7 +27,7 @@ from agents.runner import AgentOutput, AgentRunner, deterministic
 from agents.vehicles.mavlink_agent import VehicleLink
 from agents.vehicles.mavlink_bridge import MavlinkBridge, MavlinkBridgeError, vehicle_url
 from agents.vehicles.run_clock import RunClock
-from swarm_runtime.clock import step_ns
+from swarm_runtime.clock import PlanningSlots, step_ns
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
 from swarm_runtime.node import (
@@ -87,7 +87,8 @@ class AgentShell:
         return out
 
 
-FRESH_STATE_WAIT_S = 0.05  # wall clock: longest wait for a new measurement before planning
+FRESH_STATE_WAIT_S = 0.05  # own vehicle: longest wait for a new measurement before planning
+WALL_WAIT_S = 0.02  # wall clock: longest sleep between looks at the inbox (signals, launcher)
 
 
 def run_sim(node: Node, shell: AgentShell, events: Sequence[ProcessEvent]) -> int:
@@ -103,40 +104,47 @@ def run_sim(node: Node, shell: AgentShell, events: Sequence[ProcessEvent]) -> in
 
 
 def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
-    """Plan every h on this process's own timer. When the timer fires the agent waits for the
-    next fresh measurement (as a flight stack waits for the next motion-capture frame) and plans
-    from it at once (its stamp is the plan's run time), with the newest hull and neighbour APTs,
-    evaluated by time. A step that ends after the next deadline is a missed deadline; the timer
-    then skips ahead instead of bunching steps."""
-    period = step_ns(h) * 1e-9
+    """Plan once per step, in this agent's slot on the run clock (k h + phase): from the first
+    measurement stamped in the slot, at once (as a flight stack plans on a motion-capture frame;
+    the stamp is the plan's run time), with the newest hull and neighbour APTs, evaluated by time.
+
+    The slots follow the world's stamps, not this process's timer: the launcher's phases (i h / N)
+    then spread the swarm's solves over the step whatever moment each process started at (on
+    timers started at start-up, 6 of 12 agents planned from one frame in one measured run, and
+    their state-to-command latency doubled). No new measurement, no plan: the last command
+    expires and the vehicle brakes; the first measurement after a gap is planned from at once,
+    the next plan is in the slot again. A step that takes longer than the run time to the next
+    slot is a missed deadline."""
+    slots = PlanningSlots(step_ns(h), round(phase * 1e9))
     key = shell.keys.state(shell.id)
     # What start-up allocated (modules, the planner's matrices) is never garbage: kept out of
     # the collector's full passes, which otherwise land on a planning step now and then.
     gc.freeze()
-    next_at = time.monotonic() + phase
+    slot: int | None = None
     while True:
-        while time.monotonic() < next_at:
-            node.pump(timeout=max(0.0, next_at - time.monotonic()))
-        node.pump()
-        seen = node.inbox.last_seq(key) or 0
-        fresh_by = time.monotonic() + FRESH_STATE_WAIT_S
-        while (node.inbox.last_seq(key) or 0) <= seen and time.monotonic() < fresh_by:
-            node.pump(timeout=fresh_by - time.monotonic())
+        node.pump(timeout=WALL_WAIT_S)
         newest = node.inbox.latest(key, now=float("inf"))  # the world's clock as last heard
-        if isinstance(newest, AgentState):
-            shell.step(newest.stamp_ns, None)
-        next_at += period
-        if time.monotonic() > next_at:
+        if not isinstance(newest, AgentState):
+            continue
+        t_ns = newest.stamp_ns
+        slot = slots.first_at_or_after(t_ns) if slot is None else slot
+        if not slots.due(t_ns, slot):
+            continue
+        started = time.monotonic()
+        shell.step(t_ns, None)
+        slot = slots.after(t_ns)
+        if time.monotonic() - started > (slot - t_ns) * 1e-9:
             shell.deadlines_missed += 1
-            next_at = time.monotonic() + period
 
 
 def run_wall_vehicle(
     node: Node, shell: AgentShell, link: VehicleLink, h: float, phase: float
 ) -> int:
     """The wall loop with the agent's own vehicle: poll it between steps (setpoints out,
-    telemetry in, published as our state), and at every step plan from the newest sample; the
-    timer and its missed deadlines work as in `run_wall`. The link is closed on every exit."""
+    telemetry in, published as our state), and every h on this process's timer plan from the
+    newest sample (each vehicle is its own clock source: there is no shared frame to slot into);
+    a step that ends after the next deadline is a missed one and the timer skips ahead instead
+    of bunching steps. The link is closed on every exit."""
     period = step_ns(h) * 1e-9
     next_at = time.monotonic() + phase
     try:

@@ -40,6 +40,42 @@ def tick_s(k: int, h: float) -> float:
     return tick_ns(k, h) * 1e-9
 
 
+SLOT_TOLERANCE_NS = 1_000_000  # a frame stamped this much before a slot still serves it
+
+
+@dataclass(frozen=True)
+class PlanningSlots:
+    """Wall clock: one planning slot per step, at run times k period + phase.
+
+    The slots are on the run clock (the stamps of the world's measurements), not on a process's
+    own timer, so staggered phases stay staggered whatever moment each process started at. A
+    measurement serves the slot it is stamped at or just after (`SLOT_TOLERANCE_NS` absorbs the
+    stamps' rounding)."""
+
+    period_ns: int
+    phase_ns: int = 0
+
+    def __post_init__(self) -> None:
+        if self.period_ns <= 0:
+            raise ValueError("a planning period must be positive")
+        object.__setattr__(self, "phase_ns", self.phase_ns % self.period_ns)
+
+    def _at_or_after(self, t_ns: int) -> int:
+        return t_ns + (self.phase_ns - t_ns) % self.period_ns
+
+    def first_at_or_after(self, t_ns: int) -> int:
+        """The earliest slot a measurement stamped t_ns serves (within the tolerance)."""
+        return self._at_or_after(t_ns - SLOT_TOLERANCE_NS)
+
+    def after(self, t_ns: int) -> int:
+        """The first slot that a measurement stamped t_ns does not serve (a later one will)."""
+        return self._at_or_after(t_ns + SLOT_TOLERANCE_NS + 1)
+
+    @staticmethod
+    def due(t_ns: int, slot_ns: int) -> bool:
+        return t_ns >= slot_ns - SLOT_TOLERANCE_NS
+
+
 @dataclass
 class Inbox:
     """The messages received per key, by sequence number, with a history per key.

@@ -84,6 +84,28 @@ def test_two_sim_clock_launches_are_identical(tmp_path: Path) -> None:
         assert a[key] == b[key], key
 
 
+def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None:
+    """Under the wall clock the launcher staggers agent i by i h / N on the run clock: every
+    plan of agent i is made from a measurement in its slot (the first 50 Hz frame at or after
+    k h + i h / N), whenever its process started, so the swarm's solves spread over the step;
+    the mission succeeds, latency is measured and no deadline is missed."""
+    log = tmp_path / "w.mcap"
+    code, summary, _ = run_launch(tmp_path, "square-swap-4", "--clock", "wall", "--out", str(log))
+    assert code == 0, summary
+    assert summary["arrived"] == 4 and summary["collisions"] == 0
+    assert summary["state_to_cmd"]["n"] > 100
+    assert summary["deadlines_missed"] == 0
+    h_ns, frame_ns = 200_000_000, 20_000_000
+    offsets: dict[int, set[int]] = {}
+    for m in open_log(log).messages(["*/diag"]):
+        d = decode(Diag, m.data)
+        slot = d.agent_id * h_ns // 4
+        offsets.setdefault(d.agent_id, set()).add((d.stamp_ns - slot) % h_ns)
+    assert sorted(offsets) == [0, 1, 2, 3]
+    for i, seen in offsets.items():
+        assert all(o < frame_ns + 1_000_000 or o > h_ns - 1_000_000 for o in seen), (i, seen)
+
+
 def test_timeout_stops_everything(tmp_path: Path) -> None:
     code, summary, _ = run_launch(tmp_path, "paper-dynamic-12", "--timeout", "3", "--no-record")
     assert code == 3

@@ -38,6 +38,7 @@ class LoopResult:
     steps: int
     qps: list[tuple[np.ndarray, ...]]
     qp_ms: list[float]
+    captured: tuple[Planner, PlanInput] | None = None  # agent 0's planner and input at a step
 
 
 def corridor_hull(goal: np.ndarray) -> HullConstraint:
@@ -59,7 +60,9 @@ def scenario(seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return starts, goals
 
 
-def run_loop(cfg: PlannerConfig, steps: int, seed: int, cvxpy_every: int = 0) -> LoopResult:
+def run_loop(
+    cfg: PlannerConfig, steps: int, seed: int, cvxpy_every: int = 0, capture_at: int = -1
+) -> LoopResult:
     starts, goals = scenario(seed)
     n = len(starts)
     planners = [Planner(i, cfg) for i in range(n)]
@@ -68,13 +71,17 @@ def run_loop(cfg: PlannerConfig, steps: int, seed: int, cvxpy_every: int = 0) ->
     apts = [APT(i, -cfg.h, cfg.h, np.tile(s, (cfg.K, 1))) for i, s in enumerate(starts)]
     hulls = [corridor_hull(g) for g in goals]
     times, rungs, qps, qp_ms = [], [], [], []
+    captured = None
     d_min = np.inf
     for step in range(steps):
         t = step * cfg.h
         outs = []
         for i in range(n):
             others = [apts[j] for j in range(n) if j != i]
-            out = planners[i].step(PlanInput(t, x[i], hulls[i], others, u[i]))
+            inp = PlanInput(t, x[i], hulls[i], others, u[i])
+            if step == capture_at and i == 0:
+                captured = (planners[i], inp)
+            out = planners[i].step(inp)
             outs.append(out)
             times.append(out.diag.total_ms)
             rungs.append(out.diag.rung)
@@ -88,7 +95,28 @@ def run_loop(cfg: PlannerConfig, steps: int, seed: int, cvxpy_every: int = 0) ->
         d = scaled_distance(pos[:, None], pos[None], cfg.theta_z) + np.eye(n) * 1e9
         d_min = min(d_min, float(d.min()))
     reached = sum(np.linalg.norm(x[i][:3] - goals[i]) < 0.1 for i in range(n))
-    return LoopResult(np.array(times), np.array(rungs), d_min, int(reached), steps, qps, qp_ms)
+    return LoopResult(
+        np.array(times), np.array(rungs), d_min, int(reached), steps, qps, qp_ms, captured
+    )
+
+
+def after_sleep(planner: Planner, inp: PlanInput, pauses_s: tuple[float, ...]) -> dict[str, float]:
+    """One step's wall time (median of 30, ms) hot and right after sleeping: a process that
+    plans once a step sleeps in between, and on the 2-core VMs a step after any sleep runs
+    at a fraction of its hot speed (caches and predictors lost across the context switch)."""
+    out = {}
+    for pause in (0.0, *pauses_s):
+        times = []
+        for _ in range(30):
+            if pause:
+                time.sleep(pause)
+            t0 = time.perf_counter()
+            planner.step(inp)
+            times.append((time.perf_counter() - t0) * 1e3)
+        out["hot" if pause == 0.0 else f"after_{pause * 1e3:g}ms"] = round(
+            float(np.median(times)), 3
+        )
+    return out
 
 
 def summary(res: LoopResult) -> dict[str, Any]:
@@ -137,7 +165,8 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     for backend in ("daqp", "osqp"):
         cfg = PlannerConfig(solver=backend, activation="risk")
         every = a.cvxpy_every if backend == base.solver else 0
-        per_backend[backend] = run_loop(cfg, a.steps, a.seed, every)
+        capture = 40 if backend == base.solver else -1
+        per_backend[backend] = run_loop(cfg, a.steps, a.seed, every, capture_at=capture)
     default = per_backend[base.solver]
     always = run_loop(PlannerConfig(solver=base.solver, activation="always"), a.steps, a.seed)
     result = summary(default)
@@ -152,6 +181,8 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     result["paper_rules"]["always"] = summary(run_loop(paper_always, a.steps, a.seed))
     for backend, res in per_backend.items():
         result[backend] = summary(res)
+    if default.captured is not None:
+        result["step_after_sleep_ms"] = after_sleep(*default.captured, (0.001, 0.02, 0.2))
     cv = time_cvxpy(default.qps)
     result["cvxpy_samples"] = len(cv)
     result["cvxpy_over_ours_mean"] = round(float(np.mean(cv) / np.mean(default.qp_ms)), 1)
@@ -179,3 +210,7 @@ def _print_table(result: dict[str, Any]) -> None:
         f"always/risk mean: {result['always_over_risk_mean']}   "
         f"cvxpy/ours mean: {result['cvxpy_over_ours_mean']} ({result['cvxpy_samples']} samples)"
     )
+    if "step_after_sleep_ms" in result:
+        console.print(
+            f"one step (median ms), hot and after sleeping: {result['step_after_sleep_ms']}"
+        )
