@@ -27,6 +27,7 @@ from agents.runner import AgentOutput, AgentRunner, deterministic
 from agents.vehicles.mavlink_agent import VehicleLink
 from agents.vehicles.mavlink_bridge import MavlinkBridge, MavlinkBridgeError, vehicle_url
 from agents.vehicles.run_clock import RunClock
+from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import PlanningSlots, step_ns
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
@@ -52,18 +53,42 @@ class AgentShell:
         self.state_timeout_ns = round(s.agent.state_timeout * 1e9)
         self.others = [j for j in range(s.swarm.agents) if j != agent_id]
         self.deadlines_missed = 0
+        self._liveliness: LivelinessWatch | None = None
+        self._seen_alive: set[int] = set()
+
+    def watch_neighbours(self) -> None:
+        """Wall clock: follow the neighbours' liveliness tokens (under the sim clock every
+        tick says who is gone, so that all agents learn of a death at the same step)."""
+        self._liveliness = self.node.bus.watch_liveliness(self.keys.all_alive())
+
+    def gone(self, names: Sequence[str] | None) -> frozenset[int]:
+        """Neighbours known to have left: named by the tick, or seen alive and now not."""
+        if names is not None:
+            return frozenset(j for j in self.others if f"agent-{j}" in names)
+        if self._liveliness is None:
+            return frozenset()
+        self._liveliness.poll()
+        alive = self._liveliness.alive
+        now = {j for j in self.others if self.keys.alive(f"agent-{j}") in alive}
+        self._seen_alive |= now
+        return frozenset(self._seen_alive - now)
 
     def input_keys(self) -> list[str]:
         k = self.keys
         return [k.state(self.id), k.hull(self.id)] + [k.apt(j) for j in self.others]
 
     def step(
-        self, now_ns: int, upto: dict[str, int] | None, state: AgentState | None = None
+        self,
+        now_ns: int,
+        upto: dict[str, int] | None,
+        state: AgentState | None = None,
+        gone: Sequence[str] | None = None,
     ) -> AgentOutput | None:
         """Plan and publish with what may be seen at run time now_ns (announced, delivered);
         None if it cannot: no hull yet, or no fresh measurement of its own state (then the last
         command expires and the vehicle brakes: a braking hold, never flying blind). `state`:
-        the agent's own measurement (MAVLink vehicle) instead of the world's from the inbox."""
+        the agent's own measurement (MAVLink vehicle) instead of the world's from the inbox;
+        `gone`: the tick's list of processes that left (sim clock; else per liveliness)."""
         k, now = self.keys, now_ns * 1e-9
 
         def newest(key: str) -> Message | None:
@@ -76,7 +101,7 @@ class AgentShell:
         if now_ns - state.stamp_ns > self.state_timeout_ns:
             return None
         apts = {j: m for j in self.others if isinstance(m := newest(k.apt(j)), AptMsg)}
-        out = self.runner.step(state.stamp_ns, state, hull, apts)
+        out = self.runner.step(state.stamp_ns, state, hull, apts, self.gone(gone))
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
         rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
@@ -97,7 +122,7 @@ def run_sim(node: Node, shell: AgentShell, events: Sequence[ProcessEvent]) -> in
         node,
         "agents",
         shell.input_keys(),
-        lambda tick: shell.step(tick.t_ns, tick.expect),
+        lambda tick: shell.step(tick.t_ns, tick.expect, gone=tick.gone),
         events,
         rejoin_keys=[k.state(shell.id), k.hull(shell.id)],
     )
@@ -192,6 +217,7 @@ def body_vehicle(node: Node, args: NodeArgs, shell: AgentShell) -> int:
         print(f"agents: bad --vehicle-url {args.extra.vehicle_url!r}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     subscribe_inputs(node, shell.id, own_state=False, clock=True)  # the vehicle gives the state
+    shell.watch_neighbours()
     link = open_vehicle(node, args, shell.id)
     try:
         declare_alive(node)
@@ -210,6 +236,8 @@ def body(node: Node, args: NodeArgs) -> int:
     if args.extra.vehicle_url:
         return body_vehicle(node, args, shell)
     subscribe_inputs(node, i, own_state=True, clock=args.clock == "sim")
+    if args.clock == "wall":
+        shell.watch_neighbours()
     declare_alive(node)
     if args.clock == "sim":
         return run_sim(node, shell, args.scenario.faults.events)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 import msgspec
@@ -69,16 +70,18 @@ class AgentRunner:
         state: AgentState,
         hull: HullMsg,
         neighbours: Mapping[int, AptMsg],
+        gone: AbstractSet[int] = frozenset(),
     ) -> AgentOutput:
-        """Plan step t_ns from the newest state, hull and neighbour APTs (keyed by agent id)."""
+        """Plan step t_ns from the newest state, hull and neighbour APTs (keyed by agent id);
+        `gone`: neighbours whose process is known to have left (liveliness)."""
         x = np.array([*state.p, *state.vel])
         out = self.planner.step(
             PlanInput(
                 t=t_ns * 1e-9,
                 state=x,
                 hull=self._hull(hull),
-                neighbours=[self._apt(j, m, t_ns) for j, m in sorted(neighbours.items())
-                            if j != self.agent_id],
+                neighbours=[self.neighbour_apt(j, m, t_ns, j in gone)
+                            for j, m in sorted(neighbours.items()) if j != self.agent_id],
                 u_prev=self.u_prev,
             )
         )  # fmt: skip
@@ -101,6 +104,7 @@ class AgentRunner:
                 iterations=d.iterations, rung=d.rung, active=list(d.active),
                 live_rows=d.live_rows, rejected_apts=d.rejected_apts,
                 neighbour_ages_ms={j: a for j, a in ages.items() if j != self.agent_id},
+                gone_neighbours=sorted(j for j in gone if j in neighbours),
             ),
             plan=out,
         )  # fmt: skip
@@ -113,13 +117,15 @@ class AgentRunner:
         self._hull_cache = (m.seq, m, hull)
         return hull
 
-    def _apt(self, j: int, m: AptMsg, t_ns: int) -> APT:
+    def neighbour_apt(self, j: int, m: AptMsg, t_ns: int, gone: bool = False) -> APT:
         """The neighbour's APT as this agent will treat it, given its age at t_ns.
 
         One step old is the synchronous case. Older: keep an extra margin that grows with the
-        extra age (it may have deviated from what it announced); silent past `silent_after`: it
-        is non-cooperative and gets the whole separation. Without delay handling (the paper's
-        assumption) every APT is taken as one step old and cooperative."""
+        extra age (it may have deviated from what it announced); silent past `silent_after`, or
+        gone per liveliness (its process died: no need to wait for the silence): it is
+        non-cooperative, gets the whole separation and is held where its vehicle brakes to.
+        Without delay handling (the paper's assumption) every APT is taken as one step old and
+        cooperative."""
         cached = self._points.get(j)
         if cached is None or cached[0] != m.seq:
             cached = self._points[j] = (m.seq, apt_points(m))
@@ -133,7 +139,7 @@ class AgentRunner:
             return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin, given_up)
         extra = max(0.0, (t_ns - m.t0_ns) * 1e-9 - h)
         margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
-        if m.cooperative and extra + h <= r.silent_after:
+        if m.cooperative and extra + h <= r.silent_after and not gone:
             return APT(m.agent_id, t0, m.h, cached[1], True, margin, given_up)
         return APT(m.agent_id, t0, m.h, self._stopped(cached[1], m.h), False, margin, given_up)
 

@@ -51,6 +51,7 @@ Vec3List = Annotated[list[Vec3], _Max]
 FloatList = Annotated[list[Finite], _Max]
 NonNegList = Annotated[list[NonNeg], _Max]
 SeqMap = Annotated[dict[Name, Count], _Max]  # key -> last seq (or count)
+NameList = Annotated[list[Name], _Max]
 
 T = TypeVar("T", bound="Message")
 
@@ -161,6 +162,7 @@ class Diag(Message, frozen=True):
     live_rows: Count = 0
     rejected_apts: Count = 0
     neighbour_ages_ms: Annotated[dict[Id, NonNeg], _Max] = {}
+    gone_neighbours: Annotated[list[Id], _Max] = []  # treated as gone (liveliness), sorted
     rejected_msgs: SeqMap = {}
     deadlines_missed: Count = 0  # wall clock: planning steps that overran the next deadline
 
@@ -194,12 +196,15 @@ class ObstacleMsg(Message, frozen=True):
 
 class ClockTick(Message, frozen=True):
     """Sim-clock tick t of one phase ("tube", then "agents"); `expect` (key -> last seq) lists
-    everything published before it, so a receiver knows when its inbox is complete."""
+    everything published before it, so a receiver knows when its inbox is complete; `gone`
+    (sorted) the run's processes the clock master saw leave per liveliness and not come back,
+    so that every agent learns of a death at the same tick."""
 
     tick: Count
     t_ns: Count
     phase: Name = ""
     expect: SeqMap = {}
+    gone: NameList = []
 
 
 class Ack(Message, frozen=True):

@@ -149,9 +149,10 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
             _drop_dead(alive, barrier, k, node, t_ns)
             barrier.start(step, phase)
             expect = merged(node.published, tube_barrier.published, agent_barrier.published)
+            gone = sorted(set(barrier_of) - tube_barrier.members - agent_barrier.members)
             tick = ClockTick(
                 stamp_ns=t_ns, seq=node.next_seq(tick_key), tick=step, t_ns=t_ns, phase=phase,
-                expect=expect,
+                expect=expect, gone=gone,
             )  # fmt: skip
             node.put(tick_key, tick, block=True)
             _wait_barrier(node, alive, barrier, k, t_ns)

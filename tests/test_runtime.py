@@ -20,7 +20,7 @@ from launching import hand_started_agent, launched
 from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import AptMsg, Diag, decode
+from swarm_runtime.messages import AptMsg, ClockTick, Diag, decode
 from tools.logs import open_log
 from tools.simulate import simulate
 
@@ -153,6 +153,32 @@ def test_a_killed_agent_is_reported_and_the_others_go_on(tmp_path: Path) -> None
         last[d.agent_id] = d.stamp_ns
     assert all(last[i] >= 19.0e9 for i in (0, 1, 3)), last
     assert last[2] < 19.0e9
+    # Every tick after the death names it gone (liveliness, as the world saw it leave), so the
+    # others treat it as non-cooperative at once instead of after `silent_after`.
+    gone = [(t.t_ns, t.gone) for m in open_log(log).messages(["*/clock"])
+            if (t := decode(ClockTick, m.data)).t_ns > last[2] + 0.5e9]  # fmt: skip
+    assert gone and all(names == ["agent-2"] for _, names in gone), gone[:3]
+
+
+def test_under_the_wall_clock_a_killed_agent_is_gone_for_the_others_at_once(tmp_path: Path) -> None:
+    """Liveliness, not the silence deadline: within a step or two of the SIGKILL every other
+    agent plans with the dead one as gone (non-cooperative, held where it brakes to)."""
+    log = tmp_path / "wk.mcap"
+    args = ("square-swap-4", "--clock", "wall", "--out", str(log), "--set", "run.duration=8")
+    with launched(tmp_path, "wall-kill", *args) as launch:
+        _wait_for_ticks(log, 10)
+        os.kill(launch.info["pids"]["agent-2"], signal.SIGKILL)
+        launch.finish(60)
+    diags = [decode(Diag, m.data) for m in open_log(log).messages(["*/diag"])]
+    last_of_2 = max(d.stamp_ns for d in diags if d.agent_id == 2)
+    others = [d for d in diags if d.agent_id != 2 and d.stamp_ns > last_of_2]
+    assert others
+    assert all(2 not in d.gone_neighbours for d in diags if d.stamp_ns <= last_of_2)
+    # silent_after is 0.6 s: everything planned from 0.4 s after the death on names it gone
+    late = [d for d in others if d.stamp_ns > last_of_2 + 0.4e9]
+    assert late and all(d.gone_neighbours == [2] for d in late), [
+        (d.agent_id, d.stamp_ns, d.gone_neighbours) for d in late[:4]
+    ]
 
 
 def _wait_for_ticks(log: Path, n: int, timeout: float = 30.0) -> None:

@@ -208,7 +208,17 @@ class SwarmSimulation:
             for j in self.agents
             if j != i and isinstance(m := inbox.latest(keys.apt(j), now=now), AptMsg)
         }
-        return self.agents[i].step(state.stamp_ns, state, hull, apts)
+        return self.agents[i].step(state.stamp_ns, state, hull, apts, self.gone_at(t_ns))
+
+    def gone_at(self, t_ns: int) -> frozenset[int]:
+        """Agents the clock master's tick names as gone at t_ns: down (killed, or restarting)
+        since the previous tick, as the world sees them leave during that tick's barrier."""
+        events, h, t = self.scenario.faults.events, self.scenario.planner.h, t_ns * 1e-9
+        return frozenset(
+            j
+            for j in self.agents
+            if all(process_state(events, f"agent-{j}", s) == "down" for s in (t - h, t))
+        )
 
     def _record_truth(self, snap: WorldSnapshot) -> None:
         tube = self.current_tube
