@@ -49,7 +49,7 @@ class AgentShell:
         s = args.scenario
         config = deterministic(s.planner) if args.clock == "sim" else s.planner
         self.node, self.keys, self.id = node, node.keys, agent_id
-        self.runner = AgentRunner(agent_id, config, s.agent)
+        self.runner = AgentRunner(agent_id, config, s.agent, range(s.swarm.agents))
         self.state_timeout_ns = round(s.agent.state_timeout * 1e9)
         self.others = [j for j in range(s.swarm.agents) if j != agent_id]
         self.deadlines_missed = 0

@@ -52,6 +52,9 @@ class PlanInput:
     hull: HullConstraint
     neighbours: Sequence[APT]  # latest APTs of neighbours (any age)
     u_prev: np.ndarray  # (3,) input applied over the previous step
+    # Announce a braking plan (rung 0) instead of solving: the agent has not heard from every
+    # neighbour since it (re)started (agents.runner.AgentRunner).
+    hold: bool = False
 
 
 @dataclass(frozen=True)
@@ -367,9 +370,10 @@ class Planner:
         if not (math.isfinite(t) and np.all(np.isfinite(x0))):
             return self._fallback(t, None, t_start, "non-finite state or time")
         x0 = self._estimate(t, x0)
-        if self._plan_apt is None and self.cfg.announce_first_step:
+        if (self._plan_apt is None and self.cfg.announce_first_step) or inp.hold:
             U = self._braking_plan(x0, np.zeros((0, 3))).ravel()
-            note = "first step: announcing a braking plan"
+            note = "waiting for the neighbours' plans" if inp.hold else "first step: announcing"
+            note += ": a braking plan"
             return self._output(t, x0, U, 0, note, None, (), 0, 0.0, 0.0, 0, t_start)
         u_prev = np.asarray(inp.u_prev, dtype=float).reshape(3)
         if not np.all(np.isfinite(u_prev)):

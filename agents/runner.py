@@ -9,7 +9,7 @@ trajectories agree to the bit.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
@@ -53,8 +53,13 @@ class AgentRunner:
     """One agent's planner behind message inputs and outputs, with its own sequence numbers."""
 
     def __init__(
-        self, agent_id: int, config: PlannerConfig, robustness: AgentConfig | None = None
+        self,
+        agent_id: int,
+        config: PlannerConfig,
+        robustness: AgentConfig | None = None,
+        others: Iterable[int] = (),
     ) -> None:
+        """`others`: the run's other agents, whose plans it waits to hear before it moves."""
         self.agent_id = agent_id
         self.config = config
         self.robustness = robustness or AgentConfig()
@@ -63,6 +68,9 @@ class AgentRunner:
         self.steps = 0
         self._hull_cache: tuple[int, HullMsg, object] | None = None
         self._points: dict[int, tuple[int, np.ndarray]] = {}
+        self.others = frozenset(others) - {agent_id}
+        self._started_at: float | None = None  # run time of the first step
+        self._solving = False
 
     def step(
         self,
@@ -75,6 +83,7 @@ class AgentRunner:
         """Plan step t_ns from the newest state, hull and neighbour APTs (keyed by agent id);
         `gone`: neighbours whose process is known to have left (liveliness)."""
         x = np.array([*state.p, *state.vel])
+        hold = self._hold(t_ns * 1e-9, neighbours, gone)
         out = self.planner.step(
             PlanInput(
                 t=t_ns * 1e-9,
@@ -83,6 +92,7 @@ class AgentRunner:
                 neighbours=[self.neighbour_apt(j, m, t_ns, j in gone)
                             for j, m in sorted(neighbours.items()) if j != self.agent_id],
                 u_prev=self.u_prev,
+                hold=hold,
             )
         )  # fmt: skip
         self.u_prev = out.u
@@ -108,6 +118,23 @@ class AgentRunner:
             ),
             plan=out,
         )  # fmt: skip
+
+    def _hold(self, t: float, neighbours: Mapping[int, AptMsg], gone: AbstractSet[int]) -> bool:
+        """Hold (announce a braking plan) until every other agent's plan has been heard, at most
+        `start_wait` s after this agent's first step: a plan made without a neighbour's APT, or
+        on APTs of neighbours that have not heard of it, may close in on them (paper-dynamic-12
+        under 200 ms latency and 10-30 % drop: the fault frontier's only collisions came 1.4-1.6
+        s after the start). Once it solves it never holds again."""
+        r = self.robustness
+        if self._started_at is None:
+            self._started_at = t
+        if self._solving:
+            return False
+        unheard = self.others - set(neighbours) - set(gone)
+        if r.delay_handling and unheard and t - self._started_at < r.start_wait - 1e-9:
+            return True
+        self._solving = True
+        return False
 
     def _hull(self, m: HullMsg) -> object:
         cached = self._hull_cache

@@ -43,14 +43,12 @@ FAULTS: dict[str, list[str]] = {
 }
 
 # Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults):
-# a few agent-steps 2 mm (a frozen neighbour, non-cooperative, pushes agent 5 back against a
-# wall the obstacles move in) and 7 cm (200 ms: every neighbour's APT is stale, its rows priced
-# above the tube's, PlannerConfig.stale_collision_price, without which the fault frontier has
-# collisions from 200 ms / 30 % drop on). Strict, so a fix shows up as a failure here and the
-# entry must go.
+# two agent-steps 2 mm out (a frozen neighbour, non-cooperative, pushes agent 5 back against a
+# wall the obstacles move in). Strict, so a fix shows up as a failure here and the entry must
+# go. (latency-200ms seed 2, 4 agent-steps 7 cm out, went with the start hold: agents move once
+# they have heard every other agent, AgentConfig.start_wait.)
 TUBE_VIOLATED: set[tuple[str, int]] = {
     ("agent-frozen-2s", 1),
-    ("latency-200ms", 2),
 }
 
 

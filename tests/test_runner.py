@@ -7,7 +7,9 @@ import numpy as np
 from agents.runner import AgentRunner
 from swarm_runtime.config.agent import AgentConfig
 from swarm_runtime.config.planner import PlannerConfig
-from swarm_runtime.messages import AptMsg, apt_to_msg
+from swarm_runtime.geometry import HullConstraint
+from swarm_runtime.messages import AgentState, AptMsg, HullMsg, apt_to_msg, hull_to_msg
+from swarm_runtime.world import state_msg
 
 CFG = PlannerConfig()
 H_NS = round(CFG.h * 1e9)
@@ -71,3 +73,41 @@ def test_the_simulation_names_an_agent_gone_from_the_tick_after_it_died() -> Non
     assert at[1.2] == at[1.8] == {2}
     assert at[2.0] == frozenset()  # agent-2 is back, agent-1 dies during this tick
     assert at[2.2] == at[5.0] == {1}
+
+
+def _box_hull(goal: tuple[float, float, float]) -> HullMsg:
+    """A 10 m x 2 m box around the origin, the sub-goal at `goal`."""
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    h = HullConstraint(A=A, b=np.array([5.0, 5.0, 1.0, 1.0]), z_min=0.5, z_max=1.5,
+                       subgoal=np.array(goal))  # fmt: skip
+    return hull_to_msg(h, 0, 0, 1)
+
+
+def _state(t_ns: int) -> AgentState:
+    return state_msg(0, np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), t_ns, t_ns // H_NS + 1)
+
+
+def test_an_agent_holds_until_it_has_heard_every_other_agent() -> None:
+    """It announces braking plans (rung 0) while agent 2 is unheard, and moves once it has
+    heard both neighbours (an APT from each, of any age)."""
+    runner = AgentRunner(0, CFG, AgentConfig(start_wait=1.0), others=[0, 1, 2])
+    hull = _box_hull((4.0, 0.0, 1.0))
+    only_1 = {1: flying_apt(0)}
+    rungs = [runner.step(k * H_NS, _state(k * H_NS), hull, only_1).plan.diag.rung for k in range(3)]
+    assert rungs == [0, 0, 0]
+    both = {1: flying_apt(0), 2: flying_apt(0)}
+    assert runner.step(3 * H_NS, _state(3 * H_NS), hull, both).plan.diag.rung >= 1
+    assert runner.step(4 * H_NS, _state(4 * H_NS), hull, only_1).plan.diag.rung >= 1  # for good
+
+
+def test_the_hold_ends_after_start_wait_or_when_the_unheard_are_gone() -> None:
+    hull = _box_hull((4.0, 0.0, 1.0))
+    waited = AgentRunner(0, CFG, AgentConfig(start_wait=0.4), others=[0, 1])
+    assert [waited.step(k * H_NS, _state(k * H_NS), hull, {}).plan.diag.rung
+            for k in range(3)] == [0, 0, 1]  # fmt: skip
+    dead = AgentRunner(0, CFG, AgentConfig(start_wait=1.0), others=[0, 1])
+    dead.step(0, _state(0), hull, {})
+    assert dead.step(H_NS, _state(H_NS), hull, {}, gone={1}).plan.diag.rung >= 1
+    paper = AgentRunner(0, CFG, AgentConfig(delay_handling=False), others=[0, 1])
+    paper.step(0, _state(0), hull, {})
+    assert paper.step(H_NS, _state(H_NS), hull, {}).plan.diag.rung >= 1

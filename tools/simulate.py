@@ -85,9 +85,8 @@ class SwarmSimulation:
         self.world = world_from_scenario(scenario)
         self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, scenario.tube))
         planner_cfg = deterministic(cfg)
-        self.agents = {
-            i: AgentRunner(i, planner_cfg, scenario.agent) for i in sorted(layout.starts)
-        }
+        ids = sorted(layout.starts)
+        self.agents = {i: AgentRunner(i, planner_cfg, scenario.agent, ids) for i in ids}
         model = None if scenario.faults.empty else FaultModel(scenario.faults, scenario.run.seed)
         names = ["world", "tube", *(f"agent-{i}" for i in self.agents)]
         self.receivers = {n: Receiver(n, self.keys, model) for n in names}
@@ -179,7 +178,7 @@ class SwarmSimulation:
             self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, s.tube))
         else:
             i = int(name.split("-")[1])
-            self.agents[i] = AgentRunner(i, deterministic(s.planner), s.agent)
+            self.agents[i] = AgentRunner(i, deterministic(s.planner), s.agent, self.agents)
 
     def _tube_step(self, t_ns: int) -> TubeOutput:
         inbox, keys, t = self.inboxes["tube"], self.keys, t_ns * 1e-9

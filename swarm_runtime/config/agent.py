@@ -22,6 +22,10 @@ class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     # A neighbour silent this long is non-cooperative: it gets the whole separation, held at the
     # last point of its last APT (it may be dead, frozen or cut off).
     silent_after: float = 0.6  # s: three missed APTs at h = 0.2 s
+    # After a (re)start an agent holds (announces a braking plan) until it has heard every
+    # other agent's plan, for at most this long (s); 0: it plans from its second step on,
+    # heard or not.
+    start_wait: float = 1.0
     # No fresh measurement of our own state for this long: do not plan (the last command expires
     # and the vehicle's failsafe brakes to a hover) rather than fly blind.
     state_timeout: float = 0.5  # s
@@ -31,3 +35,5 @@ class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
             raise ValueError("stale margins must be >= 0")
         if self.silent_after <= 0 or self.state_timeout <= 0:
             raise ValueError("silent_after and state_timeout must be > 0")
+        if not 0 <= self.start_wait <= 60:
+            raise ValueError("start_wait must be in [0, 60] s")

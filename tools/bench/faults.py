@@ -1,4 +1,5 @@
-"""The safety frontier: `python -m tools.bench faults [--json] [--seeds 5] [--plot PNG]`
+"""The safety frontier: `python -m tools.bench faults [--json] [--seeds 5] [--plot PNG]
+[--latencies 0,100,200,300,500] [--drops 0,0.1,0.3,0.5]`
 
 Sweeps the latency (0 to 500 ms, with 20 % jitter) and Bernoulli drop (0 to 50 %) of every
 agent-to-agent APT link on paper-dynamic-12, over several seeds, with the agents' delay handling
@@ -64,19 +65,31 @@ def run(as_json: bool, argv: list[str]) -> dict:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--plot", default=None, help="write the frontier as a PNG here")
+    p.add_argument(
+        "--latencies", default=",".join(map(str, LATENCIES_MS)), help="ms, comma-separated"
+    )
+    p.add_argument("--drops", default=",".join(map(str, DROPS)), help="fractions, comma-separated")
     a = p.parse_args(argv)
+    try:
+        lats = [int(x) for x in a.latencies.split(",")]
+        drops = [float(x) for x in a.drops.split(",")]
+    except ValueError:
+        p.error("--latencies wants whole milliseconds and --drops fractions, comma-separated")
+    if min(lats) < 0 or not all(0.0 <= d < 1.0 for d in drops):
+        p.error("latencies must be >= 0 and drops in [0, 1)")
     jobs = [
         (a.scenario, lat, drop, seed, handling)
         for handling in (True, False)
-        for lat, drop in product(LATENCIES_MS, DROPS)
+        for lat, drop in product(lats, drops)
         for seed in range(a.seeds)
     ]
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=a.workers, mp_context=ctx) as pool:
         runs = list(pool.map(one_run, jobs))
-    result: dict = {"scenario": a.scenario, "seeds": a.seeds, "handled": {}, "synchronous": {}}
+    result: dict = {"scenario": a.scenario, "seeds": a.seeds, "latencies_ms": lats,
+                    "drops": drops, "handled": {}, "synchronous": {}}  # fmt: skip
     for handling, name in ((True, "handled"), (False, "synchronous")):
-        for lat, drop in product(LATENCIES_MS, DROPS):
+        for lat, drop in product(lats, drops):
             cell = [r for r in runs if r["handling"] == handling and r["latency_ms"] == lat
                     and r["drop"] == drop]  # fmt: skip
             result[name][f"{lat}ms/{int(drop * 100)}%"] = _cell(cell)
@@ -91,13 +104,14 @@ def _print(result: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    lats, drops = result["latencies_ms"], result["drops"]
     for name in ("handled", "synchronous"):
         table = Table(title=f"{result['scenario']}: {name} (collisions / d_min / violations / t)")
         table.add_column("latency \\ drop")
-        for drop in DROPS:
+        for drop in drops:
             table.add_column(f"{int(drop * 100)} %")
-        for lat in LATENCIES_MS:
-            cells = [result[name][f"{lat}ms/{int(d * 100)}%"] for d in DROPS]
+        for lat in lats:
+            cells = [result[name][f"{lat}ms/{int(d * 100)}%"] for d in drops]
             table.add_row(
                 f"{lat} ms",
                 *(f"{c['collisions']} / {c['d_min_m']:.3f} / {c['tube_violations']} / "
@@ -113,18 +127,19 @@ def _plot(result: dict, path: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    lats, drops = result["latencies_ms"], result["drops"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, name in zip(axes, ("handled", "synchronous"), strict=True):
         grid = np.array(
-            [[result[name][f"{lat}ms/{int(d * 100)}%"]["d_min_m"] for d in DROPS]
-             for lat in LATENCIES_MS]
+            [[result[name][f"{lat}ms/{int(d * 100)}%"]["d_min_m"] for d in drops]
+             for lat in lats]
         )  # fmt: skip
         im = ax.imshow(grid, origin="lower", cmap="RdYlGn", vmin=0.0, vmax=0.45, aspect="auto")
         for (i, j), v in np.ndenumerate(grid):
-            coll = result[name][f"{LATENCIES_MS[i]}ms/{int(DROPS[j] * 100)}%"]["collisions"]
+            coll = result[name][f"{lats[i]}ms/{int(drops[j] * 100)}%"]["collisions"]
             ax.text(j, i, f"{v:.2f}\n{coll} coll", ha="center", va="center", fontsize=8)
-        ax.set_xticks(range(len(DROPS)), [f"{int(d * 100)} %" for d in DROPS])
-        ax.set_yticks(range(len(LATENCIES_MS)), [f"{lat} ms" for lat in LATENCIES_MS])
+        ax.set_xticks(range(len(drops)), [f"{int(d * 100)} %" for d in drops])
+        ax.set_yticks(range(len(lats)), [f"{lat} ms" for lat in lats])
         ax.set_xlabel("APT drop")
         ax.set_title(
             f"min true distance (m), delay handling {'on' if name == 'handled' else 'off'}"
