@@ -372,8 +372,8 @@ class Planner:
         x0 = self._estimate(t, x0)
         if (self._plan_apt is None and self.cfg.announce_first_step) or inp.hold:
             U = self._braking_plan(x0, np.zeros((0, 3))).ravel()
-            note = "waiting for the neighbours' plans" if inp.hold else "first step: announcing"
-            note += ": a braking plan"
+            note = "waiting for every neighbour's plan" if inp.hold else "first step"
+            note += ": announcing a braking plan"
             return self._output(t, x0, U, 0, note, None, (), 0, 0.0, 0.0, 0, t_start)
         u_prev = np.asarray(inp.u_prev, dtype=float).reshape(3)
         if not np.all(np.isfinite(u_prev)):
