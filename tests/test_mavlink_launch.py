@@ -73,6 +73,22 @@ def records(cwd: Path, run: str) -> list[tuple[str, bytes]]:
     return [(m.key, m.data) for m in open_log(cwd / "runs" / f"{run}.mcap").messages()]
 
 
+def flight_summary(recs: list[tuple[str, bytes]]) -> str:
+    """Per agent, from its diagnostics: when it planned on the slack rung, and any neighbour
+    it treated as gone. Part of a failure's message, so a CI log carries its own diagnosis (the
+    recording goes with the test's folder)."""
+    diags = [decode(Diag, data) for key, data in recs if key.endswith("/diag")]
+    lines = []
+    for i in sorted({d.agent_id for d in diags}):
+        mine = [d for d in diags if d.agent_id == i]
+        slack = [round(d.stamp_ns * 1e-9, 2) for d in mine if d.rung >= 2]
+        gone = sorted({j for d in mine for j in d.gone_neighbours})
+        oldest = max((max(d.neighbour_ages_ms.values(), default=0.0) for d in mine), default=0.0)
+        lines.append(f"agent {i}: {len(mine)} plans, slack rung at {slack[:30]}, gone {gone}, "
+                     f"oldest neighbour APT {oldest:.0f} ms")  # fmt: skip
+    return "; ".join(lines)
+
+
 def events(recs: list[tuple[str, bytes]], kind: str) -> list[Event]:
     out = [decode(Event, data) for key, data in recs if key.endswith("/event")]
     return [e for e in out if e.kind == kind]
@@ -229,10 +245,12 @@ def test_hw_static_4_flies_through_mavlink_vehicles(tmp_path: Path) -> None:
     assert sorted(n for n in info["pids"] if n.startswith("vehicle-")) == [
         f"vehicle-{i}" for i in range(4)
     ]
-    assert_mavlink_traffic(records(tmp_path, "mvs4"), 4)
+    recs = records(tmp_path, "mvs4")
+    assert_mavlink_traffic(recs, 4)
     note = (
         f"(`swarm simulate hw-static-4` itself: {reference['collisions']} collisions, "
-        f"{reference['tube_violations']} tube violations, {reference['arrived']}/4 arrived)"
+        f"{reference['tube_violations']} tube violations, {reference['arrived']}/4 arrived) "
+        f"{flight_summary(recs)}"
     )
     assert m["ended"] == "finished" and m["died"] == {}, m
     assert m["collisions"] == 0 and m["d_min_m"] >= m["r_min_m"], f"{m} {note}"
