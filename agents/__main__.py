@@ -30,6 +30,7 @@ from agents.vehicles.run_clock import RunClock
 from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import PlanningSlots, step_ns
 from swarm_runtime.config.faults import ProcessEvent
+from swarm_runtime.keys import agent_process
 from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
@@ -64,12 +65,12 @@ class AgentShell:
     def gone(self, names: Sequence[str] | None) -> frozenset[int]:
         """Neighbours known to have left: named by the tick, or seen alive and now not."""
         if names is not None:
-            return frozenset(j for j in self.others if f"agent-{j}" in names)
+            return frozenset(j for j in self.others if agent_process(j) in names)
         if self._liveliness is None:
             return frozenset()
         self._liveliness.poll()
         alive = self._liveliness.alive
-        now = {j for j in self.others if self.keys.alive(f"agent-{j}") in alive}
+        now = {j for j in self.others if self.keys.alive(agent_process(j)) in alive}
         self._seen_alive |= now
         return frozenset(self._seen_alive - now)
 

@@ -20,6 +20,11 @@ AGENT_KINDS = ("state", "truth", "cmd", "apt", "hull", "diag")
 """Per-agent keys: swarm/<run>/agent/<i>/<kind>."""
 
 
+def agent_process(i: int) -> str:
+    """The process name of agent i (its liveliness token, ack key and fault links)."""
+    return f"agent-{i}"
+
+
 class ParsedKey(NamedTuple):
     """What a key is: `kind` (an AGENT_KINDS entry, "tube_state", "obstacle", "clock", "ack",
     "event" or "alive") and `id` (agent or obstacle number, process name, or None)."""

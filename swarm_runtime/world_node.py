@@ -27,7 +27,7 @@ from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import Barrier, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.delivery import restarts_due
-from swarm_runtime.keys import Keys
+from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, HullMsg, state_arrays
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
@@ -54,10 +54,6 @@ from swarm_runtime.world import (
 NAME = "world"
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0  # a live member silent this long in one phase is a runtime fault
-
-
-def agent_name(i: int) -> str:
-    return f"agent-{i}"
 
 
 class ExitTarget(Protocol):
@@ -122,7 +118,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     """The lockstep master loop (see swarm_runtime.clock)."""
     s, k = args.scenario, node.keys
     n = s.swarm.agents
-    agents = {agent_name(i) for i in range(n)}
+    agents = {agent_process(i) for i in range(n)}
     tube_barrier, agent_barrier = Barrier({"tube"}), Barrier(set(agents))
     alive = node.bus.watch_liveliness(k.all_alive())
     node.subscribe(k.all_acks(), Ack)
@@ -320,7 +316,7 @@ def run_external(
     node.subscribe(k.all_agents("hull"), HullMsg)
     alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
-    _wait_members(node, alive, {"tube", *map(agent_name, range(n)), *args.extra.wait_for}, k)
+    _wait_members(node, alive, {"tube", *map(agent_process, range(n)), *args.extra.wait_for}, k)
     dt_ns, tick_key = round(1e9 / rate_hz), k.clock()
     t0, step, latency = time.monotonic(), 0, LatencyMeter()
     while True:

@@ -23,7 +23,7 @@ from swarm_runtime.clock import Inbox, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.delivery import Receiver, process_state
 from swarm_runtime.faults import FaultModel
-from swarm_runtime.keys import Keys
+from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
 from swarm_runtime.obstacles import Obstacle
@@ -128,10 +128,11 @@ class SwarmSimulation:
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
             self._send(keys.hull(i), hull, [f"agent-{i}", "world"])
+        gone = self.gone_at(t_ns)
         outputs = {
             i: out
             for i in self.agents
-            if self._up(f"agent-{i}", t) and (out := self._agent_step(i, t_ns)) is not None
+            if self._up(f"agent-{i}", t) and (out := self._agent_step(i, t_ns, gone)) is not None
         }
         for i, out in outputs.items():
             others = [f"agent-{j}" for j in self.agents if j != i]
@@ -194,8 +195,11 @@ class SwarmSimulation:
         ]
         return self.tube.step(t_ns, self.scenario.planner.h, states, obstacles)
 
-    def _agent_step(self, i: int, t_ns: int) -> AgentOutput | None:
-        """As agents.__main__.AgentShell.step: plan with what agent i may see at t_ns."""
+    def _agent_step(
+        self, i: int, t_ns: int, gone: frozenset[int] = frozenset()
+    ) -> AgentOutput | None:
+        """As agents.__main__.AgentShell.step: plan with what agent i may see at t_ns, with the
+        agents the tick names as gone."""
         inbox, keys, now = self.inboxes[f"agent-{i}"], self.keys, t_ns * 1e-9
         state, hull = inbox.latest(keys.state(i), now=now), inbox.latest(keys.hull(i), now=now)
         if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
@@ -207,7 +211,7 @@ class SwarmSimulation:
             for j in self.agents
             if j != i and isinstance(m := inbox.latest(keys.apt(j), now=now), AptMsg)
         }
-        return self.agents[i].step(state.stamp_ns, state, hull, apts, self.gone_at(t_ns))
+        return self.agents[i].step(state.stamp_ns, state, hull, apts, gone)
 
     def gone_at(self, t_ns: int) -> frozenset[int]:
         """Agents the clock master's tick names as gone at t_ns: down (killed, or restarting)
@@ -216,7 +220,7 @@ class SwarmSimulation:
         return frozenset(
             j
             for j in self.agents
-            if all(process_state(events, f"agent-{j}", s) == "down" for s in (t - h, t))
+            if all(process_state(events, agent_process(j), s) == "down" for s in (t - h, t))
         )
 
     def _record_truth(self, snap: WorldSnapshot) -> None:
