@@ -28,6 +28,7 @@ from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
+from swarm_runtime.priority import range_problem, set_normal, set_realtime
 from swarm_runtime.threads import child_environment
 
 STOP_GRACE_S = 5.0
@@ -78,6 +79,10 @@ class LaunchPlan:
     mavlink_url: str = DEFAULT_MAVLINK_URL  # template: {port} = 14540 + i, {id} = i, {sysid}
     vehicle_starts: tuple[tuple[float, float, float], ...] = ()  # mavlink-sim: agent i's start
     vehicle_limits: tuple[float, float] = (1.0, 2.0)  # mavlink-sim: v_max, a_max
+    # Wall clock: the state-to-command path under SCHED_RR (swarm_runtime.priority): the agents
+    # at this priority, the message carriers (router, world, vehicles) one above it, the rest at
+    # normal priority; 0: all normal.
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
         if self.vehicles not in VEHICLE_MODES:
@@ -88,6 +93,10 @@ class LaunchPlan:
             )
         if self.vehicles == "mavlink-sim" and len(self.vehicle_starts) != self.agents:
             raise ValueError("mavlink-sim needs a start position for every agent")
+        if self.rt_priority and self.clock != "wall":
+            raise ValueError("--rt-priority needs --clock wall (a sim-clock run never sleeps)")
+        if self.rt_priority and (problem := range_problem(self.rt_priority, headroom=1)):
+            raise ValueError(problem)
 
     @property
     def mavlink(self) -> bool:
@@ -99,10 +108,21 @@ class LaunchPlan:
             "--clock", self.clock, "--lease-ms", str(self.lease_ms),
         ]  # fmt: skip
 
+    @property
+    def carrier_priority(self) -> int:
+        """The router's, the world's and the vehicles' priority: above the agents', so a message
+        in flight never waits behind a solve (they do little per message; a solve takes ms)."""
+        return self.rt_priority + 1 if self.rt_priority else 0
+
+    def realtime(self, carrier: bool) -> list[str]:
+        """Arguments of a process on the state-to-command path."""
+        priority = self.carrier_priority if carrier else self.rt_priority
+        return ["--rt-priority", str(priority)] if priority else []
+
     def processes(self, endpoint: str) -> list[ProcessSpec]:
         py, common = sys.executable, self.common(endpoint)
         specs: list[ProcessSpec] = []
-        world_extra = list(self.extra_world_args)
+        world_extra = [*self.extra_world_args, *self.realtime(carrier=True)]
         if self.record is not None:
             specs.append(
                 ProcessSpec("recorder", [py, "-m", "swarm_runtime.recorder", *common,
@@ -117,6 +137,7 @@ class LaunchPlan:
             world_extra += ["--vehicles", "external"]
         for i in (i for i in range(self.agents) if i not in self.external_agents):
             extra = ["--vehicle-url", urls[i]] if self.mavlink else []
+            extra += self.realtime(carrier=False)
             if self.clock == "wall" and self.phase_step_s > 0:
                 extra += ["--phase", f"{i * self.phase_step_s:.6f}"]
             specs.append(
@@ -144,6 +165,7 @@ class LaunchPlan:
                 sys.executable, "-m", "tools.mavlink_vehicle", "--url", f"udpin:127.0.0.1:{port}",
                 "--id", str(i + 1), "--start=" + ",".join(repr(float(c)) for c in start),
                 "--v-max", repr(float(v_max)), "--a-max", repr(float(a_max)), "--exit-with-parent",
+                *self.realtime(carrier=True),
             ]  # fmt: skip
             specs.append(ProcessSpec(f"vehicle-{i}", argv, link_url=urls[i]))
         return urls
@@ -255,7 +277,7 @@ class Launcher:
         outcome = LaunchOutcome(reason="start-failed")
         try:
             hub = BusConfig.hub(self.plan.listen, lease_ms=self.plan.lease_ms)
-            with Bus(hub, "launcher") as bus:
+            with self._open_hub(hub) as bus:
                 self.endpoints = bus.locators()
                 self.endpoint = self.endpoints[0]
                 bus.serve(self.keys.scenario(), self.plan.scenario_path.read_bytes())
@@ -273,6 +295,18 @@ class Launcher:
             self.stop_all()
         outcome.wall_s = time.monotonic() - t0
         return outcome
+
+    def _open_hub(self, hub: BusConfig) -> Bus:
+        """The router's threads real-time, this thread (analysis, progress) and the children it
+        spawns normal: the session's threads are created as it opens and inherit the policy of
+        the thread that opens it, so the main thread holds the priority only while it does."""
+        if not self.plan.rt_priority:
+            return Bus(hub, "launcher")
+        set_realtime(self.plan.carrier_priority)
+        try:
+            return Bus(hub, "launcher")
+        finally:
+            set_normal()
 
     # -- processes -------------------------------------------------------------------------------
 

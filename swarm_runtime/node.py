@@ -45,6 +45,7 @@ from swarm_runtime.messages import (
     Rejections,
     encode,
 )
+from swarm_runtime.priority import PriorityError, range_problem, set_realtime
 from swarm_runtime.threads import single_threaded_blas
 
 log = logging.getLogger("swarm.node")
@@ -76,6 +77,7 @@ class NodeArgs:
     clock: str  # "sim" | "wall"
     lease_ms: int | None
     extra: argparse.Namespace
+    rt_priority: int = 0  # wall clock: SCHED_RR at this priority (swarm_runtime.priority); 0 off
 
     @property
     def scenario(self) -> Scenario:
@@ -97,6 +99,12 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("sim", "wall"), default=os.environ.get(ENV_CLOCK, "sim"))
     p.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease")
     p.add_argument("--log-level", default="WARNING")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="wall clock: run under SCHED_RR at this priority (0: normal scheduling)",
+    )
     return p
 
 
@@ -110,6 +118,11 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None)
         problems.append("--run (or SWARM_RUN) is required")
     if not connect:
         problems.append("--connect (or SWARM_CONNECT) is required")
+    if a.rt_priority:
+        if a.clock != "wall":
+            problems.append("--rt-priority needs --clock wall")
+        elif problem := range_problem(a.rt_priority):
+            problems.append(problem)
     if problems:
         parser.exit(EXIT_BAD_INPUT, f"{parser.prog}: error: {'; '.join(problems)}\n")
     text = ""
@@ -128,6 +141,7 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None)
         clock=a.clock,
         lease_ms=a.lease_ms,
         extra=a,
+        rt_priority=a.rt_priority,
     )
 
 
@@ -276,6 +290,12 @@ def run_node(
     single_threaded_blas()
     keys = Keys(args.run)
     config = BusConfig.member(args.connect, lease_ms=args.lease_ms)
+    if args.rt_priority:
+        try:  # before the session opens: its runtime threads inherit the policy
+            set_realtime(args.rt_priority)
+        except PriorityError as exc:
+            print(f"{name}: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     try:
         bus = Bus(config, name)
     except Exception as exc:  # zenoh raises its own error type when no endpoint answers

@@ -21,6 +21,7 @@ from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AptMsg, ClockTick, Diag, decode
+from swarm_runtime.priority import realtime_problem, thread_policies
 from tools.logs import open_log
 from tools.simulate import simulate
 
@@ -104,6 +105,35 @@ def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None
     assert sorted(offsets) == [0, 1, 2, 3]
     for i, seen in offsets.items():
         assert all(o < frame_ns + 1_000_000 or o > h_ns - 1_000_000 for o in seen), (i, seen)
+
+
+def test_rt_priority_runs_the_state_to_command_path_under_sched_rr(tmp_path: Path) -> None:
+    """With --rt-priority the agents (at 10), the world and the launcher's router threads (at
+    11, above the agents) run under SCHED_RR; the tube service and the launcher's own thread
+    stay normal (their work is off the path); the mission flies as without it."""
+    if problem := realtime_problem(10):
+        pytest.skip(problem)
+    args = ("square-swap-4", "--clock", "wall", "--no-record", "--rt-priority", "10")
+    with launched(tmp_path, "rt-test", *args) as launch:
+        path = ["world", *(f"agent-{i}" for i in range(4))]
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:  # each sets its policy once it has started Python
+            if all(os.sched_getscheduler(launch.info["pids"][n]) == os.SCHED_RR for n in path):
+                break
+            time.sleep(0.1)
+        seen = {n: set(thread_policies(pid).values()) for n, pid in launch.info["pids"].items()}
+        levels = {n: os.sched_getparam(launch.info["pids"][n]).sched_priority for n in path}
+        launcher = launch.info["launcher_pid"]
+        launcher_main, launcher_all = os.sched_getscheduler(launcher), thread_policies(launcher)
+        code, summary = launch.finish(120)
+    for name in path:
+        assert seen[name] == {os.SCHED_RR}, (name, seen[name])
+    assert levels == {"world": 11, **{f"agent-{i}": 10 for i in range(4)}}
+    assert seen["tube"] == {os.SCHED_OTHER}
+    assert launcher_main == os.SCHED_OTHER
+    assert os.SCHED_RR in launcher_all.values()  # the router's threads
+    assert code == 0, summary
+    assert summary["arrived"] == 4 and summary["collisions"] == 0
 
 
 def test_timeout_stops_everything(tmp_path: Path) -> None:

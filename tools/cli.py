@@ -74,6 +74,14 @@ LatencyOption = Annotated[
 ]
 JitterOption = Annotated[str | None, typer.Option(help="Uniform jitter added, e.g. 20ms.")]
 DropOption = Annotated[str | None, typer.Option(help="Bernoulli drop probability, e.g. 0.1.")]
+RtPriorityOption = Annotated[
+    int,
+    typer.Option(
+        help="Wall clock: run the state-to-command path under SCHED_RR, agents at this priority "
+        "(1-98), router, world and vehicles one above (needs root, CAP_SYS_NICE or ulimit -r); "
+        "0: normal scheduling."
+    ),
+]
 
 
 def with_fault_flags(
@@ -210,6 +218,7 @@ def launch(
             "(default udpout:127.0.0.1:{port})."
         ),
     ] = None,
+    rt_priority: RtPriorityOption = 0,
 ) -> None:
     """Launch the swarm: every agent its own OS process over Zenoh, with world, tube, recorder."""
     from tools.launch import launch_run
@@ -239,6 +248,7 @@ def launch(
         errors=errors,
         vehicles=vehicles.value,
         mavlink_url=mavlink_url,
+        rt_priority=rt_priority,
     )
     raise typer.Exit(code)
 
@@ -263,10 +273,11 @@ def agent(
         str | None, typer.Option(help="px4 or ardupilot, if the heartbeat is unclear.")
     ] = None,
     phase: Annotated[float, typer.Option(help="Wall clock: timer offset (s).")] = 0.0,
+    rt_priority: RtPriorityOption = 0,
 ) -> None:
     """Run one agent process by hand and join a running launch (e.g. from another host)."""
     from agents.__main__ import main as agent_main
-    from tools.launch import vehicles_problem
+    from tools.launch import realtime_problem_for, vehicles_problem
 
     if vehicle_url is not None:
         if clock is not Clock.wall:
@@ -276,6 +287,8 @@ def agent(
             raise fail(problem.replace("--mavlink-url", "--vehicle-url"))
     if autopilot not in (None, "px4", "ardupilot"):
         raise fail(f"--autopilot must be px4 or ardupilot, not {autopilot!r}")
+    if problem := realtime_problem_for(rt_priority, clock.value):
+        raise fail(problem)
     argv = ["--run", run_id, "--id", str(agent_id), "--clock", clock.value]
     for endpoint in connect:
         argv += ["--connect", endpoint]
@@ -287,6 +300,8 @@ def agent(
         argv += ["--autopilot", autopilot]
     if phase:
         argv += ["--phase", str(phase)]
+    if rt_priority:
+        argv += ["--rt-priority", str(rt_priority)]
     raise typer.Exit(agent_main(argv))
 
 

@@ -28,6 +28,7 @@ from swarm_runtime.launcher import (
 )
 from swarm_runtime.launcher import Progress as RunProgress
 from swarm_runtime.metrics import Metrics
+from swarm_runtime.priority import range_problem, realtime_problem
 from tools.analyze import RunAnalyzer
 from tools.report import metrics_table
 from tube_service.layout import explicit_scenario
@@ -79,8 +80,11 @@ def launch_run(
     errors: Console,
     vehicles: str = "world",
     mavlink_url: str | None = None,
+    rt_priority: int = 0,
 ) -> int:
-    problem = vehicles_problem(vehicles, clock, mavlink_url)
+    problem = vehicles_problem(vehicles, clock, mavlink_url) or realtime_problem_for(
+        rt_priority, clock
+    )
     if problem:
         errors.print(f"[red]error:[/] {problem}", highlight=False, soft_wrap=True)
         return EXIT_BAD_INPUT
@@ -109,6 +113,7 @@ def launch_run(
         mavlink_url=mavlink_url or DEFAULT_MAVLINK_URL,
         vehicle_starts=vehicle_starts(explicit) if vehicles == "mavlink-sim" else (),
         vehicle_limits=(explicit.planner.v_max, explicit.planner.a_max),
+        rt_priority=rt_priority,
     )
     analyzer = RunAnalyzer(explicit, Keys(run))
     outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)
@@ -123,6 +128,15 @@ def launch_run(
     if outcome.reason == "interrupted":
         return 130
     return EXIT_OK if metrics.success else EXIT_MISSION
+
+
+def realtime_problem_for(rt_priority: int, clock: str) -> str:
+    """Why --rt-priority cannot be honoured here (one line), or "" when it can (or is off)."""
+    if not rt_priority:
+        return ""
+    if clock != "wall":
+        return "--rt-priority needs --clock wall: a sim-clock run never sleeps and would starve"
+    return range_problem(rt_priority, headroom=1) or realtime_problem(rt_priority + 1)
 
 
 def vehicles_problem(vehicles: str, clock: str, mavlink_url: str | None) -> str:

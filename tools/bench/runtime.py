@@ -1,12 +1,15 @@
 """Runtime benchmark: whole multi-process launches, timed from outside.
 
     python -m tools.bench runtime [--json] [--agents 12,25,50] [--wall-agents 12] [--skip-wall]
+        [--rt-priority 10]
 
 For each swarm size: `swarm launch paper-dynamic-12 --agents N --clock sim` (the tube is long
 enough for 50 agents' start and exit grids at 0.55 m spacing) with wall time including and
 excluding start-up, real-time factor, total CPU of every process (getrusage of the waited-for
 process tree), and the peak of the summed resident memory of all processes (sampled from /proc).
-Then one wall-clock launch: state-to-command latency p50/p99 and missed planning deadlines.
+Then wall-clock launches, one at normal priority and one with `--rt-priority 10` (where this
+user may: root, CAP_SYS_NICE or `ulimit -r`): state-to-command latency p50/p99 and missed
+planning deadlines.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from swarm_runtime.priority import realtime_problem
+
 
 def _rss_kb(pid: int) -> int:
     try:
@@ -36,12 +41,16 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
-def launch(agents: int, clock: str, folder: Path, duration: float | None = None) -> dict:
-    run = f"bench-{clock}-{agents}"
+def launch(
+    agents: int, clock: str, folder: Path, duration: float | None = None, rt_priority: int = 0
+) -> dict:
+    run = f"bench-{clock}-{agents}" + (f"-rt{rt_priority}" if rt_priority else "")
     cmd = [sys.executable, "-m", "tools.cli", "launch", "paper-dynamic-12", "--agents",
            str(agents), "--clock", clock, "--no-record", "--json", "--run", run]  # fmt: skip
     if duration is not None:
         cmd += ["--stop-after", str(duration)]
+    if rt_priority:
+        cmd += ["--rt-priority", str(rt_priority)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
@@ -71,6 +80,7 @@ def launch(agents: int, clock: str, folder: Path, duration: float | None = None)
     return {
         "agents": agents,
         "clock": clock,
+        "rt_priority": rt_priority,
         "ended": summary["ended"],
         "arrived": summary["arrived"],
         "collisions": summary["collisions"],
@@ -94,13 +104,23 @@ def run(as_json: bool, argv: list[str]) -> dict:
     p.add_argument("--wall-agents", type=int, default=12)
     p.add_argument("--wall-duration", type=float, default=30.0)
     p.add_argument("--skip-wall", action="store_true")
+    p.add_argument(
+        "--rt-priority", type=int, default=10, help="the second wall-clock run's (0: no such run)"
+    )
     a = p.parse_args(argv)
-    results: dict = {"machine": f"{os.cpu_count()} cores", "sim": [], "wall": None}
+    results: dict = {"machine": f"{os.cpu_count()} cores", "sim": [], "wall": None, "wall_rt": None}
+    rt_problem = realtime_problem(a.rt_priority) if a.rt_priority else "not asked for"
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(x) for x in a.agents.split(",")):
             results["sim"].append(launch(n, "sim", Path(tmp)))
         if not a.skip_wall:
             results["wall"] = launch(a.wall_agents, "wall", Path(tmp), a.wall_duration)
+            if rt_problem:
+                results["wall_rt_skipped"] = rt_problem
+            else:
+                results["wall_rt"] = launch(
+                    a.wall_agents, "wall", Path(tmp), a.wall_duration, a.rt_priority
+                )
     if not as_json:
         _print(results)
     return results
@@ -112,11 +132,13 @@ def _print(results: dict) -> None:
             "cpu_cores", "rss_peak_mb", "solve_mean_ms"]  # fmt: skip
     for c in cols:
         table.add_column(c)
-    rows = [*results["sim"], *([results["wall"]] if results["wall"] else [])]
-    for r in rows:
+    walls = [w for w in (results["wall"], results["wall_rt"]) if w]
+    for r in [*results["sim"], *walls]:
         table.add_row(*(str(r[c]) for c in cols))
     Console().print(table)
-    if results["wall"]:
-        w = results["wall"]
-        Console().print(f"wall clock: state->command {w['state_to_cmd']}, "
+    for w in walls:
+        how = f"SCHED_RR {w['rt_priority']}" if w["rt_priority"] else "normal priority"
+        Console().print(f"wall clock, {how}: state->command {w['state_to_cmd']}, "
                         f"deadlines missed {w['deadlines_missed']}")  # fmt: skip
+    if skipped := results.get("wall_rt_skipped"):
+        Console().print(f"no real-time wall-clock run: {skipped}")

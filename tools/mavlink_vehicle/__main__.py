@@ -1,7 +1,7 @@
 """The point-mass vehicle process.
 
     python -m tools.mavlink_vehicle --url udpin:127.0.0.1:14540 --id 1 [--autopilot px4|ardupilot]
-        [--v-max 1 --a-max 2] [--start x,y,z]
+        [--v-max 1 --a-max 2] [--start x,y,z] [--rt-priority N]
 
 --start is in the project frame (ENU, z up), converted once by agents.vehicles.frames, so a
 launcher can start vehicle i where scenario agent i starts. The vehicle's local NED origin is the
@@ -21,6 +21,7 @@ from types import FrameType
 
 from agents.vehicles.frames import enu_to_ned
 from agents.vehicles.mavlink_bridge import open_mavlink2
+from swarm_runtime.priority import PriorityError, range_problem, set_realtime
 from tools.mavlink_vehicle.protocol import MavlinkVehicle
 from tools.mavlink_vehicle.vehicle import Autopilot, VehicleCore, VehicleParams
 
@@ -48,14 +49,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--exit-with-parent", action="store_true", help="exit when the parent process is gone"
     )
+    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_RR at this priority")
     args = ap.parse_args(argv)
     if not 1 <= args.id <= 255:
         ap.error("--id must be in 1..255")
+    if args.rt_priority and (problem := range_problem(args.rt_priority)):
+        ap.error(problem)
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.rt_priority:
+        try:
+            set_realtime(args.rt_priority)
+        except PriorityError as exc:
+            print(f"mavlink vehicle {args.id}: {exc}", file=sys.stderr)
+            return 2
     params = VehicleParams(
         v_max=args.v_max,
         a_max=args.a_max,
