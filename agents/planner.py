@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -69,6 +69,24 @@ class PlanDiagnostics:
     live_rows: int  # constraint rows with a finite bound this step
     rejected_apts: int  # APTs refused by check_apt this step
     max_violation: float  # of the returned plan against the rows imposed this step
+
+
+@dataclass(frozen=True)
+class _Retry:
+    """What a step assembled before its collision rows: to solve it once more (_relinearised)."""
+
+    inp: PlanInput
+    t: float
+    x0: np.ndarray
+    own: np.ndarray
+    P0: np.ndarray
+    f: np.ndarray
+    l: np.ndarray  # lower bounds, the tube's rows in, the collision rows not yet
+    u: np.ndarray
+    band: float | None
+    hull_note: str
+    t_start: float
+    assembly_ms: float
 
 
 @dataclass(frozen=True)
@@ -291,6 +309,7 @@ class Planner:
         # by (stale price): to read a shortfall back in metres, per neighbour.
         self._coll_scale = np.ones(lay.N * self.K)
         self._no_ids = np.zeros(0, dtype=np.intp)
+        self._noncoop_rows = False  # the last collision rows hold a non-cooperative neighbour
         self._coll_ids = self._no_ids
         self._theta_v = np.array(cfg.theta_v)
         self._theta_u = np.array(cfg.theta_u)
@@ -351,6 +370,7 @@ class Planner:
             "rung3": 0,
             "errors": 0,
             "rejected_apts": 0,
+            "relinearised": 0,  # slack-rung steps that kept Planner._relinearised's plan
         }
 
     # ---------------------------------------------------------------- the step
@@ -385,6 +405,7 @@ class Planner:
         g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
+        l_tube = l.copy()  # the collision rows' bounds are written into l next
         active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l, band)
         f = self.F_z @ np.concatenate([x0, g, u_prev])
         if dirty or coll_dirty:
@@ -393,7 +414,7 @@ class Planner:
         bounds = _Bounds(l, u)
         self._last_qp = (f, bounds)
         assembly_ms = (time.perf_counter() - t_start) * 1e3
-        return self._solve_ladder(
+        out = self._solve_ladder(
             t,
             x0,
             P0,
@@ -407,6 +428,59 @@ class Planner:
             t_start,
             assembly_ms,
         )
+        if out.diag.rung == 2 and self._noncoop_rows and self.cfg.noncooperative_relinearise:
+            retry = _Retry(inp, t, x0, own, P0, f, l_tube, u, band, hull_note, t_start, assembly_ms)
+            return self._relinearised(out, retry)
+        return out
+
+    def _relinearised(self, out: PlanOutput, r: _Retry) -> PlanOutput:
+        """The slack rung once more, the non-cooperative neighbours' rows linearised along their
+        direction to our current position; the plan that violates its rows less is kept.
+
+        A non-cooperative neighbour's rows keep the whole separation on our side, so any
+        direction gives a valid half-space. The usual one (from the previous plan) holds the
+        side the last plan passed on: an agent that backed off to let a neighbour by, which then
+        froze where it was, stays locked on that side even when the way past it is free and the
+        tube closes in behind (fault suite, agent-frozen-2s seed 1: 2 mm out of the tube)."""
+        kept = self._plan_state()
+        self._collision_rows(
+            r.inp.neighbours, r.t, r.x0, r.own, r.P0, r.l, r.band, noncoop_from_now=True
+        )
+        self.A_hard.data[:] = self.lay.values[self.perm_hard]
+        self._A_dense.ravel()[self._dense_flat] = self.A_hard.data
+        alt = self._solve_ladder(
+            r.t, r.x0, r.P0, r.f, _Bounds(r.l, r.u), True, out.diag.active,
+            out.diag.rejected_apts, r.hull_note, r.inp.hull, r.t_start, r.assembly_ms,
+        )  # fmt: skip
+        better = alt.diag.rung in (1, 2) and alt.diag.max_violation < out.diag.max_violation - 1e-4
+        dropped = out if better else alt
+        self.counters[f"rung{dropped.diag.rung}"] -= 1  # one step, one rung
+        if not better:
+            self._restore_plan_state(kept)
+            return out
+        self.counters["relinearised"] += 1
+        diag = replace(
+            alt.diag,
+            solve_ms=out.diag.solve_ms + alt.diag.solve_ms,
+            iterations=out.diag.iterations + alt.diag.iterations,
+            status=f"{alt.diag.status}; non-cooperative rows from the current position",
+        )
+        return replace(alt, diag=diag)
+
+    def _plan_state(self) -> tuple:
+        """What `_output` and `_collision_rows` change: to undo a plan that is not kept."""
+        return (
+            self._plan_t, self._plan_apt, self._plan_inputs, self._plan_vel, self._last_u,
+            self._coll_ids, self._coll_scale.copy(), self.lay.values.copy(),
+        )  # fmt: skip
+
+    def _restore_plan_state(self, s: tuple) -> None:
+        (self._plan_t, self._plan_apt, self._plan_inputs, self._plan_vel, self._last_u,
+         self._coll_ids, scale, values) = s  # fmt: skip
+        self._coll_scale[:] = scale
+        self.lay.values[:] = values
+        self.A_hard.data[:] = values[self.perm_hard]
+        self._A_dense.ravel()[self._dense_flat] = self.A_hard.data
 
     def export_qp(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The last hard QP as plain arrays (H, f, G, l, u), live rows only: for comparisons."""
@@ -569,10 +643,14 @@ class Planner:
         P0: np.ndarray,
         l: np.ndarray,
         band: float | None = None,
+        noncoop_from_now: bool = False,
     ):
-        """Validate APTs, activate, and write the collision half-spaces of the active set."""
+        """Validate APTs, activate, and write the collision half-spaces of the active set.
+        `noncoop_from_now`: non-cooperative neighbours' rows along the direction from their
+        APT points to our current position (Planner._relinearised)."""
         cfg, lay = self.cfg, self.lay
         self._coll_ids = self._no_ids
+        self._noncoop_rows = False
         valid: list[APT] = []
         rejected = 0
         for apt in neighbours:
@@ -624,6 +702,13 @@ class Planner:
             # ellipsoidal distance too.
             directions = (own[None] - others[sel]) if directions is None else directions.copy()
             directions[..., 2] = 0.0
+        self._noncoop_rows = bool(np.any(~coop[sel]))
+        if noncoop_from_now and self._noncoop_rows:
+            nc = ~coop[sel]
+            directions = (own[None] - others[sel]) if directions is None else directions.copy()
+            directions[nc] = self._own_now(t, x0)[None, None, :] - others[sel][nc]
+            if self._planar(band):
+                directions[..., 2] = 0.0
         C, rhs = halfspaces(
             own,
             others[sel],

@@ -4,8 +4,7 @@ The suite runs in one process (tools.simulate applies the same receiver-side fau
 same process schedule as the launched processes: test_faults.py checks the model's draws agree
 bit for bit across processes, test_runtime.py that launch and simulate fly alike), on
 paper-dynamic-12, each fault over three seeds: 0 collisions on true positions (every case), every
-agent arrives or the run names the ones that did not, and 0 tube violations (the cases in
-TUBE_VIOLATED do not hold it yet: a few agent-steps outside; they are strict xfails).
+agent arrives or the run names the ones that did not, and 0 tube violations (every case).
 """
 
 from __future__ import annotations
@@ -42,16 +41,6 @@ FAULTS: dict[str, list[str]] = {
     "tube-restarted": ['faults.events=[{at=5.0, process="tube", action="restart", duration=3.0}]'],
 }
 
-# Cases whose tube clearance is still broken (deterministic: the sim clock and seeded faults):
-# two agent-steps 2 mm out (a frozen neighbour, non-cooperative, pushes agent 5 back against a
-# wall the obstacles move in). Strict, so a fix shows up as a failure here and the entry must
-# go. (latency-200ms seed 2, 4 agent-steps 7 cm out, went with the start hold: agents move once
-# they have heard every other agent, AgentConfig.start_wait.)
-TUBE_VIOLATED: set[tuple[str, int]] = {
-    ("agent-frozen-2s", 1),
-}
-
-
 CASES = [(fault, seed) for fault in sorted(FAULTS) for seed in (0, 1, 2)]
 
 
@@ -73,15 +62,7 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
         assert m.holding_why[str(i)].startswith("no plan in"), m.holding_why
 
 
-def _known(fault: str, seed: int) -> pytest.MarkDecorator | tuple[()]:
-    if (fault, seed) in TUBE_VIOLATED:
-        return pytest.mark.xfail(strict=True, reason="issue 7: the tube is not held yet here")
-    return ()
-
-
-@pytest.mark.parametrize(
-    ("fault", "seed"), [pytest.param(f, s, marks=_known(f, s)) for f, s in CASES]
-)
+@pytest.mark.parametrize(("fault", "seed"), CASES)
 def test_paper_dynamic_12_stays_in_the_tube(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.tube_violations == 0, (fault, seed, m.min_boundary_clearance_m)

@@ -600,3 +600,43 @@ def test_a_neighbours_shortfall_is_kept_on_top_of_our_half_if_fresh() -> None:
     np.testing.assert_allclose(rows["fresh"] - rows["none"], expected, atol=1e-12)
     np.testing.assert_allclose(rows["off"], rows["none"])
     np.testing.assert_allclose(rows["stale"], rows["stale-none"])
+
+
+# ------------------------------------------------------------------ non-cooperative neighbours
+
+
+def _backed_off_beside_a_stopped_neighbour(relinearise: bool):
+    """Agent 0 planned last step to back off (towards x = -1.5); now it is at rest 0.45 m above
+    a stopped, non-cooperative neighbour, its sub-goal is ahead and the hull ends just behind
+    it (x >= -0.1). Rows along the previous plan's side (back and up from the neighbour) ask for
+    x <= -0.2 late in the horizon: no plan in the hull meets them. Along the current relative
+    position (straight up) they ask only y >= ~0.2, which the hull allows."""
+    cfg = PlannerConfig(
+        announce_first_step=False, time_budget_ms=math.inf, noncooperative_relinearise=relinearise
+    )
+    planner = Planner(0, cfg)
+    x = np.array([0.0, 0.25, 1.0, 0.0, 0.0, 0.0])
+    behind = box_hull(-3, 3, -3, 0.4, [-1.5, 0.25, 1.0])
+    planner.step(PlanInput(0.0, x, behind, [], np.zeros(3)))
+    stopped = np.tile([0.0, -0.2, 1.0], (cfg.K, 1))
+    neighbour = APT(1, 0.0, cfg.h, stopped, cooperative=False)
+    ahead = box_hull(-0.1, 3, -3, 0.4, [2.0, 0.25, 1.0])
+    out = planner.step(PlanInput(cfg.h, x, ahead, [neighbour], np.zeros(3)))
+    return cfg, planner, out, stopped
+
+
+def test_a_locked_side_against_a_non_cooperative_neighbour_is_relinearised() -> None:
+    cfg, planner, out, stopped = _backed_off_beside_a_stopped_neighbour(relinearise=True)
+    assert planner.counters["relinearised"] == 1
+    assert "non-cooperative rows from the current position" in out.diag.status
+    assert out.diag.max_violation < 1e-3
+    assert out.positions[-1, 0] > 0.3  # on towards the sub-goal, past the neighbour
+    gap = scaled_distance(out.positions, stopped, cfg.theta_z)
+    assert gap.min() >= cfg.r_safe - 1e-3  # it keeps the whole separation alone
+    assert sum(planner.counters[f"rung{r}"] for r in range(4)) == 2  # one rung per step
+
+
+def test_without_relinearising_the_same_step_leaves_its_rows() -> None:
+    _, planner, out, _ = _backed_off_beside_a_stopped_neighbour(relinearise=False)
+    assert out.diag.rung == 2 and out.diag.max_violation > 0.05
+    assert planner.counters["relinearised"] == 0
