@@ -428,7 +428,12 @@ class Planner:
             t_start,
             assembly_ms,
         )
-        if out.diag.rung == 2 and self._noncoop_rows and self.cfg.noncooperative_relinearise:
+        if (
+            out.diag.rung == 2
+            and self._noncoop_rows
+            and self.cfg.noncooperative_relinearise
+            and bool(getattr(inp.hull, "outside", False))
+        ):
             retry = _Retry(inp, t, x0, own, P0, f, l_tube, u, band, hull_note, t_start, assembly_ms)
             return self._relinearised(out, retry)
         return out
@@ -436,12 +441,17 @@ class Planner:
     def _relinearised(self, out: PlanOutput, r: _Retry) -> PlanOutput:
         """The slack rung once more, the non-cooperative neighbours' rows linearised along their
         direction to our current position; the plan that violates its rows less is kept.
+        Only when the agent is outside its tube (the hull says so): there the tube gives way.
 
         A non-cooperative neighbour's rows keep the whole separation on our side, so any
         direction gives a valid half-space. The usual one (from the previous plan) holds the
         side the last plan passed on: an agent that backed off to let a neighbour by, which then
         froze where it was, stays locked on that side even when the way past it is free and the
-        tube closes in behind (fault suite, agent-frozen-2s seed 1: 2 mm out of the tube)."""
+        tube closes in behind (fault suite, agent-frozen-2s seed 1: 2 mm out of the tube).
+        Inside the tube the held side is kept: a neighbour silent because its APTs were lost
+        is still flying, not where its last APT stops, and a side picked against where it would
+        have stopped can be the one it flies into (fault frontier, 200 ms / 30 %, seed 11:
+        0.194 m with the retry on every slack step)."""
         kept = self._plan_state()
         self._collision_rows(
             r.inp.neighbours, r.t, r.x0, r.own, r.P0, r.l, r.band, noncoop_from_now=True

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgspec
@@ -605,12 +606,13 @@ def test_a_neighbours_shortfall_is_kept_on_top_of_our_half_if_fresh() -> None:
 # ------------------------------------------------------------------ non-cooperative neighbours
 
 
-def _backed_off_beside_a_stopped_neighbour(relinearise: bool):
+def _backed_off_beside_a_stopped_neighbour(relinearise: bool, outside: bool = True):
     """Agent 0 planned last step to back off (towards x = -1.5); now it is at rest 0.45 m above
-    a stopped, non-cooperative neighbour, its sub-goal is ahead and the hull ends just behind
-    it (x >= -0.1). Rows along the previous plan's side (back and up from the neighbour) ask for
-    x <= -0.2 late in the horizon: no plan in the hull meets them. Along the current relative
-    position (straight up) they ask only y >= ~0.2, which the hull allows."""
+    a stopped, non-cooperative neighbour, its sub-goal is ahead, the hull ends just behind it
+    (x >= -0.1) and the tube service says the agent is outside the tube's part that stays
+    admissible (a wall is closing in: tube rows soft). Rows along the previous plan's side (back
+    and up from the neighbour) ask for x <= -0.2 late in the horizon, out of the hull; along the
+    current relative position (straight up) they ask only y >= ~0.2, which the hull allows."""
     cfg = PlannerConfig(
         announce_first_step=False, time_budget_ms=math.inf, noncooperative_relinearise=relinearise
     )
@@ -620,7 +622,7 @@ def _backed_off_beside_a_stopped_neighbour(relinearise: bool):
     planner.step(PlanInput(0.0, x, behind, [], np.zeros(3)))
     stopped = np.tile([0.0, -0.2, 1.0], (cfg.K, 1))
     neighbour = APT(1, 0.0, cfg.h, stopped, cooperative=False)
-    ahead = box_hull(-0.1, 3, -3, 0.4, [2.0, 0.25, 1.0])
+    ahead = dataclasses.replace(box_hull(-0.1, 3, -3, 0.4, [2.0, 0.25, 1.0]), outside=outside)
     out = planner.step(PlanInput(cfg.h, x, ahead, [neighbour], np.zeros(3)))
     return cfg, planner, out, stopped
 
@@ -640,3 +642,11 @@ def test_without_relinearising_the_same_step_leaves_its_rows() -> None:
     _, planner, out, _ = _backed_off_beside_a_stopped_neighbour(relinearise=False)
     assert out.diag.rung == 2 and out.diag.max_violation > 0.05
     assert planner.counters["relinearised"] == 0
+
+
+def test_inside_the_tube_the_previous_plans_side_is_kept() -> None:
+    """A silent neighbour may still be flying (its APTs lost, not it): only when the agent is
+    outside the tube, where the tube is what gives way, is another side tried."""
+    _, planner, out, _ = _backed_off_beside_a_stopped_neighbour(relinearise=True, outside=False)
+    assert planner.counters["relinearised"] == 0
+    assert "non-cooperative" not in out.diag.status

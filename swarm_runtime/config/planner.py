@@ -88,11 +88,12 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
     # scaled). With 1 the fault frontier had collisions from 200 ms / 30 % drop on.
     stale_collision_price: float = 10.0
-    # On the slack rung, also solve with the non-cooperative neighbours' rows linearised along
-    # their direction to the agent's current position (any direction is valid when the agent
-    # keeps the whole separation) and keep the plan that violates its rows less: the previous
-    # plan's side can lock an agent against a closing wall beside a frozen neighbour
-    # (Planner._relinearised). Never used without a non-cooperative neighbour. False: one solve.
+    # On the slack rung of an agent outside its tube, also solve with the non-cooperative
+    # neighbours' rows linearised along their direction to the agent's current position (any
+    # direction is valid when the agent keeps the whole separation) and keep the plan that
+    # violates its rows less: the previous plan's side can lock an agent against a closing wall
+    # beside a frozen neighbour (Planner._relinearised). Never used without a non-cooperative
+    # neighbour. False: one solve.
     noncooperative_relinearise: bool = True
     # An agent on the slack rung sends with its APT, per neighbour and point, how far its plan
     # falls short of its half of their separation (AptMsg.shortfalls); that neighbour keeps as
