@@ -469,6 +469,7 @@ class Planner:
             self._restore_plan_state(kept)
             return out
         self.counters["relinearised"] += 1
+        self._last_qp = (r.f, _Bounds(r.l, r.u))  # export_qp: the rows the kept plan met
         diag = replace(
             alt.diag,
             solve_ms=out.diag.solve_ms + alt.diag.solve_ms,

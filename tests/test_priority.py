@@ -55,6 +55,14 @@ def test_rt_priority_is_for_the_wall_clock_only(tmp_path: Path) -> None:
     assert "--rt-priority needs --clock wall" in done.stderr
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+    by_hand = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "agent", "--connect", "tcp/127.0.0.1:1", "--run",
+         "r", "--id", "0", "--rt-priority", "10"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert by_hand.returncode == 2 and "--rt-priority needs --clock wall" in by_hand.stderr
+    assert "must be in" not in realtime_problem_for(99, "wall", headroom=0)  # one process: 99
+    assert "1..98" in realtime_problem_for(99, "wall")  # a launch's carriers run one above
 
 
 def test_only_the_path_processes_get_the_argument(tmp_path: Path) -> None:

@@ -273,7 +273,13 @@ def agent(
         str | None, typer.Option(help="px4 or ardupilot, if the heartbeat is unclear.")
     ] = None,
     phase: Annotated[float, typer.Option(help="Wall clock: timer offset (s).")] = 0.0,
-    rt_priority: RtPriorityOption = 0,
+    rt_priority: Annotated[
+        int,
+        typer.Option(
+            help="Wall clock: run under SCHED_RR at this priority, 1-99 (a launch with "
+            "--rt-priority N runs its agents at N); 0: normal scheduling."
+        ),
+    ] = 0,
 ) -> None:
     """Run one agent process by hand and join a running launch (e.g. from another host)."""
     from agents.__main__ import main as agent_main
@@ -287,7 +293,7 @@ def agent(
             raise fail(problem.replace("--mavlink-url", "--vehicle-url"))
     if autopilot not in (None, "px4", "ardupilot"):
         raise fail(f"--autopilot must be px4 or ardupilot, not {autopilot!r}")
-    if problem := realtime_problem_for(rt_priority, clock.value):
+    if problem := realtime_problem_for(rt_priority, clock.value, headroom=0):
         raise fail(problem)
     argv = ["--run", run_id, "--id", str(agent_id), "--clock", clock.value]
     for endpoint in connect:

@@ -130,13 +130,14 @@ def launch_run(
     return EXIT_OK if metrics.success else EXIT_MISSION
 
 
-def realtime_problem_for(rt_priority: int, clock: str) -> str:
-    """Why --rt-priority cannot be honoured here (one line), or "" when it can (or is off)."""
+def realtime_problem_for(rt_priority: int, clock: str, headroom: int = 1) -> str:
+    """Why --rt-priority cannot be honoured here (one line), or "" when it can (or is off).
+    `headroom`: levels above it that are needed too (a launch's carriers run one above)."""
     if not rt_priority:
         return ""
     if clock != "wall":
         return "--rt-priority needs --clock wall: a sim-clock run never sleeps and would starve"
-    return range_problem(rt_priority, headroom=1) or realtime_problem(rt_priority + 1)
+    return range_problem(rt_priority, headroom) or realtime_problem(rt_priority + headroom)
 
 
 def vehicles_problem(vehicles: str, clock: str, mavlink_url: str | None) -> str:
