@@ -81,7 +81,7 @@ class _Retry:
     own: np.ndarray
     P0: np.ndarray
     f: np.ndarray
-    l: np.ndarray  # lower bounds, the tube's rows in, the collision rows not yet
+    l: np.ndarray  # lower bounds, as the first solve had them
     u: np.ndarray
     band: float | None
     hull_note: str
@@ -405,7 +405,6 @@ class Planner:
         g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
-        l_tube = l.copy()  # the collision rows' bounds are written into l next
         active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l, band)
         f = self.F_z @ np.concatenate([x0, g, u_prev])
         if dirty or coll_dirty:
@@ -434,7 +433,7 @@ class Planner:
             and self.cfg.noncooperative_relinearise
             and bool(getattr(inp.hull, "outside", False))
         ):
-            retry = _Retry(inp, t, x0, own, P0, f, l_tube, u, band, hull_note, t_start, assembly_ms)
+            retry = _Retry(inp, t, x0, own, P0, f, l, u, band, hull_note, t_start, assembly_ms)
             return self._relinearised(out, retry)
         return out
 
@@ -453,13 +452,15 @@ class Planner:
         have stopped can be the one it flies into (fault frontier, 200 ms / 30 %, seed 11:
         0.194 m with the retry on every slack step)."""
         kept = self._plan_state()
+        l = r.l.copy()
+        l[self._coll] = self.l0[self._coll]  # the collision rows, as before they were written
         self._collision_rows(
-            r.inp.neighbours, r.t, r.x0, r.own, r.P0, r.l, r.band, noncoop_from_now=True
+            r.inp.neighbours, r.t, r.x0, r.own, r.P0, l, r.band, noncoop_from_now=True
         )
         self.A_hard.data[:] = self.lay.values[self.perm_hard]
         self._A_dense.ravel()[self._dense_flat] = self.A_hard.data
         alt = self._solve_ladder(
-            r.t, r.x0, r.P0, r.f, _Bounds(r.l, r.u), True, out.diag.active,
+            r.t, r.x0, r.P0, r.f, _Bounds(l, r.u), True, out.diag.active,
             out.diag.rejected_apts, r.hull_note, r.inp.hull, r.t_start, r.assembly_ms,
         )  # fmt: skip
         better = alt.diag.rung in (1, 2) and alt.diag.max_violation < out.diag.max_violation - 1e-4
@@ -469,7 +470,7 @@ class Planner:
             self._restore_plan_state(kept)
             return out
         self.counters["relinearised"] += 1
-        self._last_qp = (r.f, _Bounds(r.l, r.u))  # export_qp: the rows the kept plan met
+        self._last_qp = (r.f, _Bounds(l, r.u))  # export_qp: the rows the kept plan met
         diag = replace(
             alt.diag,
             solve_ms=out.diag.solve_ms + alt.diag.solve_ms,
