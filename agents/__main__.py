@@ -50,9 +50,9 @@ class AgentShell:
         s = args.scenario
         config = deterministic(s.planner) if args.clock == "sim" else s.planner
         self.node, self.keys, self.id = node, node.keys, agent_id
-        self.runner = AgentRunner(agent_id, config, s.agent, range(s.swarm.agents))
-        self.state_timeout_ns = round(s.agent.state_timeout * 1e9)
         self.others = [j for j in range(s.swarm.agents) if j != agent_id]
+        self.runner = AgentRunner(agent_id, config, s.agent, self.others)
+        self.state_timeout_ns = round(s.agent.state_timeout * 1e9)
         self.deadlines_missed = 0
         self._liveliness: LivelinessWatch | None = None
         self._seen_alive: set[int] = set()
@@ -276,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="if the heartbeat is unclear",
     )
     args = parse_node_args(parser, argv)
-    return run_node(f"agent-{args.extra.id}", args, body)
+    return run_node(agent_process(args.extra.id), args, body)
 
 
 if __name__ == "__main__":

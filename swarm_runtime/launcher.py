@@ -26,7 +26,7 @@ from pathlib import Path
 from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
-from swarm_runtime.keys import Keys
+from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
 from swarm_runtime.priority import range_problem, set_normal, set_realtime
 from swarm_runtime.threads import child_environment
@@ -141,7 +141,7 @@ class LaunchPlan:
             if self.clock == "wall" and self.phase_step_s > 0:
                 extra += ["--phase", f"{i * self.phase_step_s:.6f}"]
             specs.append(
-                ProcessSpec(f"agent-{i}", [py, "-m", "agents", *common, "--id", str(i), *extra])
+                ProcessSpec(agent_process(i), [py, "-m", "agents", *common, "--id", str(i), *extra])
             )
         specs.append(
             ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])

@@ -88,7 +88,7 @@ class SwarmSimulation:
         ids = sorted(layout.starts)
         self.agents = {i: AgentRunner(i, planner_cfg, scenario.agent, ids) for i in ids}
         model = None if scenario.faults.empty else FaultModel(scenario.faults, scenario.run.seed)
-        names = ["world", "tube", *(f"agent-{i}" for i in self.agents)]
+        names = ["world", "tube", *(agent_process(i) for i in self.agents)]
         self.receivers = {n: Receiver(n, self.keys, model) for n in names}
         self.inboxes = {n: Inbox() for n in names}
         self.state_timeout_ns = round(scenario.agent.state_timeout * 1e9)
@@ -119,7 +119,7 @@ class SwarmSimulation:
         h, snap, k, keys = self.scenario.planner.h, self.snapshot, self.k, self.keys
         t_ns, seq, t = tick_ns(k, h), k + 1, snap.t
         for i, x in snap.measured.items():
-            self._send(keys.state(i), state_msg(i, x, t_ns, seq), ["tube", f"agent-{i}"])
+            self._send(keys.state(i), state_msg(i, x, t_ns, seq), ["tube", agent_process(i)])
         for o in snap.obstacles:
             self._send(keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"])
         tube_out = self._tube_step(t_ns) if self._up("tube", t) else None
@@ -127,15 +127,16 @@ class SwarmSimulation:
             self.current_tube = tube_out.update.tube
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
-            self._send(keys.hull(i), hull, [f"agent-{i}", "world"])
+            self._send(keys.hull(i), hull, [agent_process(i), "world"])
         gone = self.gone_at(t_ns)
         outputs = {
             i: out
             for i in self.agents
-            if self._up(f"agent-{i}", t) and (out := self._agent_step(i, t_ns, gone)) is not None
+            if self._up(agent_process(i), t)
+            and (out := self._agent_step(i, t_ns, gone)) is not None
         }
         for i, out in outputs.items():
-            others = [f"agent-{j}" for j in self.agents if j != i]
+            others = [agent_process(j) for j in self.agents if j != i]
             self._send(keys.apt(i), out.apt, others)
             self._send(keys.cmd(i), out.cmd, ["world"])
             d = out.diag
@@ -200,7 +201,7 @@ class SwarmSimulation:
     ) -> AgentOutput | None:
         """As agents.__main__.AgentShell.step: plan with what agent i may see at t_ns, with the
         agents the tick names as gone."""
-        inbox, keys, now = self.inboxes[f"agent-{i}"], self.keys, t_ns * 1e-9
+        inbox, keys, now = self.inboxes[agent_process(i)], self.keys, t_ns * 1e-9
         state, hull = inbox.latest(keys.state(i), now=now), inbox.latest(keys.hull(i), now=now)
         if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
             return None

@@ -27,7 +27,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from swarm_runtime.priority import realtime_problem
+from tools.launch import realtime_problem_for
 
 
 def _rss_kb(pid: int) -> int:
@@ -109,7 +109,7 @@ def run(as_json: bool, argv: list[str]) -> dict:
     )
     a = p.parse_args(argv)
     results: dict = {"machine": f"{os.cpu_count()} cores", "sim": [], "wall": None, "wall_rt": None}
-    rt_problem = realtime_problem(a.rt_priority) if a.rt_priority else "not asked for"
+    rt_problem = realtime_problem_for(a.rt_priority, "wall") if a.rt_priority else "not asked for"
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(x) for x in a.agents.split(",")):
             results["sim"].append(launch(n, "sim", Path(tmp)))
