@@ -48,10 +48,10 @@ def children_gone(info: dict[str, Any], timeout: float = 10.0) -> None:
     assert not left, f"processes left running: {left}"
 
 
-def start(cwd: Path, *args: str) -> subprocess.Popen[str]:
+def start(cwd: Path, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [*SWARM, "launch", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True,
+        text=True, env=env,
     )  # fmt: skip
 
 
@@ -80,10 +80,13 @@ class Launch:
 
 
 @contextmanager
-def launched(cwd: Path, run: str, *args: str) -> Iterator[Launch]:
-    """`swarm launch ARGS --run RUN --json` in cwd; on leaving, it and every process it started
-    are gone (killed by pid if need be, and the test fails if any was left running)."""
-    launch = Launch(start(cwd, *args, "--run", run, "--json"))
+def launched(
+    cwd: Path, run: str, *args: str, env: dict[str, str] | None = None
+) -> Iterator[Launch]:
+    """`swarm launch ARGS --run RUN --json` in cwd (in env, default this process's); on leaving,
+    it and every process it started are gone (killed by pid if need be, and the test fails if
+    any was left running)."""
+    launch = Launch(start(cwd, *args, "--run", run, "--json", env=env))
     try:
         launch.info = launch_info(cwd, run)
         yield launch

@@ -216,11 +216,18 @@ def test_a_full_ring_drops_the_oldest_and_counts_it() -> None:
         with Bus(BusConfig.member([endpoint]), "sub") as member:
             sub = member.subscribe("ring/test", capacity=3)
             pub = hub.publisher("ring/test", block=True)
-            time.sleep(0.3)  # let the subscription reach the router
+            deadline = time.monotonic() + 10.0  # the subscription has reached the router
+            while not sub.drain() and time.monotonic() < deadline:  # once a probe gets through
+                pub.put(b"probe")
+                member.wait(0.05)
+            assert time.monotonic() < deadline, "the subscription never reached the router"
+            time.sleep(0.1)  # probes still in flight arrive before the test's messages
+            sub.drain()
+            before = sub.overflowed  # probes the ring let go while the test waited
             for k in range(5):
                 pub.put(str(k).encode())
             deadline = time.monotonic() + 5.0
-            while member.overflowed < 2 and time.monotonic() < deadline:
+            while member.overflowed < before + 2 and time.monotonic() < deadline:
                 member.wait(0.05)
             assert [data for _key, data in sub.drain()] == [b"2", b"3", b"4"]
-            assert sub.overflowed == member.overflowed == 2
+            assert sub.overflowed - before == member.overflowed - before == 2

@@ -2,9 +2,9 @@
 
 The suite runs in one process (tools.simulate applies the same receiver-side fault model and the
 same process schedule as the launched processes: test_faults.py checks the model's draws agree
-bit for bit across processes, test_runtime.py that launch and simulate fly alike), on
-paper-dynamic-12, each fault over three seeds: 0 collisions on true positions (every case), every
-agent arrives or the run names the ones that did not, and 0 tube violations (every case).
+bit for bit across processes, test_determinism.py that launch and simulate fly alike), on
+paper-dynamic-12, each fault over three seeds: 0 collisions on true positions, every agent that is
+alive arrives (a killed one is named, with the reason), and 0 tube violations, in every case.
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     assert m.collisions == 0, (fault, seed, m.d_min_m)
     assert m.d_min_m >= m.r_min_m
     killed = {5} if fault == "agent-killed" else set()
-    assert m.arrived == m.agents - len(killed) or m.holding, "holding agents are named"
-    assert set(m.holding) >= killed
-    assert set(m.holding_why) == {str(i) for i in m.holding}, "and why"
+    assert set(m.holding) == killed, m.holding_why  # every agent alive arrives
+    assert m.arrived == m.agents - len(killed)
+    assert set(m.holding_why) == {str(i) for i in killed}, "the dead one is named, and why"
     for i in killed:
         assert m.holding_why[str(i)].startswith("no plan in"), m.holding_why
 

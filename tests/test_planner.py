@@ -152,7 +152,8 @@ def test_solved_plan_satisfies_every_imposed_row(backend: str, shape: str) -> No
     assert out.diag.rung == 1, out.diag.status
     assert out.diag.active and out.diag.active[0][1] > 1  # not every step: risk-aware
     check_plan(cfg, planner, out, x0, hull, neighbour, 0.0)
-    assert out.diag.max_violation <= 1e-6 if backend == "daqp" else 5e-4
+    # DAQP solves to machine precision; OSQP to its eps_abs / eps_rel, polished
+    assert out.diag.max_violation <= (1e-6 if backend == "daqp" else 5e-4)
     assert out.apt.t0 == 0.0 and out.apt.agent_id == 0
     np.testing.assert_array_equal(out.apt.points, out.positions)
     np.testing.assert_array_equal(out.u, out.inputs[0])

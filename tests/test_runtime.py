@@ -1,4 +1,5 @@
-"""The multi-process runtime: equivalence with the one-process simulation, determinism, stop
+"""The multi-process runtime: two sim-clock launches alike (test_determinism.py: alike with the
+one-process simulation too), staggered wall-clock slots, real-time priority, stop
 paths without orphans, a killed agent, garbage on the bus, and an agent joining by hand.
 
 Every test launches real processes (`swarm launch` as a subprocess, in a temporary folder) and
@@ -13,17 +14,14 @@ import signal
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from launching import hand_started_agent, launched
 
 from swarm_runtime.bus import Bus, BusConfig
-from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import AptMsg, ClockTick, Diag, decode
+from swarm_runtime.messages import ClockTick, Diag, decode
 from swarm_runtime.priority import realtime_problem, thread_policies
 from tools.logs import open_log
-from tools.simulate import simulate
 
 
 def run_launch(
@@ -33,29 +31,6 @@ def run_launch(
     with launched(cwd, run, *args) as launch:
         code, summary = launch.finish(timeout)
     return code, summary, launch.info
-
-
-def apts_from_log(path: Path) -> dict[tuple[int, int], np.ndarray]:
-    out = {}
-    for m in open_log(path).messages(["*/apt"]):
-        apt = decode(AptMsg, m.data)
-        out[(apt.t0_ns, apt.agent_id)] = np.asarray(apt.points)
-    return out
-
-
-@pytest.mark.parametrize("name", ["corridor-swap-2", "paper-static-10", "paper-dynamic-12"])
-def test_launch_gives_the_same_trajectories_as_simulate(tmp_path: Path, name: str) -> None:
-    log = tmp_path / "run.mcap"
-    _, summary, _ = run_launch(tmp_path, name, "--out", str(log))
-    assert summary["ended"] == "finished"
-    result = simulate(resolve(name), keep_steps=True)
-    launched = apts_from_log(log)
-    expected = {(s.t_ns, i): np.asarray(m.points) for s in result.steps for i, m in s.apts.items()}
-    assert set(launched) == set(expected)
-    worst = max(float(np.max(np.abs(launched[k] - expected[k]))) for k in expected)
-    assert worst <= 1e-9
-    assert summary["t_finish_s"] == result.metrics.t_finish_s
-    assert summary["d_min_m"] == result.metrics.d_min_m
 
 
 def _payloads(path: Path) -> dict[str, list[bytes]]:
@@ -152,8 +127,9 @@ def test_sigterm_to_the_launcher_stops_everything(tmp_path: Path) -> None:
 
 
 def test_dead_world_is_a_runtime_fault_and_dead_agent_is_reported(tmp_path: Path) -> None:
-    with launched(tmp_path, "kill-test", "paper-dynamic-12", "--no-record") as launch:
-        time.sleep(4.0)  # past start-up: the swarm is flying
+    log = tmp_path / "d.mcap"
+    with launched(tmp_path, "kill-test", "paper-dynamic-12", "--out", str(log)) as launch:
+        _wait_for_ticks(log, 5)  # past start-up: the swarm is flying
         os.kill(launch.info["pids"]["agent-3"], signal.SIGKILL)
         time.sleep(1.0)
         os.kill(launch.info["pids"]["world"], signal.SIGKILL)

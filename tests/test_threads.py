@@ -10,14 +10,14 @@ import sys
 from swarm_runtime.threads import LIMITS, child_environment
 
 
-def test_children_get_one_blas_thread_unless_told_otherwise() -> None:
-    env = child_environment({"PATH": "/bin", "OMP_NUM_THREADS": "4"})
-    assert env["OPENBLAS_NUM_THREADS"] == "1" and env["MKL_NUM_THREADS"] == "1"
-    assert env["OMP_NUM_THREADS"] == "4" and env["PATH"] == "/bin"
+def test_children_get_one_blas_thread_whatever_the_caller_set() -> None:
+    env = child_environment({"PATH": "/bin", "OMP_NUM_THREADS": "4", "OPENBLAS_NUM_THREADS": "2"})
+    assert env == {**LIMITS, "PATH": "/bin"}
 
 
 def test_a_process_limits_the_blas_it_has_already_loaded() -> None:
-    """numpy loaded first (as any script would): the limit still applies, and to children."""
+    """numpy loaded first (as any script would), the caller's environment asking for two
+    threads: the limit still applies, and to children."""
     code = (
         "import json, os, numpy\n"
         "from threadpoolctl import threadpool_info\n"
@@ -26,7 +26,7 @@ def test_a_process_limits_the_blas_it_has_already_loaded() -> None:
         "blas = [p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas']\n"
         "print(json.dumps({'blas': blas, 'env': os.environ.get('OPENBLAS_NUM_THREADS')}))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in LIMITS}
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}  # what a caller's shell may say
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
     )

@@ -7,8 +7,10 @@ Every step k, in this order, exactly as the multi-process sim clock runs it:
 3. every agent runner plans with its state, its hull and its neighbours' APTs of step k-1;
 4. the world latches the commands and integrates to t_{k+1}.
 
-The runners are the same objects the processes use and the messages are the same structs, so the
-trajectories equal those of `swarm launch --clock sim` to the bit.
+The runners are the same objects the processes use and the messages are the same structs, and
+every step plans on one BLAS thread as every process does (swarm_runtime.threads), so the
+trajectories equal those of `swarm launch --clock sim` to the bit, whatever BLAS thread count the
+caller's environment or program has set.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from agents.runner import AgentOutput, AgentRunner, deterministic
 from swarm_runtime.clock import Inbox, tick_ns, tick_s
@@ -27,6 +30,7 @@ from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
 from swarm_runtime.obstacles import Obstacle
+from swarm_runtime.threads import one_blas_thread
 from swarm_runtime.world import WorldSnapshot, obstacle_msg, state_msg, world_from_scenario
 from tube_service.core import TubeServiceCore
 from tube_service.layout import build_layout, explicit_scenario
@@ -105,17 +109,23 @@ class SwarmSimulation:
         )
         self.snapshot: WorldSnapshot = self.world.snapshot()
         self.current_tube: Tube = layout.tube
+        self._blas = ThreadpoolController()  # scanned once, every import done
 
     @property
     def done(self) -> bool:
         return len(self.snapshot.arrived) == len(self.agents)
+
+    def step(self) -> StepRecord:
+        """One planning step of the whole swarm, on one BLAS thread (the caller's count after)."""
+        with one_blas_thread(self._blas):
+            return self._step()
 
     def _send(self, key: str, msg: Message, to: list[str]) -> None:
         for name in to:
             deliver_t, _ = self.receivers[name].verdict(key, msg)
             self.inboxes[name].add(key, msg.seq, msg, deliver_t)
 
-    def step(self) -> StepRecord:
+    def _step(self) -> StepRecord:
         h, snap, k, keys = self.scenario.planner.h, self.snapshot, self.k, self.keys
         t_ns, seq, t = tick_ns(k, h), k + 1, snap.t
         for i, x in snap.measured.items():
