@@ -1,8 +1,9 @@
 """Risk-aware activation and the linearised (buffered-Voronoi) collision half-spaces.
 
 Metric: the ellipsoidal distance |Theta_r^-1 (p_i - p_j)| with Theta_r = diag(1, 1, theta_z), which
-lets agents pass closer vertically than horizontally (downwash). With p_bar the APTs of i and j at
-step k and w = Theta_r^-1 (p_bar_i - p_bar_j), n = w / |w|, agent i imposes on its variable p_i,k
+keeps agents theta_z times farther apart vertically than horizontally (downwash). With p_bar the
+APTs of i and j at step k and w = Theta_r^-1 (p_bar_i - p_bar_j), n = w / |w|, agent i imposes on
+its variable p_i,k
 
     n' Theta_r^-1 p_i,k >= n' Theta_r^-1 (p_bar_i + p_bar_j) / 2 + r / 2 + margin    (cooperative j)
     n' Theta_r^-1 p_i,k >= n' Theta_r^-1 p_bar_j + r + margin                        (otherwise)

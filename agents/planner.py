@@ -1,6 +1,6 @@
 """The per-agent distributed MPC planner: one condensed QP per step, with a fallback ladder.
 
-Decision variable U = [u_0; ...; u_{K-1}] (3K). Cost (DESIGN.md section 3) with sub-goal g:
+Decision variable U = [u_0; ...; u_{K-1}] (3K). Cost (docs/METHOD.md, "Cost") with sub-goal g:
 
     F = sum_{k<K} W_k |p_k - g|^2 + W_K |p_K - g|^2 + W_u sum |u_k|^2
         + W_d (|u_0 - u_prev|^2 + sum_{k>=1} |u_k - u_{k-1}|^2)
@@ -446,11 +446,10 @@ class Planner:
         direction gives a valid half-space. The usual one (from the previous plan) holds the
         side the last plan passed on: an agent that backed off to let a neighbour by, which then
         froze where it was, stays locked on that side even when the way past it is free and the
-        tube closes in behind (fault suite, agent-frozen-2s seed 1: 2 mm out of the tube).
-        Inside the tube the held side is kept: a neighbour silent because its APTs were lost
-        is still flying, not where its last APT stops, and a side picked against where it would
-        have stopped can be the one it flies into (fault frontier, 200 ms / 30 %, seed 11:
-        0.194 m with the retry on every slack step)."""
+        tube closes in behind. Inside the tube the held side is kept: a neighbour silent because
+        its APTs were lost is still flying, not where its last APT stops, and a side picked
+        against where it would have stopped can be the one it flies into. The cases behind both
+        rules: docs/BENCHMARKS.md, "Faults"."""
         kept = self._plan_state()
         l = r.l.copy()
         l[self._coll] = self.l0[self._coll]  # the collision rows, as before they were written

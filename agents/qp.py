@@ -274,8 +274,8 @@ class DAQPSolver(QPSolver):
         iters = int(info.get("iterations", 0))
         ok = flag in (1, 2) and bool(np.all(np.isfinite(x)))
         if not ok:
-            # A failed solve can leave the kept working set unusable (seen with daqp 0.11: NaN
-            # reported as optimal on the next solves). Cold-start: clear the active set, retry.
+            # A failed solve can leave the kept working set unusable (daqp 0.11 can then report
+            # NaN as optimal on the next solves). Cold-start: clear the active set, retry.
             self._model.update(sense=self._sense.copy())
             x, _fval, flag, info = self._model.solve()
             iters += int(info.get("iterations", 0))

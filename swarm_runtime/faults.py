@@ -1,4 +1,4 @@
-"""The fault model (DESIGN 5): what a receiver does to each message on a directed link src -> dst.
+"""The fault model: what a receiver does to each message on a directed link src -> dst.
 
 Pure: no Zenoh, no processes, no clocks. The runtime asks `FaultModel.delivery(src, dst, kind,
 seq, sent_t)` for every message it receives and holds the message until the returned run time

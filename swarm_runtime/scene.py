@@ -83,7 +83,7 @@ def waypoint_normals(centreline: np.ndarray) -> np.ndarray:
 
 
 def effective_radii(radii: np.ndarray, r_safe: float) -> np.ndarray:
-    """R_tube,i = max(R_i - r'_min/2, r'_min/2) (DESIGN 4)."""
+    """R_tube,i = max(R_i - r'_min/2, r'_min/2) (docs/METHOD.md, "Tube and effective radius")."""
     half = 0.5 * r_safe
     return np.maximum(np.asarray(radii, dtype=float) - half, half)
 

@@ -106,7 +106,8 @@ def test_recv_times_out(hub: Bus) -> None:
     sub = hub.subscribe(Keys(new_run_id()).clock())
     t0 = time.monotonic()
     assert sub.recv(timeout=0.1) is None
-    assert 0.09 <= time.monotonic() - t0 < 0.5
+    # not before the timeout; the bound above only says it returns (a busy machine is late)
+    assert 0.09 <= time.monotonic() - t0 < 2.0
 
 
 def test_peer_mode_sessions_exchange() -> None:

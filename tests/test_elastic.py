@@ -1,4 +1,5 @@
-"""Elastic reconstruction: the rules of DESIGN section 4, checked at every update."""
+"""Elastic reconstruction: the rules of docs/METHOD.md, "Elastic reconstruction", checked at every
+update."""
 
 from __future__ import annotations
 

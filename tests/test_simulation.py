@@ -1,4 +1,6 @@
-"""The one-process simulation against issue 4's targets: every built-in scenario flown to the end.
+"""The one-process simulation against its targets: every built-in scenario flown to the end, every
+agent arriving with no collision, no tube violation, planned separation >= r'_min, no rung-3
+step, and the paper scenarios finishing no later than the paper's t_finish.
 
 Three seeds of the small scenarios and one of each paper scenario (the ten-seed figures are the
 benchmark's: `python -m tools.bench reproduce --json --all --workers 1`, docs/REPRODUCTION.md).

@@ -1,4 +1,6 @@
-"""Elastic tube reconstruction around intruding obstacles (paper section 3.3, DESIGN section 4).
+"""Elastic tube reconstruction around intruding obstacles (paper section 3.3).
+
+The equations and the rules they keep: docs/METHOD.md, "Elastic reconstruction".
 
 Each waypoint l_i of the centreline moves only along its NOMINAL normal n_i, by a lateral offset
 o_i; the deformed centreline is l_i + o_i n_i and R_tube is untouched. Per update:

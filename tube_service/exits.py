@@ -3,10 +3,10 @@
 The layout pairs start rows with exit rows so that nobody has to overtake (tube_service.layout),
 but obstacles and neighbours reorder a swarm on the way. Rows of parked agents 0.55 m apart leave
 no gap an agent of r'_min = 0.4 m can pass, so an agent that reaches the exit behind its own
-slot's row is boxed in for good (paper-dynamic-12: one seed in ten with fixed slots; 4 in 20 when
-slots were handed out by arrival but rows could park in any order). With `exits = "by_arrival"`,
-every step, the agents within `claim_distance` of the exit rows that have not parked are ranked
-by progress along the tube and fill the free slots row by row from the far end, within a row by
+slot's row is boxed in for good, with fixed slots and with slots by arrival whose rows park in any
+order alike (measured: docs/REPRODUCTION.md). With `exits = "by_arrival"`, every step, the
+agents within `claim_distance` of the exit rows that have not parked are ranked by progress
+along the tube and fill the free slots row by row from the far end, within a row by
 the assignment of least total squared distance (scipy's linear_sum_assignment), which keeps
 their lateral order so that their straight paths to the slots do not cross (Turpin et al.,
 CAPT). Only the deepest row with a free slot is open: the agents given a slot in a row nearer

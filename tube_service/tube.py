@@ -471,7 +471,11 @@ def _project_polyline(w: np.ndarray, cum: np.ndarray, q: np.ndarray) -> float:
 
 
 def paper_dynamic_tube() -> tuple[Tube, list[Obstacle]]:
-    """The paper's dynamic scenario (section 4.2.2), reconstructed: tube and two obstacles.
+    """A tube with two obstacles after the paper's dynamic scenario (section 4.2.2), for tests.
+
+    The built-in `paper-dynamic-12` scenario reconstructs the same section differently (a
+    straight tube, obstacles at x = 6.5 and 13 m: its TOML says why); this S-bend is the
+    geometry the tube, hull and elastic tests exercise.
 
     The paper publishes only figures: a 19.5 m tube, nominal radius 1 m (effective 0.8 m with
     r'_min 0.4 m), two elliptical obstacles at 0.3 m/s intruding from different sides, 1.5 m

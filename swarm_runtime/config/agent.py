@@ -1,5 +1,6 @@
-"""How an agent copes with an imperfect network (issue 7): the paper assumes synchronous, perfect
-exchange of APTs; these settings say what an agent does when that does not hold.
+"""How an agent copes with an imperfect network: the paper assumes synchronous, perfect exchange
+of APTs; these settings say what an agent does when that does not hold (docs/METHOD.md,
+"Non-cooperative neighbours and relinearisation").
 
 With `delay_handling = false` the agent behaves as the paper assumes: every neighbour APT is taken
 as if it were one step old and cooperative, whatever its real age.
@@ -13,10 +14,10 @@ import msgspec
 class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     delay_handling: bool = True
     # Extra separation kept from a neighbour whose APT is older than one step: it may have
-    # deviated from it by up to rate x extra age (bounded). Off by default: measured on
-    # paper-dynamic-12 under 100-200 ms latency and 10-30 % drop, evaluating APTs by time alone
-    # kept every run collision-free, while a margin of v_max x age crowded the tube (hundreds of
-    # tube violations at 200 ms); see docs/BENCHMARKS.md, safety frontier.
+    # deviated from it by up to rate x extra age (bounded). Off by default: APTs evaluated by
+    # time already place a late neighbour where it said it would be, and a margin that grows
+    # with age widens every late pair at once, which crowds the tube (docs/BENCHMARKS.md,
+    # "Faults").
     stale_margin_rate: float = 0.0  # m per s of extra age
     stale_margin_max: float = 0.3  # m
     # A neighbour silent this long is non-cooperative: it gets the whole separation, held at the

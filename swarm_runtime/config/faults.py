@@ -1,4 +1,5 @@
-"""Typed configuration of injected faults (DESIGN 5): a scenario's `[faults]` table.
+"""Typed configuration of injected faults (docs/ARCHITECTURE.md, "Faults"): a scenario's
+`[faults]` table.
 
 Faults are injected at the receiver of every directed link `src -> dst` between processes
 (process names as the launcher spawns them: `world`, `tube`, `agent-<i>`, ...), so one agent's

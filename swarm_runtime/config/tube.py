@@ -82,17 +82,16 @@ class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # order of arrival (tube_service.exits), "fixed" keeps each agent's own slot.
     exits: Literal["by_arrival", "fixed"] = "by_arrival"
     # m of arc length before the nearest exit row: early enough that the swarm can still sort
-    # itself laterally (1 m left 7 of 10 paper-dynamic-12 seeds short of arriving, 3 m 1).
+    # itself laterally before the rows (measured: docs/REPRODUCTION.md).
     exit_claim_distance: float = 3.0
     # An agent measured this close to its slot keeps it (m): more than the world's arrival
     # tolerance (0.15 m, on true positions) plus the measurement noise.
     exit_park_distance: float = 0.3
     # Under the wall clock the service runs on its own timer, so the hull an agent plans with is
     # up to one period old (under the sim clock it is always fresh): updates twice per planning
-    # step keep hulls at moving walls fresher, for twice the service's CPU. With 1, 5 of 10
-    # hw-dynamic-3 MAVLink runs left the tube by up to 2.1 cm and 4 of 19 wall-clock
-    # paper-dynamic-12 runs by 2-13 agent-steps; with 2, 0 of 12 and 0 of 8, and the
-    # state-to-command latency the same (docs/BENCHMARKS.md).
+    # step keep hulls at moving walls fresher, for twice the service's CPU and no change in the
+    # state-to-command latency (measured: docs/BENCHMARKS.md, "Multi-process runtime" and
+    # "MAVLink").
     wall_updates_per_step: int = 2
 
     def __post_init__(self) -> None:

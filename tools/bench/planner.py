@@ -174,7 +174,7 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     result["always_over_risk_mean"] = round(result["always"]["mean_ms"] / result["mean_ms"], 3)
     result["backend"] = base.solver
     # The paper's rules exactly (activation at r'_min, rows from k_risk, per-step normals): what
-    # the issue's targets were set for; the defaults above add rows for safety.
+    # the benchmark's time targets are set for; the defaults above add rows for safety.
     paper = run_loop(PlannerConfig(solver=base.solver).paper_rules(), a.steps, a.seed)
     result["paper_rules"] = summary(paper)
     paper_always = PlannerConfig(solver=base.solver, activation="always").paper_rules()
