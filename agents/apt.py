@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarm_runtime.geometry import interpolate
+
 
 @dataclass(frozen=True)
 class APT:
@@ -33,23 +35,6 @@ class APT:
         """Positions (n, 3) at the given run times (linear interpolation, ends held)."""
         times = np.atleast_1d(np.asarray(times, dtype=float))
         return interpolate(self.points[None], np.array([self.t0]), np.array([self.h]), times)[0]
-
-
-def interpolate(points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """Batched `APT.at`: points (N, K, D), t0 (N,), h (N,), times (n,) shared by all or (N, n)
-    one row per APT -> (N, n, D)."""
-    K = points.shape[1]
-    times = times[None, :] if times.ndim == 1 else times
-    # Fractional index of each time into points: time t0 + (s + 1) h is points[s].
-    s = (times - t0[:, None]) / h[:, None] - 1.0
-    s = np.clip(s, 0.0, K - 1.0)
-    i0 = np.minimum(s.astype(np.intp), K - 2) if K > 1 else np.zeros_like(s, dtype=np.intp)
-    frac = (s - i0)[..., None]
-    rows = np.arange(points.shape[0])[:, None]
-    lower = points[rows, i0]
-    if K == 1:
-        return lower
-    return lower + frac * (points[rows, i0 + 1] - lower)
 
 
 def evaluate_apts(apts: Sequence[APT], times: np.ndarray) -> np.ndarray:

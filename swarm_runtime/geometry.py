@@ -1,4 +1,5 @@
-"""Geometry shared by the tube service (which builds it) and the planner (which uses it).
+"""Geometry shared by the tube service (which builds it) and the planner (which uses it), and
+the interpolation of planned trajectories (APTs) that the planner and the metrics share.
 
 Kept as plain numpy-backed dataclasses so the pure cores can exchange them without a bus; the wire
 message of the runtime is converted to and from these at the process boundary.
@@ -47,3 +48,20 @@ class HullConstraint:
         """Smallest distance from p (x, y) to a face, positive inside."""
         p = np.asarray(p, dtype=float)
         return float(np.min(self.b - self.A @ p[:2]))
+
+
+def interpolate(points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Batched `APT.at`: points (N, K, D), t0 (N,), h (N,), times (n,) shared by all or (N, n)
+    one row per APT -> (N, n, D)."""
+    K = points.shape[1]
+    times = times[None, :] if times.ndim == 1 else times
+    # Fractional index of each time into points: time t0 + (s + 1) h is points[s].
+    s = (times - t0[:, None]) / h[:, None] - 1.0
+    s = np.clip(s, 0.0, K - 1.0)
+    i0 = np.minimum(s.astype(np.intp), K - 2) if K > 1 else np.zeros_like(s, dtype=np.intp)
+    frac = (s - i0)[..., None]
+    rows = np.arange(points.shape[0])[:, None]
+    lower = points[rows, i0]
+    if K == 1:
+        return lower
+    return lower + frac * (points[rows, i0 + 1] - lower)

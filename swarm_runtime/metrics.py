@@ -4,15 +4,22 @@
 launcher, or a recorded log) and `finish()` gives `Metrics`. Distances between agents use the
 paper's ellipsoidal metric |Theta_r^-1 (p_i - p_j)| on TRUE positions; planned distances use the
 first point of each agent's new plan (where it commits to be one step later).
+
+The verdict (`Metrics.success`, `Metrics.failed`): no agent collision, no obstacle collision (a
+true centre within r_min / 2 of an obstacle's body), no tube violation, every agent arrived, and,
+in a run without injected faults, no pair of plans closer than r'_min (the paper's guarantee;
+with delays, drops or killed processes the planned separation is reported but not required).
 """
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import msgspec
 import numpy as np
+
+from swarm_runtime.geometry import interpolate
 
 SILENT_S = 1.0  # this long without a plan at the end of the run: the agent counts as silent
 MOVING_MPS = 0.05  # slower than this at the end: stopped
@@ -43,19 +50,37 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     collisions: int  # pairs-steps with true ellipsoidal distance below r_min
     tube_violations: int  # agent-steps with the true centre outside the effective tube
     min_obstacle_distance_m: float | None
+    # agent-steps whose true centre is within r_min / 2 of an obstacle's body (3-D, as
+    # tools.simulate.obstacle_distances measures it); 0 in logs from before it was counted
+    obstacle_collisions: int = 0
+    # pairs of plans closer than r'_min, paired as d_min_planned is (announcements left out)
+    planned_separation_violations: int = 0
+    faulted: bool = False  # the run had injected faults: planned separation is not required
     fallbacks: dict[str, int]  # rung -> count ("1" hard, "2" slack, "3" braking)
     mean_live_rows: float
     holding: list[int] = []  # agents that did not arrive
     holding_why: dict[str, str] = {}  # agent id -> why it is holding, as far as the truth says
 
     @property
+    def failed(self) -> list[str]:
+        """The verdict's checks this run failed, in the summary table's words (empty: success)."""
+        checks = [
+            ("agent collisions", self.collisions == 0 and self.d_min_m >= self.r_min_m),
+            ("obstacle collisions", self.obstacle_collisions == 0),
+            ("tube violations", self.tube_violations == 0),
+            ("not all arrived", self.arrived == self.agents),
+            ("planned separation < r'_min", self.faulted or self.planned_ok),
+        ]
+        return [name for name, ok in checks if not ok]
+
+    @property
+    def planned_ok(self) -> bool:
+        """Every pair of plans kept r'_min (the paper's guarantee in a fault-free run)."""
+        return self.planned_separation_violations == 0 and self.d_min_planned_m >= self.r_safe_m
+
+    @property
     def success(self) -> bool:
-        return (
-            self.arrived == self.agents
-            and self.collisions == 0
-            and self.tube_violations == 0
-            and self.d_min_m >= self.r_min_m
-        )
+        return not self.failed
 
 
 def pair_distances(points: np.ndarray, theta_z: float) -> np.ndarray:
@@ -72,6 +97,51 @@ def pairwise_min(points: np.ndarray, theta_z: float) -> float:
     return float(d.min()) if d.size else float("inf")
 
 
+def planned_across_times(
+    apts: Mapping[int, Sequence[tuple[int, float, np.ndarray]]],
+    announced: Mapping[int, Collection[int]],
+    theta_z: float,
+    r_safe: float,
+) -> tuple[float, set[tuple[int, int, int]]]:
+    """Smallest distance between an agent's new plan and each neighbour's plan in force when
+    it was made (the neighbour's newest APT from no later), at the plan's first point; and the
+    pairs closer than r_safe as (t0 of the new plan in ns, i, j) with i < j.
+
+    `apts`: agent -> its APTs as (t0_ns, h, points (K, 3)); `announced`: t0_ns -> the agents
+    whose APT then was a first-step announcement (rung 0), left out. Under the sim clock every
+    agent plans at the same times and this pairs plans made together (as `record_plans` does);
+    under the wall clock each agent plans on its own phase and no two APTs share a t0, so this
+    is the only pairing there is."""
+    series = {}
+    for a, items in apts.items():
+        kept = [
+            e
+            for e in sorted(items, key=lambda e: e[0])
+            if a not in announced.get(e[0], ()) and np.all(np.isfinite(e[2]))
+        ]
+        if kept and len({e[2].shape for e in kept}) == 1:
+            t0 = np.array([e[0] for e in kept], dtype=np.int64)
+            h = np.array([e[1] for e in kept])
+            series[a] = (t0, h, np.stack([e[2] for e in kept]))
+    inv = np.array([1.0, 1.0, 1.0 / theta_z])
+    best = float("inf")
+    violations: set[tuple[int, int, int]] = set()
+    for a, (t0a, ha, pa) in series.items():
+        t_first = t0a * 1e-9 + ha  # the time of each plan's first point
+        for b, (t0b, hb, pb) in series.items():
+            i = np.searchsorted(t0b, t0a, side="right") - 1  # b's newest APT by then
+            ok = i >= 0
+            if b == a or not ok.any():
+                continue
+            i = i[ok]
+            other = interpolate(pb[i], t0b[i] * 1e-9, hb[i], t_first[ok][:, None])[:, 0]
+            d = np.linalg.norm((pa[ok, 0] - other) * inv, axis=1)
+            best = min(best, float(d.min()))
+            pair = (min(a, b), max(a, b))
+            violations.update((t, *pair) for t in t0a[ok][d < r_safe].tolist())
+    return best, violations
+
+
 @dataclass
 class MetricsAccumulator:
     scenario: str
@@ -81,12 +151,21 @@ class MetricsAccumulator:
     r_min: float
     r_safe: float
     theta_z: float
+    faulted: bool = False  # injected faults: see Metrics.faulted
     d_min: float = float("inf")
     d_min_planned: float = float("inf")
     min_clearance: float = float("inf")
     min_obstacle: float = float("inf")
     collisions: int = 0
     violations: int = 0
+    obstacle_collisions: int = 0
+    # (t0 in ns, i, j), i < j, of each pair of plans closer than r'_min: a set, so that the two
+    # pairings of the same plans (record_plans, and across planning times at finish) count once
+    planned_violations: set[tuple[int, int, int]] = field(default_factory=set)
+    # agent -> its APTs as (t0_ns, h, points) and the t0s of its announcements: planned
+    # separation across planning times (`planned_across_times`), computed at finish
+    apts: dict[int, list[tuple[int, float, np.ndarray]]] = field(default_factory=dict)
+    announced: dict[int, set[int]] = field(default_factory=dict)  # t0_ns -> agents
     solve_ms: list[float] = field(default_factory=list)
     qp_ms: list[float] = field(default_factory=list)
     live_rows: list[int] = field(default_factory=list)
@@ -100,8 +179,10 @@ class MetricsAccumulator:
         truth: Mapping[int, np.ndarray],
         clearances: Mapping[int, float],
         obstacle_distance: float | None = None,
+        obstacle_distances: Mapping[int, float] | None = None,
     ) -> None:
-        """One sample of the true state: separation, tube clearance, obstacle distance."""
+        """One sample of the true state: separation, tube clearance, obstacle distance (the
+        smallest, or each agent's to its nearest obstacle: then contacts are counted too)."""
         self.last_truth = {i: np.asarray(x, dtype=float) for i, x in truth.items()}
         points = np.array([truth[i][:3] for i in sorted(truth)])
         d = pair_distances(points, self.theta_z)
@@ -114,6 +195,10 @@ class MetricsAccumulator:
                 self.violations += 1
         if obstacle_distance is not None:
             self.min_obstacle = min(self.min_obstacle, obstacle_distance)
+        for d_ob in (obstacle_distances or {}).values():
+            self.min_obstacle = min(self.min_obstacle, d_ob)
+            if d_ob < 0.5 * self.r_min:
+                self.obstacle_collisions += 1
 
     def record_plans(
         self,
@@ -125,14 +210,25 @@ class MetricsAccumulator:
         agents whose step was a first-step announcement (rung 0), their measured position and
         not a plan made with the neighbours', so not counted in the planned separation."""
         self.last_planned.update(dict.fromkeys(first_points, t))
-        points = np.array([p for i, p in sorted(first_points.items()) if i not in announced])
-        points = points.reshape(-1, 3)
-        self.d_min_planned = min(self.d_min_planned, pairwise_min(points, self.theta_z))
+        ids = [i for i in sorted(first_points) if i not in announced]
+        points = np.array([first_points[i] for i in ids]).reshape(-1, 3)
+        d = pair_distances(points, self.theta_z)
+        if d.size:
+            self.d_min_planned = min(self.d_min_planned, float(d.min()))
+            iu = np.triu_indices(len(ids), 1)
+            t_ns = round(t * 1e9)
+            for a, b in zip(iu[0][d < self.r_safe], iu[1][d < self.r_safe], strict=True):
+                self.planned_violations.add((t_ns, ids[a], ids[b]))
 
-    def record_planned_distance(self, distance: float) -> None:
-        """A planned separation found by another pairing of plans (tools.analyze: across the
-        agents' own planning times under the wall clock)."""
-        self.d_min_planned = min(self.d_min_planned, float(distance))
+    def record_apt(
+        self, agent_id: int, t0_ns: int, h: float, points: np.ndarray, announced: bool = False
+    ) -> None:
+        """One APT as sent (an announcement: `announced`), for the pairing across planning
+        times that `finish` makes. The one-process simulation and the log analyzer both feed
+        every APT here, so both compute the planned separation by the same code."""
+        self.apts.setdefault(agent_id, []).append((t0_ns, h, np.asarray(points, dtype=float)))
+        if announced:
+            self.announced.setdefault(t0_ns, set()).add(agent_id)
 
     def record_solve(self, total_ms: float, qp_ms: float, rung: int, live_rows: int) -> None:
         if rung == 0:  # a first step's announcement: no QP was solved (PlannerConfig)
@@ -144,6 +240,11 @@ class MetricsAccumulator:
 
     def finish(self, arrival_times: Mapping[int, float], t_end: float) -> Metrics:
         self.t_end = t_end
+        best, violations = planned_across_times(
+            self.apts, self.announced, self.theta_z, self.r_safe
+        )
+        self.d_min_planned = min(self.d_min_planned, best)
+        self.planned_violations |= violations
         solve = np.array(self.solve_ms) if self.solve_ms else np.zeros(1)
         all_arrived = len(arrival_times) == len(self.agent_ids)
         return Metrics(
@@ -171,6 +272,9 @@ class MetricsAccumulator:
             min_obstacle_distance_m=None
             if self.min_obstacle == float("inf")
             else self.min_obstacle,
+            obstacle_collisions=self.obstacle_collisions,
+            planned_separation_violations=len(self.planned_violations),
+            faulted=self.faulted,
             fallbacks={k: v for k, v in self.rungs.items() if k != "1"},
             mean_live_rows=float(np.mean(self.live_rows)) if self.live_rows else 0.0,
             holding=sorted(set(self.agent_ids) - set(arrival_times)),

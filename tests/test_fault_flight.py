@@ -17,6 +17,8 @@ from swarm_runtime.config.scenario import resolve
 from swarm_runtime.metrics import Metrics
 from tools.simulate import simulate
 
+pytestmark = [pytest.mark.slow]  # 27 whole flights
+
 FAULTS: dict[str, list[str]] = {
     "latency-100ms": [
         'faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], latency=0.1, jitter=0.02}]'
@@ -41,7 +43,31 @@ FAULTS: dict[str, list[str]] = {
     "tube-restarted": ['faults.events=[{at=5.0, process="tube", action="restart", duration=3.0}]'],
 }
 
-CASES = [(fault, seed) for fault in sorted(FAULTS) for seed in (0, 1, 2)]
+# The tests of one case share its flight (cached per process): one xdist group per case.
+CASES = [
+    pytest.param(fault, seed, marks=pytest.mark.xdist_group(f"flight-{fault}-{seed}"))
+    for fault in sorted(FAULTS)
+    for seed in (0, 1, 2)
+]
+# While the tube service is down no process tells an agent where an obstacle is: the planner
+# sees obstacles only through its hull, so an agent holding on its last hull is reached by an
+# obstacle moving into the tube (0.07-0.1 m from its footprint, < r_min / 2). Open: agents need
+# the obstacles themselves (their own rows against a non-cooperative body) to stay clear then.
+BLIND_WHILE_THE_TUBE_IS_DOWN = pytest.mark.xfail(
+    reason="agents are blind to obstacles while the tube service is down", strict=True
+)
+OBSTACLE_CASES = [
+    pytest.param(
+        fault,
+        seed,
+        marks=[
+            pytest.mark.xdist_group(f"flight-{fault}-{seed}"),
+            *([BLIND_WHILE_THE_TUBE_IS_DOWN] if fault == "tube-restarted" else []),
+        ],
+    )
+    for fault in sorted(FAULTS)
+    for seed in (0, 1, 2)
+]
 
 
 @functools.cache
@@ -54,6 +80,7 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.collisions == 0, (fault, seed, m.d_min_m)
     assert m.d_min_m >= m.r_min_m
+    assert m.faulted  # planned separation is reported, not required, under faults
     killed = {5} if fault == "agent-killed" else set()
     assert set(m.holding) == killed, m.holding_why  # every agent alive arrives
     assert m.arrived == m.agents - len(killed)
@@ -66,6 +93,12 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
 def test_paper_dynamic_12_stays_in_the_tube(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.tube_violations == 0, (fault, seed, m.min_boundary_clearance_m)
+
+
+@pytest.mark.parametrize(("fault", "seed"), OBSTACLE_CASES)
+def test_paper_dynamic_12_keeps_clear_of_the_obstacles(fault: str, seed: int) -> None:
+    m = flight(fault, seed)
+    assert m.obstacle_collisions == 0, (fault, seed, m.min_obstacle_distance_m)
 
 
 def test_a_faulted_run_is_reproducible() -> None:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -100,3 +103,62 @@ def test_r_safe_set_or_derived() -> None:
     assert derived.r_safe == pytest.approx(0.2 + 2 * 0.09, abs=1e-4)  # 3 sigma at delta 0.0027
     with pytest.raises(sc.ScenarioError, match="r_min_prime"):
         sc.resolve("corridor-swap-2", ["planner.r_min_prime=nan"])
+
+
+# --- bad files through the CLI: exit 2 and one message naming the file and the field ----------
+
+STRAIGHT = '[geometry]\nkind = "straight"\nstart = [0.0, 0.0]\nend = [10.0, 0.0]\n'
+BAD_FILES = {
+    # rich markup must not eat the brackets of a table's name
+    "ids": (STRAIGHT + "[swarm]\nagents = 2\n[[agents]]\nid = 5\n", "[[agents]] ids must be in"),
+    "exit-outside": (
+        STRAIGHT + "[swarm]\nagents = 2\n[[agents]]\nid = 1\nexit = [30.0, 0.0, 1.0]\n",
+        "agents[1].exit: [30.0, 0.0, 1.0] is outside the tube",
+    ),
+    "s-bend-radii": (
+        '[geometry]\nkind = "s_bend"\nradii = [1.0, 0.8, 1.0]\n',
+        'geometry: radii with kind = "s_bend" takes two values',
+    ),
+    "speed-one-point": (
+        STRAIGHT + "[[obstacles]]\nid = 0\npath = [[5.0, 3.0]]\nspeed = 0.4\n",
+        "obstacles[0]: speed moves an obstacle along a path of two or more points",
+    ),
+    "no-geometry": ("[swarm]\nagents = 2\n", "geometry: missing; a scenario needs a [geometry]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FILES))
+def test_a_bad_file_exits_2_naming_the_file_and_the_field(tmp_path: Path, case: str) -> None:
+    text, message = BAD_FILES[case]
+    path = tmp_path / f"{case}.toml"
+    path.write_text(text)
+    out = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "simulate", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "400"},
+    )
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith(f"error: {path}: "), out.stderr
+    assert message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_s_bend_and_arc_radii_are_a_start_end_profile() -> None:
+    from tube_service.layout import build_tube
+
+    g = sc.GeometrySpec(kind="s_bend", length=12.0, amplitude=2.0, radii=[1.2, 0.8])
+    tube = build_tube(g, 0.4)
+    assert tube.radii[0] == pytest.approx(1.2) and tube.radii[-1] == pytest.approx(0.8)
+    g = sc.GeometrySpec(kind="straight", start=(0.0, 0.0), end=(8.0, 0.0), radii=[1.0, 0.7])
+    assert build_tube(g, 0.4).radii[-1] == pytest.approx(0.7)
+
+
+def test_a_one_point_obstacle_moves_by_velocity() -> None:
+    tree = {"geometry": {"kind": "straight"}, "obstacles": [{"id": 0, "path": [[5.0, 3.0]]}]}
+    tree["obstacles"][0]["velocity"] = [0.0, -0.4]
+    assert sc.from_tree("x", tree).obstacles[0].velocity == (0.0, -0.4)
+    tree["obstacles"][0]["speed"] = 0.4
+    with pytest.raises(sc.ScenarioError, match="obstacles\\[0\\]: speed"):
+        sc.from_tree("x", tree)

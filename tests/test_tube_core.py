@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import shapely
 
-from swarm_runtime.config.tube import TubeConfig
+from swarm_runtime.config.tube import ElasticConfig, TubeConfig
+from swarm_runtime.obstacles import Obstacle
 from tube_service.core import TubeServiceCore
 from tube_service.hull import AgentTask
 from tube_service.tube import Tube, paper_dynamic_tube
@@ -88,3 +90,35 @@ def test_walls_are_looked_ahead_by_planning_steps_when_updates_come_faster() -> 
     lookahead = TubeConfig().hull.wall_lookahead_steps
     assert set(asked["fast"]) == {lookahead * H}
     assert set(asked["lockstep"]) == {lookahead * H / 2}
+
+
+def test_a_blocked_stretch_growing_back_over_an_agent_stops_it_and_backs_it_out() -> None:
+    """Issue 16: the blocked stretch grew backwards past a holding agent (13.30 -> 13.02 with the
+    agent at 13.09) and its hull, capped only by a stretch starting ahead, lost the cap. Here a
+    wall across the whole tube comes towards an agent that stays put: while the stretch starts
+    ahead the hull ends at it, and once it reaches over the agent the hull ends at the agent's
+    own section and the sub-goal lies behind it, out of the stretch, while the agent is in its
+    back half; in the front half (the wall has mostly passed it) it may fly on out forwards."""
+    tube = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, (0.5, 2.5), 0.4)
+    task = AgentTask(0.0, np.array([12.0, 0.0, 1.5]))
+    rigid = ElasticConfig(max_offset=1e-3)  # the wall spans the tube: nothing to bend around
+    core = TubeServiceCore(tube, {0: task}, TubeConfig(elastic=rigid))
+    wall = Obstacle(0, "box", (0.3, 2.0), 2.0, path=np.array([[8.5, 0.0]]), velocity=(-0.4, 0.0))
+    p = np.array([6.0, 0.0, 1.5])
+    seen = {"ahead": 0, "over": 0}
+    for k in range(round(8.0 / H)):
+        up = core.step(round(k * H, 9), H, {0: p}, [wall])
+        hull = up.hulls[0]
+        reach = max(float(v[0]) for v in hull.vertices)  # straight tube along x: s = x
+        over = [b for b in up.blocked if b[0] <= p[0] <= 0.5 * (b[0] + b[1])]  # its back half
+        ahead = [b for b in up.blocked if b[0] > p[0]]
+        if over:
+            seen["over"] += 1
+            assert hull.blocked and reach <= p[0] + 0.02, (k, up.blocked, reach)
+            back = max(over[0][0] - 0.5, p[0] - 1.0)  # block_standoff 0.5, look_behind 1.0
+            assert hull.subgoal[0] == pytest.approx(back, abs=0.02), (k, up.blocked)
+        elif ahead:
+            seen["ahead"] += 1
+            assert reach <= min(b[0] for b in ahead) + 0.02, (k, up.blocked, reach)
+        assert hull.contains(p)
+    assert seen["ahead"] > 0 and seen["over"] > 0

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.apt import interpolate
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
@@ -28,7 +27,8 @@ from swarm_runtime.messages import (
     apt_points,
 )
 from swarm_runtime.metrics import Metrics, MetricsAccumulator
-from tools.simulate import obstacle_distance, truth_clearance
+from swarm_runtime.validate import Guard, count
+from tools.simulate import obstacle_distances, truth_clearance
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
 
@@ -40,6 +40,9 @@ class RunAnalyzer:
     scenario: Scenario  # explicit, as the run used it
     keys: Keys
     rejections: Rejections = field(default_factory=Rejections)
+    # Semantic checks of a live feed (swarm_runtime.validate): what it refuses is counted in
+    # `rejections` and does not enter the metrics. None: decoding checks only (a log).
+    guard: Guard | None = None
     truth: dict[int, dict[int, np.ndarray]] = field(default_factory=lambda: defaultdict(dict))
     first_points: dict[int, dict[int, np.ndarray]] = field(
         default_factory=lambda: defaultdict(dict)
@@ -75,6 +78,9 @@ class RunAnalyzer:
         msg = self.rejections.decode(key, cls, data)
         if msg is None:
             return
+        if self.guard is not None and (reason := self.guard.admit(key, msg)) is not None:
+            count(self.rejections, key, reason)
+            return
         self.messages += 1
         if isinstance(msg, AgentState):
             self.truth[msg.stamp_ns][msg.agent_id] = np.array([*msg.p, *msg.vel])
@@ -87,7 +93,9 @@ class RunAnalyzer:
             self.tubes.append(msg)
         elif isinstance(msg, ObstacleMsg):
             self.obstacles[msg.stamp_ns][msg.obstacle_id] = msg
-        elif isinstance(msg, Event):
+        elif isinstance(msg, Event) and key == self.keys.event():
+            # Only the world's key carries the run's events; another process's own events key
+            # (event/<name>) is not the world's, whatever source its payload claims.
             self._event(msg)
 
     def _event(self, ev: Event) -> None:
@@ -110,6 +118,7 @@ class RunAnalyzer:
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
+            faulted=not s.faults.empty,
         )
         tubes = sorted(self.tubes, key=lambda m: (m.stamp_ns, m.seq))
         tube_at = _TubeTimeline(tubes)
@@ -121,14 +130,18 @@ class RunAnalyzer:
             seen = [
                 obstacle_from_msg(m, t) for _, m in sorted(self.obstacles.get(t_ns, {}).items())
             ]
-            acc.record_truth(truth, clearances, obstacle_distance(seen, truth, t))
+            acc.record_truth(
+                truth, clearances, obstacle_distances=obstacle_distances(seen, truth, t)
+            )
         announced: dict[int, set[int]] = defaultdict(set)
         for d in self.diags:
             if d.rung == 0:
                 announced[d.stamp_ns].add(d.agent_id)
         for t0 in sorted(self.first_points):
             acc.record_plans(self.first_points[t0], t0 * 1e-9, announced.get(t0, ()))
-        acc.record_planned_distance(self._planned_across_times(announced, cfg.theta_z))
+        for a, items in self.apts.items():
+            for t0, h, points in items:
+                acc.record_apt(a, t0, h, points, announced=a in announced.get(t0, ()))
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         t_end = (
@@ -137,40 +150,6 @@ class RunAnalyzer:
             else max(self.truth, default=0) * 1e-9
         )
         return acc.finish(self.arrivals, t_end)
-
-    def _planned_across_times(self, announced: dict[int, set[int]], theta_z: float) -> float:
-        """Smallest distance between an agent's new plan and each neighbour's plan in force
-        when it was made (the neighbour's newest APT from no later), at the plan's first point.
-
-        Under the sim clock every agent plans at the same times, and this is the pairing of
-        `record_plans`; under the wall clock each agent plans on its own phase and no two APTs
-        share a t0, so this is the only pairing there is. Announcements (rung 0) are left out."""
-        series = {}
-        for a, items in self.apts.items():
-            skip = announced.get
-            kept = [
-                e
-                for e in sorted(items, key=lambda e: e[0])
-                if a not in skip(e[0], ()) and np.all(np.isfinite(e[2]))
-            ]
-            if kept and len({e[2].shape for e in kept}) == 1:
-                t0 = np.array([e[0] for e in kept], dtype=np.int64)
-                h = np.array([e[1] for e in kept])
-                series[a] = (t0, h, np.stack([e[2] for e in kept]))
-        inv = np.array([1.0, 1.0, 1.0 / theta_z])
-        best = float("inf")
-        for a, (t0a, ha, pa) in series.items():
-            t_first = t0a * 1e-9 + ha  # the time of each plan's first point
-            for b, (t0b, hb, pb) in series.items():
-                i = np.searchsorted(t0b, t0a, side="right") - 1  # b's newest APT by then
-                ok = i >= 0
-                if b == a or not ok.any():
-                    continue
-                i = i[ok]
-                other = interpolate(pb[i], t0b[i] * 1e-9, hb[i], t_first[ok][:, None])[:, 0]
-                d = np.linalg.norm((pa[ok, 0] - other) * inv, axis=1)
-                best = min(best, float(d.min()))
-        return best
 
 
 class _TubeTimeline:

@@ -29,6 +29,8 @@ ROWS: list[tuple[str, str, str]] = [
     ("min_boundary_clearance_m", "min tube clearance", "{:.4f} m"),
     ("min_obstacle_distance_m", "min obstacle distance", "{:.4f} m"),
     ("collisions", "collisions (< r_min)", "{}"),
+    ("obstacle_collisions", "obstacle collisions (< r_min/2)", "{}"),
+    ("planned_separation_violations", "planned pairs < r'_min", "{}"),
     ("tube_violations", "tube violations", "{}"),
     ("mean_live_rows", "live rows (mean)", "{:.1f}"),
 ]
@@ -53,5 +55,9 @@ def metrics_table(m: Metrics, title: str | None = None) -> Table:
     table.add_row("fallbacks", fallbacks, "")
     for i in m.holding:
         table.add_row(f"not arrived: {i}", m.holding_why.get(str(i), ""), "")
-    table.add_row("verdict", "[green]success[/]" if m.success else "[red]failed[/]", "")
+    failed = m.failed
+    verdict = "[green]success[/]" if not failed else "[red]failed:[/] " + ", ".join(failed)
+    if m.faulted and not m.planned_ok:
+        verdict += " (planned separation not required: faults injected)"
+    table.add_row("verdict", verdict, "")
     return table

@@ -43,19 +43,30 @@ def truth_clearance(tube: Tube, p: np.ndarray) -> float:
     return min(tube.clearance(p[:2]), p[2] - tube.z_min, tube.z_max - p[2])
 
 
+def obstacle_distances(
+    obstacles: list[Obstacle], truth: dict[int, np.ndarray], t: float
+) -> dict[int, float] | None:
+    """Each agent centre's distance to its nearest obstacle body (3-D: above it counts as
+    clear; negative inside the footprint below its height); None without obstacles."""
+    if not obstacles:
+        return None
+    out = {}
+    for i, x in truth.items():
+        best = float("inf")
+        for o in obstacles:
+            d_xy = o.distance(x[:2], t)
+            above = x[2] - o.height
+            best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
+        out[i] = best
+    return out
+
+
 def obstacle_distance(
     obstacles: list[Obstacle], truth: dict[int, np.ndarray], t: float
 ) -> float | None:
     """Smallest distance from any agent centre to any obstacle body (3-D: above it counts)."""
-    if not obstacles:
-        return None
-    best = float("inf")
-    for o in obstacles:
-        for x in truth.values():
-            d_xy = o.distance(x[:2], t)
-            above = x[2] - o.height
-            best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
-    return best
+    each = obstacle_distances(obstacles, truth, t)
+    return None if each is None else min(each.values(), default=float("inf"))
 
 
 @dataclass
@@ -95,6 +106,9 @@ class SwarmSimulation:
         names = ["world", "tube", *(agent_process(i) for i in self.agents)]
         self.receivers = {n: Receiver(n, self.keys, model) for n in names}
         self.inboxes = {n: Inbox() for n in names}
+        # Each simulated process's session (Message.session): a restart is a new one, as a
+        # restarted process has, so that receivers drop the old one's history as theirs do.
+        self.sessions = {n: k + 1 for k, n in enumerate(names)}
         self.state_timeout_ns = round(scenario.agent.state_timeout * 1e9)
         self._was_down: set[str] = set()
         self.k = 0
@@ -106,6 +120,7 @@ class SwarmSimulation:
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
+            faulted=not scenario.faults.empty,
         )
         self.snapshot: WorldSnapshot = self.world.snapshot()
         self.current_tube: Tube = layout.tube
@@ -120,35 +135,42 @@ class SwarmSimulation:
         with one_blas_thread(self._blas):
             return self._step()
 
-    def _send(self, key: str, msg: Message, to: list[str]) -> None:
+    def _send(self, key: str, msg: Message, to: list[str], sender: str) -> None:
+        session = self.sessions[sender]
         for name in to:
             deliver_t, _ = self.receivers[name].verdict(key, msg)
-            self.inboxes[name].add(key, msg.seq, msg, deliver_t)
+            self.inboxes[name].add(key, msg.seq, msg, deliver_t, session)
 
     def _step(self) -> StepRecord:
         h, snap, k, keys = self.scenario.planner.h, self.snapshot, self.k, self.keys
         t_ns, seq, t = tick_ns(k, h), k + 1, snap.t
+        # Process events first: a process that comes back this step is there, with an empty
+        # inbox, before the step's states are published (as the world waits for it to join).
+        up = {name: self._up(name, t) for name in self.inboxes if name != "world"}
         for i, x in snap.measured.items():
-            self._send(keys.state(i), state_msg(i, x, t_ns, seq), ["tube", agent_process(i)])
+            self._send(
+                keys.state(i), state_msg(i, x, t_ns, seq), ["tube", agent_process(i)], "world"
+            )
         for o in snap.obstacles:
-            self._send(keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"])
-        tube_out = self._tube_step(t_ns) if self._up("tube", t) else None
+            self._send(
+                keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"], "world"
+            )
+        tube_out = self._tube_step(t_ns) if up["tube"] else None
         if tube_out is not None:
             self.current_tube = tube_out.update.tube
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
-            self._send(keys.hull(i), hull, [agent_process(i), "world"])
+            self._send(keys.hull(i), hull, [agent_process(i), "world"], "tube")
         gone = self.gone_at(t_ns)
         outputs = {
             i: out
             for i in self.agents
-            if self._up(agent_process(i), t)
-            and (out := self._agent_step(i, t_ns, gone)) is not None
+            if up[agent_process(i)] and (out := self._agent_step(i, t_ns, gone)) is not None
         }
         for i, out in outputs.items():
             others = [agent_process(j) for j in self.agents if j != i]
-            self._send(keys.apt(i), out.apt, others)
-            self._send(keys.cmd(i), out.cmd, ["world"])
+            self._send(keys.apt(i), out.apt, others, agent_process(i))
+            self._send(keys.cmd(i), out.cmd, ["world"], agent_process(i))
             d = out.diag
             self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         world_inbox = self.inboxes["world"]
@@ -165,6 +187,8 @@ class SwarmSimulation:
         self.metrics.record_plans(
             {i: np.asarray(m.points[0]) for i, m in apts.items()}, t, announced
         )
+        for i, m in apts.items():
+            self.metrics.record_apt(i, m.t0_ns, m.h, np.asarray(m.points), i in announced)
         record = StepRecord(t_ns=t_ns, truth=snap.truth, apts=apts)
         self.k += 1
         self.snapshot = self.world.step(h, t_next=tick_s(self.k, h))
@@ -185,6 +209,7 @@ class SwarmSimulation:
 
     def _restart(self, name: str) -> None:
         s = self.scenario
+        self.sessions[name] = max(self.sessions.values()) + 1
         if name == "tube":
             layout = build_layout(s)
             self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, s.tube))
@@ -239,7 +264,9 @@ class SwarmSimulation:
         clearances = {i: truth_clearance(tube, x[:3]) for i, x in snap.truth.items()}
         obstacles = list(snap.obstacles)
         self.metrics.record_truth(
-            snap.truth, clearances, obstacle_distance(obstacles, snap.truth, snap.t)
+            snap.truth,
+            clearances,
+            obstacle_distances=obstacle_distances(obstacles, snap.truth, snap.t),
         )
 
     def finish(self) -> Metrics:

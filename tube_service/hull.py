@@ -388,9 +388,14 @@ def build_hull(
 
     `s_goal` is the sub-goal's arc length on `tube`; at (or past) the exit slot's the sub-goal is
     the exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal,
-    which is then placed `block_standoff` before it so the agent holds. `stop` (x-y of where the
-    agent would come to rest braking now) is kept in the hull where a choice allows it: a hull
-    that holds the position but not the braking path leaves the planner no feasible plan.
+    which is then placed `block_standoff` before it so the agent holds. An agent the interval
+    has grown over leaves it by its nearer edge, away from what blocks it: in the back half
+    (the interval grew back over the agent) the hull ends at the agent's own section, so that
+    it never flies further in, and the sub-goal goes `block_standoff` before the interval, at
+    most `look_behind` back: it brakes and backs out. In the front half it flies on out (what
+    blocks is behind it; braking there holds it in the obstacle's way). `stop` (x-y of where
+    the agent would come to rest braking now) is kept in the hull where a choice allows it: a
+    hull that holds the position but not the braking path leaves the planner no feasible plan.
     """
     p = np.asarray(p, dtype=float)
     p_xy = p[:2]
@@ -405,6 +410,9 @@ def build_hull(
         if block[0] > s_a:
             s_end = block[0]
             s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
+        elif s_a - block[0] <= block[1] - s_a:  # in its back half: no further in, back out
+            s_end = s_a
+            s_goal = min(s_goal, max(block[0] - cfg.block_standoff, s_a - cfg.look_behind, 0.0))
     s_exit = exit_s(tube, task)
     is_final = task.wait_s is None and s_goal >= s_exit - 1e-9 and s_end >= s_exit
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)

@@ -33,16 +33,20 @@ def build_tube(geometry: GeometrySpec, r_safe: float) -> Tube:
     band = (geometry.z_min, geometry.z_max)
     g = geometry
     try:
+        profile = tuple(g.radii) if g.radii else g.radius  # arc, s_bend: (start, end) or one
+        if g.kind == "straight" and g.radii:  # one radius per end
+            ends = np.array([g.start, g.end], dtype=float)
+            return Tube.polyline(ends, np.asarray(g.radii), band, r_safe, spacing=g.spacing)
         if g.kind == "straight":
             return Tube.straight(g.start, g.end, g.radius, band, r_safe, spacing=g.spacing)
         if g.kind == "arc":
             return Tube.arc(
-                g.centre, g.arc_radius, g.angle_start, g.angle_end, g.radius, band, r_safe,
+                g.centre, g.arc_radius, g.angle_start, g.angle_end, profile, band, r_safe,
                 spacing=g.spacing,
             )  # fmt: skip
         if g.kind == "s_bend":
             return Tube.s_bend(
-                g.start, g.length, g.amplitude, g.radius, band, r_safe, spacing=g.spacing
+                g.start, g.length, g.amplitude, profile, band, r_safe, spacing=g.spacing
             )
         radii = list(g.radii) if g.radii else [g.radius] * len(g.waypoints)
         return Tube.polyline(
@@ -117,7 +121,10 @@ def build_layout(scenario: Scenario) -> Layout:
 def _check_slots(tube: Tube, slots: dict[int, np.ndarray], what: str, r_safe: float) -> None:
     for i, p in slots.items():
         if not tube.contains(p[:2]) or not tube.z_min <= p[2] <= tube.z_max:
-            raise ScenarioError(f"agents[{i}].{what}: {p.round(3).tolist()} is outside the tube")
+            raise ScenarioError(
+                f"agents[{i}].{what}: {p.round(3).tolist()} is outside the tube (x-y within its "
+                f"effective radius, radius - r'_min/2; z from {tube.z_min} to {tube.z_max} m)"
+            )
     ids = sorted(slots)
     for a in ids:
         for b in ids:

@@ -14,6 +14,7 @@ half-configured because the whole tree is validated before anything runs.
 from __future__ import annotations
 
 import copy
+import math
 import sys
 from importlib import resources
 from pathlib import Path
@@ -48,7 +49,7 @@ class GeometrySpec(_Spec):
 
     kind: Literal["straight", "arc", "s_bend", "polyline"] = "polyline"
     waypoints: list[Vec2] = []  # polyline
-    radii: list[float] = []  # polyline: one per waypoint, or empty to use `radius`
+    radii: list[float] = []  # polyline: one per waypoint; others: (start, end); [] = `radius`
     radius: float = 1.0
     start: Vec2 = (0.0, 0.0)  # straight, s_bend
     end: Vec2 = (10.0, 0.0)  # straight
@@ -69,8 +70,17 @@ class GeometrySpec(_Spec):
             raise ValueError("tube radii must be > 0")
         if self.kind == "polyline" and len(self.waypoints) < 2:
             raise ValueError("a polyline tube needs at least 2 waypoints")
-        if self.radii and len(self.radii) != len(self.waypoints):
-            raise ValueError("radii must have one value per waypoint")
+        if self.kind == "polyline" and self.radii and len(self.radii) != len(self.waypoints):
+            raise ValueError(
+                f"radii must have one value per waypoint ({len(self.waypoints)} waypoints, "
+                f"{len(self.radii)} radii), or be left out to use `radius` everywhere"
+            )
+        if self.kind != "polyline" and self.radii and len(self.radii) != 2:
+            raise ValueError(
+                f'radii with kind = "{self.kind}" takes two values, the tube radius at the '
+                f"start and at the end (a linear profile), not {len(self.radii)}; or leave "
+                "radii out and set one `radius`"
+            )
 
 
 class ObstacleSpec(_Spec, kw_only=True):
@@ -91,6 +101,12 @@ class ObstacleSpec(_Spec, kw_only=True):
             raise ValueError("an obstacle needs a path of at least one point")
         if min(self.size) <= 0 or self.height <= 0:
             raise ValueError("obstacle size and height must be > 0")
+        if len(self.path) == 1 and self.speed != 0.0:
+            raise ValueError(
+                "speed moves an obstacle along a path of two or more points; with a one-point "
+                "path it is unused: give velocity = [vx, vy] (m/s) to move it from that point, "
+                "or a second path point"
+            )
 
 
 class SwarmSpec(_Spec):
@@ -235,10 +251,33 @@ def resolve(source: str | Path, overrides: dict[str, Any] | list[str] | None = N
 
 
 def from_tree(label: str, tree: dict[str, Any]) -> Scenario:
+    if "geometry" not in tree:  # the default polyline has no waypoints: say what is missing
+        raise ScenarioError(
+            f"{label}: geometry: missing; a scenario needs a [geometry] table, e.g. kind = "
+            '"straight" with start = [0.0, 0.0], end = [10.0, 0.0] and radius = 1.0'
+        )
+    if (where := _nonfinite(tree)) is not None:
+        raise ScenarioError(f"{label}: {where[0]}: must be a finite number, not {where[1]!r}")
     try:
         return msgspec.convert(tree, Scenario)
     except msgspec.ValidationError as exc:
         raise ScenarioError(f"{label}: {_describe(exc)}") from exc
+
+
+def _nonfinite(tree: Any, path: str = "") -> tuple[str, float] | None:
+    """The first NaN or infinite number in the tree, with its dotted field name (no field of a
+    scenario takes one; a comparison with NaN is False, so range checks let it through)."""
+    if isinstance(tree, float) and not math.isfinite(tree):
+        return path or "value", tree
+    items: Any = ()
+    if isinstance(tree, dict):
+        items = ((f"{path}.{k}" if path else str(k), v) for k, v in tree.items())
+    elif isinstance(tree, (list, tuple)):
+        items = ((f"{path}[{i}]", v) for i, v in enumerate(tree))
+    for where, value in items:
+        if (found := _nonfinite(value, where)) is not None:
+            return found
+    return None
 
 
 def _describe(exc: msgspec.ValidationError) -> str:
