@@ -135,9 +135,10 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
     the stamp is the plan's run time), with the newest hull and neighbour APTs, evaluated by time.
 
     The slots follow the world's stamps, not this process's timer: the launcher's phases (i h / N)
-    then spread the swarm's solves over the step whatever moment each process started at (on
-    timers started at start-up, 6 of 12 agents planned from one frame in one measured run, and
-    their state-to-command latency doubled). No new measurement, no plan: the last command
+    then spread the swarm's solves over the step whatever moment each process started at. On
+    timers started with the processes, the start-up moments decide the alignment, and agents
+    that share a frame queue behind each other's solves (docs/BENCHMARKS.md, "Multi-process
+    runtime"). No new measurement, no plan: the last command
     expires and the vehicle brakes; the first measurement after a gap is planned from at once,
     the next plan is in the slot again. A step that takes longer than the run time to the next
     slot is a missed deadline."""

@@ -31,6 +31,7 @@ from swarm_runtime.messages import (
     hull_from_msg,
     vec,
 )
+from swarm_runtime.validate import apt_fits
 
 COMMAND_VALID_STEPS = 2.5  # a command is valid this many steps; then the vehicle brakes
 
@@ -81,7 +82,11 @@ class AgentRunner:
         gone: AbstractSet[int] = frozenset(),
     ) -> AgentOutput:
         """Plan step t_ns from the newest state, hull and neighbour APTs (keyed by agent id);
-        `gone`: neighbours whose process is known to have left (liveliness)."""
+        `gone`: neighbours whose process is known to have left (liveliness). An APT that does
+        not fit this planner (h, K, finite points; swarm_runtime.validate) is left out: the
+        shells reject it on receipt, this keeps the core safe whoever calls it."""
+        cfg = self.config
+        neighbours = {j: m for j, m in neighbours.items() if apt_fits(m, cfg.h, cfg.K) is None}
         x = np.array([*state.p, *state.vel])
         hold = self._hold(t_ns * 1e-9, neighbours, gone)
         out = self.planner.step(
@@ -122,9 +127,9 @@ class AgentRunner:
     def _hold(self, t: float, neighbours: Mapping[int, AptMsg], gone: AbstractSet[int]) -> bool:
         """Hold (announce a braking plan) until every other agent's plan has been heard, at most
         `start_wait` s after this agent's first step: a plan made without a neighbour's APT, or
-        on APTs of neighbours that have not heard of it, may close in on them (paper-dynamic-12
-        under 200 ms latency and 10-30 % drop: the fault frontier's only collisions came 1.4-1.6
-        s after the start). Once it solves it never holds again."""
+        on APTs of neighbours that have not heard of it, may close in on them (under latency,
+        in the packed start grid; docs/BENCHMARKS.md, "Faults"). Once it solves it never holds
+        again."""
         r = self.robustness
         if self._started_at is None:
             self._started_at = t
@@ -175,6 +180,8 @@ class AgentRunner:
         COMMAND_VALID_STEPS after the APT was made and its vehicle braked to a hover (about
         v_max / 2 a_max further on); from there on it is held still."""
         hold = COMMAND_VALID_STEPS * h + self.config.v_max / (2.0 * self.config.a_max)
+        if len(points) == 0 or not h > 0:
+            return points.copy()
         cut = min(len(points), max(1, math.ceil(hold / h)))
         out = points.copy()
         out[cut:] = points[cut - 1]

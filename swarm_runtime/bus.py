@@ -17,8 +17,8 @@ works with remote endpoints.
 Subscriptions keep the newest `capacity` samples in a ring (a slow consumer never blocks Zenoh's
 network threads) filled by a callback that only files the payload's bytes and rings the bus's
 `Doorbell`, so a waiting process wakes the moment a sample arrives (decoding stays in the main
-loop). Polling a channel with a back-off instead added up to its 2 ms pause per hop to every
-state-to-command round trip, and cost each idle process about 1-2 % of a core. A FifoChannel that
+loop). A channel polled with a back-off instead adds up to its pause (2 ms) per hop to every
+state-to-command round trip and costs each idle process about 1-2 % of a core. A FifoChannel that
 never drops (and makes Zenoh wait when full) stays available for the recorder, which polls.
 Every wait has a timeout, so a waiting process stays responsive to signals and to its deadlines.
 """
@@ -44,6 +44,7 @@ import zenoh
 log = logging.getLogger(__name__)
 
 Mode = Literal["peer", "client", "router"]
+TlsPaths = tuple[str, str, str]  # (CA, certificate, private key) PEM files
 LOOPBACK_ANY = "tcp/127.0.0.1:0"
 _POLL_MIN_S = 1e-4
 POLL_MAX_S = 2e-3
@@ -59,6 +60,14 @@ class BusConfig:
     lease_ms: int | None = None  # shorter link lease detects frozen processes faster
     connect_timeout_ms: int = 5000  # give up (zenoh.open raises) if no endpoint answers
     gossip: bool = True  # peers learn of each other through the hub (peer mesh only)
+    # TLS (swarm_runtime.security): the run's CA and this process's certificate and key (PEM
+    # paths). A router listening on tls/ with them verifies its clients (mutual TLS); a client
+    # presents them to the router and verifies the router's certificate by the dialled name.
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    # Router only: zenoh's `access_control` section as JSON (rules by certificate common name).
+    access_control: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -69,21 +78,50 @@ class BusConfig:
             raise ValueError("a zenoh client needs at least one connect endpoint")
         if self.lease_ms is not None and self.lease_ms < 100:
             raise ValueError("lease_ms below 100 ms makes links flap on a loaded machine")
+        tls = (self.tls_ca, self.tls_cert, self.tls_key)
+        if any(tls) and not all(tls):
+            raise ValueError("TLS needs all three of the CA, the certificate and the key")
+        if self.access_control is not None and self.mode != "router":
+            raise ValueError("access control is enforced by the router; set it there")
+
+    @property
+    def secure(self) -> bool:
+        return self.tls_ca is not None
 
     @classmethod
-    def hub(cls, listen: Sequence[str] = (LOOPBACK_ANY,), lease_ms: int | None = None) -> BusConfig:
+    def hub(
+        cls,
+        listen: Sequence[str] = (LOOPBACK_ANY,),
+        lease_ms: int | None = None,
+        tls: TlsPaths | None = None,
+        access_control: str | None = None,
+    ) -> BusConfig:
         """The launcher's session: a router listening on `listen` (default: any free loopback
-        port, read it back with `Bus.locators()`)."""
-        return cls(mode="router", listen=tuple(listen), lease_ms=lease_ms)
+        port, read it back with `Bus.locators()`); with `tls` (ca, cert, key) it verifies its
+        clients' certificates, and `access_control` (JSON) says what each may do."""
+        ca, cert, key = tls or (None, None, None)
+        return cls(
+            mode="router", listen=tuple(listen), lease_ms=lease_ms,
+            tls_ca=ca, tls_cert=cert, tls_key=key, access_control=access_control,
+        )  # fmt: skip
 
     @classmethod
     def member(
-        cls, connect: Sequence[str], mode: Mode = "client", lease_ms: int | None = None
+        cls,
+        connect: Sequence[str],
+        mode: Mode = "client",
+        lease_ms: int | None = None,
+        tls: TlsPaths | None = None,
     ) -> BusConfig:
         """A child's session connecting to the hub; a peer also listens on a loopback port so that
-        the other peers, told of it by gossip, can connect to it directly."""
+        the other peers, told of it by gossip, can connect to it directly. `tls`: (ca, cert,
+        key) for a hub on tls/."""
         listen = (LOOPBACK_ANY,) if mode == "peer" else ()
-        return cls(mode=mode, listen=listen, connect=tuple(connect), lease_ms=lease_ms)
+        ca, cert, key = tls or (None, None, None)
+        return cls(
+            mode=mode, listen=listen, connect=tuple(connect), lease_ms=lease_ms,
+            tls_ca=ca, tls_cert=cert, tls_key=key,
+        )  # fmt: skip
 
     def with_connect(self, connect: Sequence[str]) -> BusConfig:
         return replace(self, connect=tuple(connect))
@@ -113,8 +151,23 @@ class BusConfig:
             c.insert_json5("connect/exit_on_failure", "true")
         if self.lease_ms is not None:
             c.insert_json5("transport/link/tx/lease", str(self.lease_ms))
-        # The admin space is where the bound port of a ":0" listener can be read back.
+        # The admin space is where the bound port of a ":0" listener can be read back (by this
+        # session's own queries; access control denies it to every client of a secure hub).
         c.insert_json5("adminspace/enabled", json.dumps(bool(self.listen)))
+        if self.secure:
+            # enable_mtls on both sides: the accepting one demands a certificate, the dialling
+            # one presents its own (zenoh sends no client certificate without it).
+            tls: dict[str, object] = {"root_ca_certificate": self.tls_ca, "enable_mtls": True}
+            if self.listen:  # the side that accepts: present ours, demand the client's
+                tls.update(listen_certificate=self.tls_cert, listen_private_key=self.tls_key)
+            if self.connect:  # the side that dials: present ours, check the server's name
+                tls.update(
+                    connect_certificate=self.tls_cert, connect_private_key=self.tls_key,
+                    verify_name_on_connect=True,
+                )  # fmt: skip
+            c.insert_json5("transport/link/tls", json.dumps(tls))
+        if self.access_control is not None:
+            c.insert_json5("access_control", self.access_control)
         return c
 
 
@@ -451,7 +504,7 @@ class Bus:
         return w
 
     def locators(self, timeout: float = 2.0) -> list[str]:
-        """The endpoints this session actually listens on (with the real port of a ':0')."""
+        """The endpoints the session actually listens on (with the real port of a ':0')."""
         self._check_open()
         if not self.config.listen:
             return []

@@ -89,8 +89,16 @@ class Inbox:
 
     depth: int = 64  # per key: enough for 2.5 s of 5 Hz APTs or 1.3 s of 50 Hz states
     _by_key: dict[str, deque[tuple[int, Any, float | None]]] = field(default_factory=dict)
+    _session: dict[str, int] = field(default_factory=dict)  # key -> its sender's session now
+    _ended: dict[str, set[int]] = field(default_factory=dict)  # key -> sessions replaced
 
-    def add(self, key: str, seq: int, message: Any, deliver_t: float | None = 0.0) -> None:
+    def add(
+        self, key: str, seq: int, message: Any, deliver_t: float | None = 0.0, session: int = 0
+    ) -> None:
+        """File a message. `session` is its sender's (Message.session; 0: none): seq counts
+        within a session, so a sender that restarts starts again from 1 under a new one."""
+        if not self._in_current_session(key, session):
+            return
         history = self._by_key.setdefault(key, deque(maxlen=self.depth))
         entry = (seq, message, deliver_t)
         if history and seq <= history[-1][0]:
@@ -100,6 +108,24 @@ class Inbox:
             history.extend(items[-self.depth :])
             return
         history.append(entry)
+
+    def _in_current_session(self, key: str, session: int) -> bool:
+        """A new session on a key (its sender restarted) replaces the old one's history, whose
+        higher seqs would otherwise hide the new messages; a late message of a replaced session
+        is dropped."""
+        current = self._session.get(key)
+        if not session or current == session:
+            return True
+        if current is None:
+            self._session[key] = session
+            return True
+        ended = self._ended.setdefault(key, set())
+        if session in ended:
+            return False
+        ended.add(current)
+        self._session[key] = session
+        self._by_key.pop(key, None)
+        return True
 
     def last_seq(self, key: str) -> int | None:
         history = self._by_key.get(key)
@@ -143,8 +169,8 @@ class Barrier:
         if tick != self.tick or phase != self.phase or process not in self.members:
             return False
         self.acked.add(process)
-        for key, seq in published.items():
-            self.published[key] = max(seq, self.published.get(key, -1))
+        for key, seq in published.items():  # each key has one publisher, which says its last
+            self.published[key] = seq  # seq: lower than before only after it restarted
         return True
 
     def remove(self, process: str) -> None:

@@ -1,4 +1,4 @@
-"""Key expressions of one run (DESIGN 5), built and parsed in one place.
+"""Key expressions of one run, built and parsed in one place (docs/METHOD.md, "Key layout").
 
 Every key lives under `swarm/<run>/`, with one run id per launch, so two runs sharing a Zenoh
 network never see each other's messages: run ids are single key-expression chunks made of
@@ -15,6 +15,9 @@ from typing import NamedTuple
 ROOT = "swarm"
 _CHUNK = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
 _RUN_ID = re.compile(r"[a-z0-9][a-z0-9_-]{0,39}")
+
+WORLD = "world"
+"""The world's process name: the one publisher of the run's own events (`Keys.event`)."""
 
 AGENT_KINDS = ("state", "truth", "cmd", "apt", "hull", "diag")
 """Per-agent keys: swarm/<run>/agent/<i>/<kind>."""
@@ -105,7 +108,14 @@ class Keys:
         return f"{self.prefix}/clock/ack/{validate_name(process)}"
 
     def event(self) -> str:
+        """The run's events (arrived, finished, latency, process.left): the world's only."""
         return f"{self.prefix}/event"
+
+    def process_event(self, process: str) -> str:
+        """The events of one process other than the world (injected faults, hull rebuilds,
+        MAVLink counters): under its own key, so that access control can give each process
+        its own and no one else the run's."""
+        return f"{self.prefix}/event/{validate_name(process)}"
 
     def scenario(self) -> str:
         """Queryable: the run's explicit scenario TOML, served by the launcher."""
@@ -144,12 +154,12 @@ class Keys:
             "obstacle": lambda: self.obstacle(id),  # type: ignore[arg-type]
             "clock": lambda: self.clock(),
             "ack": lambda: self.ack(id),  # type: ignore[arg-type]
-            "event": lambda: self.event(),
+            "event": lambda: self.event() if id is None else self.process_event(id),  # type: ignore[arg-type]
             "alive": lambda: self.alive(id),  # type: ignore[arg-type]
         }
         if kind not in builders:
             raise ValueError(f"unknown key kind {kind!r}")
-        if (id is None) != (kind in ("tube_state", "clock", "event")):
+        if kind != "event" and (id is None) != (kind in ("tube_state", "clock")):
             raise ValueError(f"key kind {kind!r} with id {id!r}")
         return builders[kind]()
 
@@ -186,6 +196,8 @@ def _parse_tail(parts: list[str]) -> ParsedKey | None:
             return ParsedKey("ack", name)
         case ["event"]:
             return ParsedKey("event", None)
+        case ["event", name] if _CHUNK.fullmatch(name):
+            return ParsedKey("event", name)
         case ["alive", name] if _CHUNK.fullmatch(name):
             return ParsedKey("alive", name)
     return None

@@ -14,10 +14,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -29,7 +31,14 @@ from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
 from swarm_runtime.priority import range_problem, set_normal, set_realtime
+from swarm_runtime.security import (
+    TlsFiles,
+    access_control,
+    run_credentials,
+    secure_endpoint,
+)
 from swarm_runtime.threads import child_environment
+from swarm_runtime.validate import Guard, count
 
 STOP_GRACE_S = 5.0
 # Without these the run cannot go on; an agent, the tube service or the recorder that dies is
@@ -83,6 +92,9 @@ class LaunchPlan:
     # at this priority, the message carriers (router, world, vehicles) one above it, the rest at
     # normal priority; 0: all normal.
     rt_priority: int = 0
+    # Mutual TLS with a per-run CA and access control by certificate (swarm_runtime.security);
+    # False (`swarm launch --insecure`): plain tcp, anyone who reaches the router may do anything.
+    secure: bool = True
 
     def __post_init__(self) -> None:
         if self.vehicles not in VEHICLE_MODES:
@@ -119,7 +131,24 @@ class LaunchPlan:
         priority = self.carrier_priority if carrier else self.rt_priority
         return ["--rt-priority", str(priority)] if priority else []
 
-    def processes(self, endpoint: str) -> list[ProcessSpec]:
+    def bus_members(self) -> list[str]:
+        """Every process that joins the bus, hand-joined agents included (each gets a
+        certificate); vehicles speak MAVLink only."""
+        names = ["recorder"] if self.record is not None else []
+        return [*names, "tube", "world", *(agent_process(i) for i in range(self.agents))]
+
+    def processes(
+        self, endpoint: str, credentials: dict[str, TlsFiles] | None = None
+    ) -> list[ProcessSpec]:
+        """Every process to spawn; with `credentials` (name -> its TLS files) each bus member
+        is given its own."""
+        specs = self._processes(endpoint)
+        for spec in specs:
+            if credentials and spec.name in credentials:
+                spec.argv.extend(credentials[spec.name].argv())
+        return specs
+
+    def _processes(self, endpoint: str) -> list[ProcessSpec]:
         py, common = sys.executable, self.common(endpoint)
         specs: list[ProcessSpec] = []
         world_extra = [*self.extra_world_args, *self.realtime(carrier=True)]
@@ -181,6 +210,13 @@ class LaunchOutcome:
     wall_s: float = 0.0
     startup_s: float = 0.0
     rejected: int = 0
+    # "tls" (mutual TLS, access control by certificate) or "insecure" (plain tcp, --insecure)
+    transport: str = ""
+    # Messages refused by each process ("rejected" events, and the launcher's own), per
+    # "<key> <reason>" (swarm_runtime.validate).
+    rejected_msgs: dict[str, dict[str, int]] = field(default_factory=dict)
+    log_problem: str = ""  # why the log is incomplete ("disk full"), "" when it is not
+    rejoined: list[str] = field(default_factory=list)  # processes that came back (frozen)
 
 
 class ProcessFaults:
@@ -267,16 +303,23 @@ class Launcher:
         self.specs: dict[str, ProcessSpec] = {}
         scenario = resolve(plan.scenario_path)
         self.faults = ProcessFaults(scenario.faults.events, scenario.planner.h)
+        self.guard = Guard.for_scenario(scenario, plan.clock, self.keys)
+        self.rejected_msgs: dict[str, dict[str, int]] = {}
+        self.log_problem = ""
+        self.rejoined: list[str] = []
         self.expected_exit: set[str] = set()
         self.vehicle_urls: dict[int, str] = {}  # agent id -> its MAVLink URL (mavlink modes)
         self._log_files: list[object] = []
+        self.credentials: dict[str, TlsFiles] = {}  # secure: every bus member's TLS files
+        self.certs_dir: Path | None = None
+        self._temp_certs = False
 
     def run(self) -> LaunchOutcome:
         exit_on_signals()
         t0 = time.monotonic()
         outcome = LaunchOutcome(reason="start-failed")
         try:
-            hub = BusConfig.hub(self.plan.listen, lease_ms=self.plan.lease_ms)
+            hub = self._hub_config()
             with self._open_hub(hub) as bus:
                 self.endpoints = bus.locators()
                 self.endpoint = self.endpoints[0]
@@ -294,7 +337,30 @@ class Launcher:
         finally:
             self.stop_all()
         outcome.wall_s = time.monotonic() - t0
+        outcome.transport = "tls" if self.plan.secure else "insecure"
         return outcome
+
+    def _hub_config(self) -> BusConfig:
+        """Insecure: a router on the plan's endpoints. Secure: a per-run CA and certificates
+        under runs/<run>/certs (keys 0600), the router on tls/ only, verifying every client's
+        certificate, and access control that gives each certificate's common name only what
+        that process does."""
+        plan = self.plan
+        if not plan.secure:
+            return BusConfig.hub(plan.listen, lease_ms=plan.lease_ms)
+        if plan.run_dir is not None:
+            self.certs_dir = plan.run_dir / "certs"
+        else:
+            self.certs_dir = Path(tempfile.mkdtemp(prefix=f"swarm-{plan.run_id}-certs-"))
+            self._temp_certs = True
+        listen = tuple(secure_endpoint(e) for e in plan.listen)
+        members = plan.bus_members()
+        router, self.credentials = run_credentials(self.certs_dir, members, listen)
+        rules = access_control(self.keys, members, mavlink=plan.mavlink)
+        return BusConfig.hub(
+            listen, lease_ms=plan.lease_ms, tls=(router.ca, router.cert, router.key),
+            access_control=json.dumps(rules),
+        )  # fmt: skip
 
     def _open_hub(self, hub: BusConfig) -> Bus:
         """The router's threads real-time, this thread (analysis, progress) and the children it
@@ -319,13 +385,15 @@ class Launcher:
             "endpoints": self.endpoints,
             "pids": {name: proc.pid for name, proc in self.children.items()},
             "launcher_pid": os.getpid(),
+            "secure": self.plan.secure,
+            "certs": str(self.certs_dir) if self.certs_dir and self.plan.run_dir else None,
             "vehicles": self.plan.vehicles,
             "vehicle_urls": {str(i): url for i, url in sorted(self.vehicle_urls.items())},
         }
         (self.plan.run_dir / "launch.json").write_text(json.dumps(info, indent=2))
 
     def _spawn_all(self) -> None:
-        specs = self.plan.processes(self.endpoint)
+        specs = self.plan.processes(self.endpoint, self.credentials)
         # Every agent's vehicle, hand-joined agents' included (they are told where theirs is).
         self.vehicle_urls = {
             int(spec.name.split("-")[1]): spec.argv[spec.argv.index("--vehicle-url") + 1]
@@ -368,6 +436,8 @@ class Launcher:
                 proc.wait()
         for f in self._log_files:
             f.close()  # type: ignore[attr-defined]
+        if self._temp_certs and self.certs_dir is not None:
+            shutil.rmtree(self.certs_dir, ignore_errors=True)  # no run folder to keep them in
 
     @staticmethod
     def _terminate(proc: subprocess.Popen[bytes]) -> None:
@@ -390,34 +460,54 @@ class Launcher:
     def _watch(self, sub: object, t0: float) -> LaunchOutcome:
         progress = Progress()
         rejections = Rejections()
+        self.rejections = rejections
         first_tick_at: float | None = None
         clock_key, event_key = self.keys.clock(), self.keys.event()
         last_report = 0.0
         deaths: dict[str, int] = {}
+        guard = self.guard
+
+        def admitted(key: str, msg: object) -> bool:
+            if msg is None:
+                return False
+            reason = guard.admit(key, msg)  # type: ignore[arg-type]
+            if reason is not None:
+                count(rejections, key, reason)
+            return reason is None
+
         while True:
             for key, data in sub.drain():  # type: ignore[attr-defined]
                 if self.on_message is not None:
                     self.on_message(key, data)
                 if key == clock_key:
                     tick = rejections.decode(key, ClockTick, data)
-                    if tick is not None:
+                    if tick is not None and admitted(key, tick):
                         progress.sim_time_s = tick.t_ns * 1e-9
                         first_tick_at = first_tick_at or time.monotonic()
                 elif key.endswith("/truth") and self.plan.clock == "wall":
                     state = rejections.decode(key, AgentState, data)
-                    if state is not None:
+                    if state is not None and admitted(key, state):
                         progress.sim_time_s = max(progress.sim_time_s, state.stamp_ns * 1e-9)
                         first_tick_at = first_tick_at or time.monotonic()
-                elif key == event_key:
+                elif key == event_key or key.startswith(event_key + "/"):
+                    # event: the world's, the run's; event/<name>: another process's own (the
+                    # run's access control lets no one else put on the world's key).
                     ev = rejections.decode(key, Event, data)
-                    if ev is None:
+                    if ev is None or not admitted(key, ev):
                         continue
-                    if ev.kind == "arrived":
+                    world = (
+                        key == event_key
+                        and ev.source == "world"
+                        and ev.session == guard.world_session
+                    )
+                    if ev.kind == "arrived" and world:
                         progress.arrived += 1
-                    elif ev.kind == "finished" and ev.source == "world":
+                    elif ev.kind == "finished" and world:
                         out = self._outcome("finished", ev, progress, t0, first_tick_at)
                         out.died, out.faulted = deaths, dict(self.faults.done)
-                        return out
+                        return self._reported(out)
+                    else:
+                        self._on_event(ev)
             self._apply_process_faults(progress.sim_time_s)
             for name, code in self._dead_children().items():
                 self.expected_exit.add(name)  # report once
@@ -432,15 +522,44 @@ class Launcher:
                     reason = "child-died" if started else "start-failed"
                     out = self._outcome(reason, None, progress, t0, first_tick_at)
                     out.died = deaths
-                    return out
+                    return self._reported(out)
             now = time.monotonic()
             if now - t0 > self.plan.timeout_s:
-                return self._outcome("timeout", None, progress, t0, first_tick_at)
+                out = self._outcome("timeout", None, progress, t0, first_tick_at)
+                return self._reported(out)
             if self.on_progress is not None and now - last_report > 0.1:
                 progress.wall_s = now - t0
                 self.on_progress(progress)
                 last_report = now
             time.sleep(0.002)
+
+    def _on_event(self, ev: Event) -> None:
+        """What the launcher reports of other processes' events: their rejected messages, a
+        full disk under the log, a frozen process that came back."""
+        if ev.kind == "rejected":
+            self.rejected_msgs[ev.source] = {
+                k: int(v) for k, v in ev.detail.items() if isinstance(v, int)
+            }
+        elif ev.kind == "disk_full" and ev.source == "recorder":
+            self.log_problem = "disk full"
+        elif ev.kind == "process.rejoined":
+            name = str(ev.detail.get("process", ev.source))
+            if name not in self.rejoined:
+                self.rejoined.append(name)
+
+    def _reported(self, out: LaunchOutcome) -> LaunchOutcome:
+        out.rejected_msgs = dict(self.rejected_msgs)
+        rejections = getattr(self, "rejections", None)
+        if rejections is not None and rejections.by_kind:
+            head = self.keys.prefix + "/"
+            out.rejected_msgs["launcher"] = {
+                f"{key.removeprefix(head)} {kind}": n
+                for (key, kind), n in sorted(rejections.by_kind.items())
+            }
+        out.rejected = sum(sum(v.values()) for v in out.rejected_msgs.values())
+        out.log_problem = self.log_problem
+        out.rejoined = list(self.rejoined)
+        return out
 
     def _apply_process_faults(self, t: float) -> None:
         """Wall clock: signal processes at their events' times. Both clocks: respawn restarted

@@ -5,7 +5,7 @@ recording, so a message is validated on both ends: `encode` refuses what a recei
 (NaN, ragged arrays, oversize lists), and `decode` turns every malformed payload into one named
 `DecodeError` kind instead of an exception deep inside a process main. `Rejections` wraps `decode`
 for the shells: it counts rejections per key, logs each (key, kind) once and never raises, so a
-bad sender cannot crash or flood a receiver (DESIGN 2, "every failure is named").
+bad sender cannot crash or flood a receiver: every failure is named and counted.
 
 Structs hold plain lists/tuples of floats, not numpy arrays: msgspec encodes them directly and the
 pure cores convert at the boundary with `np.asarray` (see the `*_from_msg` / `*_to_msg` helpers).
@@ -78,11 +78,15 @@ class EncodeError(ValueError):
 class Message(
     msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, omit_defaults=False
 ):
-    """Fields every message carries: schema version, run-clock stamp and per-key sequence."""
+    """Fields every message carries: schema version, run-clock stamp, per-key sequence and the
+    sender's session (random per process start, set by `Node.put`; 0 in logs written before
+    sessions existed): seq is monotonic per session, so a restart, a new session whose seq
+    starts again from 1, is told apart from a replay (swarm_runtime.validate)."""
 
     v: int = SCHEMA_VERSION
     stamp_ns: Count
     seq: Count
+    session: Count = 0
 
 
 def _shape(ok: bool, what: str) -> None:
@@ -96,7 +100,7 @@ class AgentState(Message, frozen=True):
 
     agent_id: Id
     p: Vec3
-    vel: Vec3  # "v" in DESIGN; renamed because `v` is the schema version of every message
+    vel: Vec3  # the velocity; not `v`, which is the schema version every message carries
 
 
 class Command(Message, frozen=True):

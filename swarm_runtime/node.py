@@ -21,6 +21,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 from swarm_runtime.bus import (
     Bus,
     BusConfig,
@@ -35,7 +37,7 @@ from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml
 from swarm_runtime.delivery import Receiver, fault_event, process_state
 from swarm_runtime.faults import FaultModel
-from swarm_runtime.keys import Keys
+from swarm_runtime.keys import WORLD, Keys
 from swarm_runtime.messages import (
     Ack,
     ClockTick,
@@ -47,6 +49,7 @@ from swarm_runtime.messages import (
 )
 from swarm_runtime.priority import PriorityError, range_problem, set_realtime
 from swarm_runtime.threads import single_threaded_blas
+from swarm_runtime.validate import Guard, count, new_session
 
 log = logging.getLogger("swarm.node")
 
@@ -62,6 +65,9 @@ FETCH_TIMEOUT_S = 10.0
 # Longest wait on the bus's doorbell before the loop looks again at what has no doorbell (the
 # launcher's liveliness): a sample wakes the wait at once.
 PUMP_MAX_WAIT_S = 0.02
+# The launcher's token gone this long means it is gone (not our session reconnecting).
+LAUNCHER_GRACE_S = 3.0
+REJECTED_EVERY_S = 1.0  # a "rejected" event at most this often, when the counts changed
 
 
 class NodeError(RuntimeError):
@@ -78,6 +84,7 @@ class NodeArgs:
     lease_ms: int | None
     extra: argparse.Namespace
     rt_priority: int = 0  # wall clock: SCHED_RR at this priority (swarm_runtime.priority); 0 off
+    tls: tuple[str, str, str] | None = None  # (CA, certificate, key): joins a tls/ router
 
     @property
     def scenario(self) -> Scenario:
@@ -99,6 +106,9 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("sim", "wall"), default=os.environ.get(ENV_CLOCK, "sim"))
     p.add_argument("--lease-ms", type=int, default=1000, help="Zenoh link lease")
     p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--ca", help="the run's CA certificate (PEM), for a tls/ endpoint")
+    p.add_argument("--cert", help="this process's certificate (PEM), for a tls/ endpoint")
+    p.add_argument("--key", help="this process's private key (PEM), for a tls/ endpoint")
     p.add_argument(
         "--rt-priority",
         type=int,
@@ -118,6 +128,7 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None)
         problems.append("--run (or SWARM_RUN) is required")
     if not connect:
         problems.append("--connect (or SWARM_CONNECT) is required")
+    problems += tls_problems(connect, a.ca, a.cert, a.key)
     if a.rt_priority:
         if a.clock != "wall":
             problems.append("--rt-priority needs --clock wall")
@@ -142,7 +153,27 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None)
         lease_ms=a.lease_ms,
         extra=a,
         rt_priority=a.rt_priority,
+        tls=(a.ca, a.cert, a.key) if a.ca else None,
     )
+
+
+def tls_problems(
+    connect: Sequence[str], ca: str | None, cert: str | None, key: str | None
+) -> list[str]:
+    """What is wrong with a process's TLS arguments (one line each; [] if nothing)."""
+    given = {"--ca": ca, "--cert": cert, "--key": key}
+    if not any(given.values()):
+        if any(e.startswith("tls/") for e in connect):
+            return ["a tls/ endpoint needs --cert, --key and --ca (the launch's runs/<run>/certs/)"]
+        return []
+    if missing := [flag for flag, v in given.items() if not v]:
+        return [f"TLS needs {', '.join(missing)} too"]
+    unreadable = [f"{flag} {v}" for flag, v in given.items() if not os.access(str(v), os.R_OK)]
+    if unreadable:
+        return [f"cannot read {', '.join(unreadable)}"]
+    if plain := [e for e in connect if not e.startswith("tls/")]:
+        return [f"with a certificate, connect to tls/ endpoints only, not {', '.join(plain)}"]
+    return []
 
 
 @dataclass
@@ -160,7 +191,14 @@ class Node:
     _event_seq: int = 0
     _launcher: LivelinessWatch | None = None
     _launcher_seen: bool = False
+    _launcher_lost_at: float | None = None
+    reconnects: int = 0  # times the session came back after the launcher's token left
     receiver: Receiver | None = None  # injected faults on the links into this process
+    # Semantic checks against the run's scenario (swarm_runtime.validate); None: syntax only.
+    guard: Guard | None = None
+    session: int = field(default_factory=new_session)  # this process start's, on every message
+    _rejected_sent: int = 0
+    _rejected_at: float = 0.0
 
     # -- publishing ------------------------------------------------------------------------------
 
@@ -168,7 +206,10 @@ class Node:
         return self.published.get(key, 0) + 1
 
     def put(self, key: str, message: Message, *, block: bool = False) -> bool:
-        """Encode and publish; a message the encoder refuses is counted, never sent."""
+        """Encode and publish (with this process's session); a message the encoder refuses is
+        counted, never sent."""
+        if message.session != self.session:
+            message = msgspec.structs.replace(message, session=self.session)
         try:
             data = encode(message)
         except EncodeError as exc:
@@ -182,6 +223,8 @@ class Node:
             pub = self._pubs[key] = self.bus.publisher(key, block=block)
         pub.put(data)
         self.published[key] = message.seq
+        if self.guard is not None:
+            self.guard.advance(message.stamp_ns)  # what we publish is stamped on our run clock
         return True
 
     def event(self, stamp_ns: int, kind: str, **detail: str | int | float | bool) -> None:
@@ -190,7 +233,9 @@ class Node:
         msg = Event(
             stamp_ns=stamp_ns, seq=self._event_seq, source=self.name, kind=kind, detail=detail
         )
-        self.put(self.keys.event(), msg, block=True)
+        # The world's are the run's (arrived, finished, ...); every other process has its own key.
+        key = self.keys.event() if self.name == WORLD else self.keys.process_event(self.name)
+        self.put(key, msg, block=True)
 
     # -- receiving -------------------------------------------------------------------------------
 
@@ -221,13 +266,24 @@ class Node:
         self._launcher = self.bus.watch_liveliness(self.keys.alive("launcher"))
 
     def check_launcher(self) -> None:
+        """Exit once the launcher's token has been gone for LAUNCHER_GRACE_S: a process that
+        was cut off (frozen past its link lease, SIGSTOP/SIGCONT) sees the token leave and come
+        back as its session reconnects, and flies on."""
         if self._launcher is None:
             return
         for ev in self._launcher.poll():
             if ev.kind == "joined":
-                self._launcher_seen = True
-            elif self._launcher_seen:
-                raise Shutdown(EXIT_OK)
+                if self._launcher_lost_at is not None:
+                    self.reconnects += 1
+                    print(f"{self.name}: reconnected to the run", file=sys.stderr)
+                    stamp = self.guard.now_ns if self.guard is not None else None
+                    self.event(stamp or 0, "process.rejoined", process=self.name)
+                self._launcher_seen, self._launcher_lost_at = True, None
+            elif self._launcher_seen and self._launcher_lost_at is None:
+                self._launcher_lost_at = time.monotonic()
+        lost = self._launcher_lost_at
+        if lost is not None and time.monotonic() - lost > LAUNCHER_GRACE_S:
+            raise Shutdown(EXIT_OK)
 
     def _drain(self) -> list[tuple[str, Message]]:
         self.check_launcher()
@@ -237,16 +293,37 @@ class Node:
                 msg = self.rejections.decode(key, kind, data)
                 if msg is None:
                     continue
+                if self.guard is not None and (reason := self.guard.admit(key, msg)):
+                    count(self.rejections, key, reason)
+                    continue
                 deliver_t, verdict = (
                     self.receiver.verdict(key, msg) if self.receiver else (0.0, None)
                 )
-                self.inbox.add(key, msg.seq, msg, deliver_t)
+                self.inbox.add(key, msg.seq, msg, deliver_t, msg.session)
                 if verdict is not None:
                     recorded = fault_event(key, msg, verdict, self.name)
                     if recorded is not None:
                         self.event(msg.stamp_ns, recorded[0], **recorded[1])
                 out.append((key, msg))
+        self._report_rejected()
         return out
+
+    def _report_rejected(self) -> None:
+        """A "rejected" event (per key and reason, keys without the run's prefix) when the
+        counts changed, at most every REJECTED_EVERY_S: the launcher reports them. Nothing is
+        published in a run that rejects nothing, so such runs stay byte for byte alike."""
+        total = self.rejections.total
+        now = time.monotonic()
+        if total == self._rejected_sent or now - self._rejected_at < REJECTED_EVERY_S:
+            return
+        self._rejected_sent, self._rejected_at = total, now
+        head = self.keys.prefix + "/"
+        detail = {
+            f"{key.removeprefix(head)} {kind}": n
+            for (key, kind), n in sorted(self.rejections.by_kind.items())
+        }
+        stamp = self.guard.now_ns if self.guard is not None and self.guard.now_ns else 0
+        self.event(stamp, "rejected", **dict(list(detail.items())[:256]))
 
     # -- lockstep --------------------------------------------------------------------------------
 
@@ -289,7 +366,7 @@ def run_node(
     exit_on_signals()
     single_threaded_blas()
     keys = Keys(args.run)
-    config = BusConfig.member(args.connect, lease_ms=args.lease_ms)
+    config = BusConfig.member(args.connect, lease_ms=args.lease_ms, tls=args.tls)
     if args.rt_priority:
         try:  # before the session opens: its runtime threads inherit the policy
             set_realtime(args.rt_priority)
@@ -306,6 +383,9 @@ def run_node(
         node = Node(name=name, bus=bus, keys=keys)
         if not args.scenario_text:
             args = _fetch_scenario(bus, keys, args)
+        node.guard = Guard.for_scenario(args.scenario, args.clock, keys)
+        if name == "world":
+            node.guard.world_session = node.session  # the world is its own clock
         faults = args.scenario.faults
         if not faults.empty:
             node.receiver = Receiver(name, keys, FaultModel(faults, args.scenario.run.seed))
@@ -386,7 +466,10 @@ def run_lockstep(
                 pending = msg
         if pending is None:
             continue
-        needed = rejoin_keys if (first and pending.tick > 0 and rejoin_keys is not None) else keys
+        # A process that joins after tick 0 (restarted), or comes back after missing ticks (it
+        # was cut off: frozen, SIGSTOP/SIGCONT), cannot have all that was published meanwhile.
+        rejoining = pending.tick > 0 if first else pending.tick > last_tick + 1
+        needed = rejoin_keys if (rejoining and rejoin_keys is not None) else keys
         if not node.complete(pending, needed):
             continue
         state = process_state(events, node.name, pending.t_ns * 1e-9)

@@ -11,6 +11,7 @@ profile, software version and command line are MCAP metadata.
 
 from __future__ import annotations
 
+import errno
 import sys
 import time
 from collections.abc import Sequence
@@ -37,8 +38,14 @@ from swarm_runtime.node import (
 )
 from swarm_runtime.recording import LogWriter
 from swarm_runtime.scene import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
+from swarm_runtime.validate import Guard
 
 NAME = "recorder"
+DISK_FULL = "disk_full"  # the event the recorder publishes when its file system is full
+
+
+class DiskFull(Exception):
+    """The log's file system is full (ENOSPC): the log ends here, incomplete."""
 
 
 def message_type(keys: Keys, key: str) -> type[Message] | None:
@@ -62,6 +69,9 @@ def run_metadata(args: NodeArgs) -> dict[str, dict[str, str]]:
             "clock": args.clock,
             "software_version": swarm_runtime.__version__,
             "command_line": args.extra.command_line or " ".join(sys.argv),
+            # "tls": mutual TLS with the run's certificates and access control by certificate
+            # (swarm_runtime.security); "insecure": `swarm launch --insecure`, plain tcp.
+            "transport": "tls" if args.tls else "insecure",
         },
         "faults": {"profile": args.extra.faults or "none"},
     }
@@ -72,10 +82,18 @@ class Recording:
     writes the Foxglove scene on `swarm/<run>/scene` every SCENE_PERIOD_NS of run time (by the
     messages' stamps), drawn from the messages recorded so far."""
 
-    def __init__(self, writer: LogWriter, keys: Keys, scene: SceneBuilder | None = None) -> None:
+    def __init__(
+        self,
+        writer: LogWriter,
+        keys: Keys,
+        scene: SceneBuilder | None = None,
+        guard: Guard | None = None,
+    ) -> None:
         self.writer = writer
         self.keys = keys
+        self.guard = guard  # semantic checks (swarm_runtime.validate): refused, not recorded
         self.rejected: dict[str, int] = {}
+        self.reasons: dict[str, int] = {}  # "<key> <reason>" -> count
         self._schemas = {cls: json_schema(cls) for cls in set(KIND_TYPES.values())}
         self.scene = scene
         self.scene_key = f"{keys.prefix}/scene"
@@ -91,19 +109,40 @@ class Recording:
             if kind is None:
                 raise DecodeError("schema", f"no message type for key {key}")
             msg = decode(kind, data)
-            self.writer.write(
-                key, kind.__name__, self._schemas[kind], data, received_ns, msg.stamp_ns
-            )
-        except (DecodeError, ValueError):
-            self.rejected[key] = self.rejected.get(key, 0) + 1
+            reason = self.guard.admit(key, msg) if self.guard is not None else None
+            if reason is not None:
+                self._refuse(key, reason.partition(":")[0])
+                return
+            self._write(key, kind.__name__, self._schemas[kind], data, received_ns, msg.stamp_ns)
+        except DecodeError as exc:
+            self._refuse(key, exc.kind)
+            return
+        except ValueError:
+            self._refuse(key, "schema")
             return
         if self.scene is not None:
             try:
                 self._scene_step(key, msg, received_ns)
+            except DiskFull:
+                raise
             except Exception as exc:  # a drawing bug must never cost the recording itself
                 self.scene_errors += 1
                 if self.scene_errors == 1:
                     print(f"{NAME}: scene not drawn: {exc!r}", file=sys.stderr)
+
+    def _refuse(self, key: str, reason: str) -> None:
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        tag = f"{key} {reason}"
+        self.reasons[tag] = self.reasons.get(tag, 0) + 1
+
+    def _write(self, *args: object) -> None:
+        """writer.write, with a full file system named (DiskFull) instead of a bare OSError."""
+        try:
+            self.writer.write(*args)  # type: ignore[arg-type]
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                raise DiskFull(str(exc)) from exc
+            raise
 
     def _scene_step(self, key: str, msg: Message, received_ns: int) -> None:
         assert self.scene is not None
@@ -118,9 +157,7 @@ class Recording:
     def _write_scene(self, t_ns: int, received_ns: int) -> None:
         assert self.scene is not None
         data = self.scene.encode(t_ns)
-        self.writer.write(
-            self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, received_ns, t_ns
-        )
+        self._write(self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, received_ns, t_ns)
 
     def close(self) -> None:
         if self.scene is not None and self._last_stamp is not None:
@@ -130,6 +167,9 @@ class Recording:
         if self.rejected:
             self.writer.add_metadata(
                 "rejected", {k: str(v) for k, v in sorted(self.rejected.items())}
+            )
+            self.writer.add_metadata(
+                "rejected_reasons", {k: str(v) for k, v in sorted(self.reasons.items())}
             )
         self.writer.close()
 
@@ -143,25 +183,60 @@ def body(node: Node, args: NodeArgs) -> int:
         print(f"{NAME}: cannot write {out}: {exc}", file=sys.stderr)
         return EXIT_FAULT
     planner = args.scenario.planner
-    recording = Recording(writer, node.keys, SceneBuilder(planner.r_safe, planner.theta_z))
+    guard = Guard.for_scenario(args.scenario, args.clock, node.keys)
+    scene = SceneBuilder(planner.r_safe, planner.theta_z)
+    recording = Recording(writer, node.keys, scene, guard)
     sub = node.bus.subscribe(node.keys.all(), capacity=1 << 16, fifo=True)
     declare_alive(node)
     try:
+        record(node, sub, recording)
+    except DiskFull as exc:
+        return disk_full(node, out, exc, guard.now_ns or 0)
+    return EXIT_OK
+
+
+def record(node: Node, sub: object, recording: Recording) -> None:
+    """Write every sample until stopped; then what is still waiting, and the summary."""
+    writer = recording.writer
+    try:
         while True:
-            batch = sub.drain()
+            batch = sub.drain()  # type: ignore[attr-defined]
             now = time.time_ns()
             for key, data in batch:
                 recording.add(key, data, now)
             if not batch:
                 node.check_launcher()
-                writer.maybe_flush()
+                _flush(writer)
                 time.sleep(0.002)
     finally:
         # Stopped (SIGTERM) or failed: write what is still waiting, then the summary.
-        for key, data in sub.drain():
-            recording.add(key, data, time.time_ns())
-        recording.close()
-    return EXIT_OK
+        try:
+            for key, data in sub.drain():  # type: ignore[attr-defined]
+                recording.add(key, data, time.time_ns())
+            recording.close()
+        except DiskFull:
+            raise
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                raise DiskFull(str(exc)) from exc
+            raise
+
+
+def _flush(writer: LogWriter) -> None:
+    try:
+        writer.maybe_flush()
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise DiskFull(str(exc)) from exc
+        raise
+
+
+def disk_full(node: Node, out: Path, exc: DiskFull, stamp_ns: int = 0) -> int:
+    """Say so (one line, and an event the launcher reports), and end: the log is incomplete."""
+    print(f"{NAME}: disk full writing {out}: the log is incomplete ({exc})", file=sys.stderr)
+    node.event(stamp_ns, DISK_FULL, path=str(out)[:200])
+    time.sleep(0.2)  # let the event leave before the process ends
+    return EXIT_FAULT
 
 
 def main(argv: Sequence[str] | None = None) -> int:

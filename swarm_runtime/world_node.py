@@ -133,11 +133,19 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     step = 0
     barrier_of = {"tube": tube_barrier, **{a: agent_barrier for a in agents}}
     hull_keys = [k.hull(i) for i in range(n)]
+    # Members the scenario neither kills nor restarts (those follow its events) come back by
+    # themselves after being cut off (frozen past their link lease): admitted again at a tick.
+    scheduled = {
+        m for m in barrier_of for e in s.faults.events
+        if e.applies_to(m) and e.action in ("kill", "restart")
+    }  # fmt: skip
+    returning: dict[str, int] = {}
     while True:
         t_ns = tick_ns(step, h)
         for ev in restarts_due(s.faults.events, snap.t - h, snap.t):
             for name in sorted(m for m in barrier_of if ev.applies_to(m)):
                 _rejoin(node, alive, name, barrier_of[name], k)
+        _readmit(node, alive, barrier_of, set(barrier_of) - scheduled, returning, step, t_ns)
         shell.publish(snap, t_ns)
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == n:
             return finish(node, t_ns, snap, n)
@@ -187,6 +195,34 @@ def _rejoin(node: Node, alive: LivelinessWatch, name: str, barrier: Barrier, k: 
             raise NodeError(f"restarted process {name} did not come back")
         node.pump(timeout=0.01)
     barrier.members.add(name)
+
+
+def _readmit(
+    node: Node,
+    alive: LivelinessWatch,
+    barrier_of: Mapping[str, Barrier],
+    rejoinable: set[str],
+    returning: dict[str, int],
+    step: int,
+    t_ns: int,
+) -> None:
+    """Admit again a member that left (its token went: frozen past the link lease) and is back
+    (its session reconnected): once its token has been there for a whole tick, so that its
+    subscriptions are back too, it is counted in its barrier from this tick on (event
+    "process.rejoined"). It cannot have what was published while it was away: it waits only for
+    its own inputs of the tick (run_lockstep's rejoin keys). `alive` is polled by _drop_dead."""
+    for name in sorted(rejoinable):
+        barrier = barrier_of[name]
+        if name in barrier.members:
+            returning.pop(name, None)
+            continue
+        if node.keys.alive(name) not in alive.alive:
+            returning.pop(name, None)
+            continue
+        if step > returning.setdefault(name, step):
+            barrier.members.add(name)
+            returning.pop(name)
+            node.event(t_ns, "process.rejoined", process=name)
 
 
 def _drop_dead(alive: LivelinessWatch, barrier: Barrier, k: Keys, node: Node, t_ns: int) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from swarm_runtime.clock import SLOT_TOLERANCE_NS, PlanningSlots
+from swarm_runtime.clock import SLOT_TOLERANCE_NS, Barrier, Inbox, PlanningSlots
 
 MS = 1_000_000
 H = 200 * MS  # planning step
@@ -69,3 +69,27 @@ def test_phase_wraps_and_period_must_be_positive() -> None:
     assert PlanningSlots(H, H + 10 * MS).phase_ns == 10 * MS
     with pytest.raises(ValueError):
         PlanningSlots(0)
+
+
+def test_a_restarted_sender_replaces_its_old_session_and_late_old_messages_are_dropped() -> None:
+    """seq counts within a sender's session: after a restart (a new session from seq 1) the old
+    session's higher seqs must not hide the new messages, and its late messages are dropped."""
+    box = Inbox()
+    for seq in range(1, 26):
+        box.add("hull", seq, f"old-{seq}", session=7)
+    box.add("hull", 1, "new-1", session=8)
+    assert box.latest("hull") == "new-1" and box.last_seq("hull") == 1
+    box.add("hull", 26, "old-26", session=7)  # in flight when its sender died
+    box.add("hull", 2, "new-2", session=8)
+    assert box.latest("hull") == "new-2" and box.latest("hull", upto=1) == "new-1"
+    box.add("apt", 3, "no-session")  # session 0 (logs written before sessions): seq alone
+    assert box.latest("apt") == "no-session"
+
+
+def test_a_barrier_takes_a_restarted_publishers_lower_seq() -> None:
+    b = Barrier({"tube"})
+    b.start(1, "tube")
+    b.ack("tube", 1, "tube", {"hull": 25})
+    b.start(2, "tube")
+    b.ack("tube", 2, "tube", {"hull": 1})  # restarted: its new session counts from 1
+    assert b.published == {"hull": 1}

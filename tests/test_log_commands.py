@@ -23,6 +23,9 @@ from tools.logs import open_log
 
 SWARM = [sys.executable, "-m", "tools.cli"]
 WALL_FIELDS = {"ended", "died", "wall_s", "startup_s", "realtime_factor", "log"}
+# What the launcher alone knows: the log's completeness, refused messages, processes that came
+# back, the transport it set up.
+WALL_FIELDS |= {"log_complete", "log_problem", "rejected", "rejoined", "transport"}
 
 
 def _swarm(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:

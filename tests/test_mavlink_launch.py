@@ -42,6 +42,8 @@ from tools.logs import open_log
 from tools.mavlink_vehicle import free_udp_port
 from tools.mavlink_vehicle.vehicle import px4_custom_mode
 
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]  # wall-clock flights
+
 PX4_HOLD = px4_custom_mode(4, 3)  # AUTO.LOITER, where PX4 goes when offboard setpoints stop
 
 
@@ -90,7 +92,8 @@ def flight_summary(recs: list[tuple[str, bytes]]) -> str:
 
 
 def events(recs: list[tuple[str, bytes]], kind: str) -> list[Event]:
-    out = [decode(Event, data) for key, data in recs if key.endswith("/event")]
+    # the world's on event, every other process's on event/<name>
+    out = [decode(Event, data) for key, data in recs if "/event" in key]
     return [e for e in out if e.kind == kind]
 
 
@@ -226,8 +229,11 @@ def test_an_agent_started_by_hand_flies_its_own_vehicle(tmp_path: Path) -> None:
     with launched(tmp_path, "mvjoin", *args) as launch:
         url = launch.info["vehicle_urls"]["2"]
         endpoint = launch.info["endpoints"][0]
+        certs = tmp_path / "runs" / "mvjoin" / "certs"
+        tls = ("--cert", str(certs / "agent-2.pem"), "--key", str(certs / "agent-2.key"),
+               "--ca", str(certs / "ca.pem"))  # fmt: skip
         agent_args = ("--connect", endpoint, "--run", "mvjoin", "--id", "2", "--clock", "wall",
-                      "--vehicle-url", url)  # fmt: skip
+                      "--vehicle-url", url, *tls)  # fmt: skip
         with hand_started_agent(tmp_path, *agent_args) as agent:
             _code, m = launch.finish(120)
             assert agent.wait(timeout=15) == 0  # it leaves when the launcher does

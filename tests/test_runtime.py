@@ -34,15 +34,18 @@ def run_launch(
 
 
 def _payloads(path: Path) -> dict[str, list[bytes]]:
-    """Every payload per key, in order; diagnostics without their wall-time fields."""
+    """Every payload per key, in order; without the sender's session (random per process
+    start) and the diagnostics' wall-time fields."""
     out: dict[str, list[bytes]] = {}
     for m in open_log(path).messages():
         key = m.key.split("/", 2)[2]  # drop swarm/<run>/
         data = m.data
-        if key.endswith("/diag"):
+        if not key.endswith("scene"):
             d = json.loads(data)
-            for wall in ("assembly_ms", "solve_ms", "total_ms"):
-                d.pop(wall)
+            d.pop("session", None)
+            if key.endswith("/diag"):
+                for wall in ("assembly_ms", "solve_ms", "total_ms"):
+                    d.pop(wall)
             data = json.dumps(d, sort_keys=True).encode()
         out.setdefault(key, []).append(data)
     return out
@@ -60,6 +63,8 @@ def test_two_sim_clock_launches_are_identical(tmp_path: Path) -> None:
         assert a[key] == b[key], key
 
 
+@pytest.mark.slow
+@pytest.mark.realtime
 def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None:
     """Under the wall clock the launcher staggers agent i by i h / N on the run clock: every
     plan of agent i is made from a measurement in its slot (the first 50 Hz frame at or after
@@ -82,6 +87,8 @@ def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None
         assert all(o < frame_ns + 1_000_000 or o > h_ns - 1_000_000 for o in seen), (i, seen)
 
 
+@pytest.mark.slow
+@pytest.mark.realtime
 def test_rt_priority_runs_the_state_to_command_path_under_sched_rr(tmp_path: Path) -> None:
     """With --rt-priority the agents (at 10), the world and the launcher's router threads (at
     11, above the agents) run under SCHED_RR; the tube service and the launcher's own thread
@@ -111,12 +118,14 @@ def test_rt_priority_runs_the_state_to_command_path_under_sched_rr(tmp_path: Pat
     assert summary["arrived"] == 4 and summary["collisions"] == 0
 
 
+@pytest.mark.slow
 def test_timeout_stops_everything(tmp_path: Path) -> None:
     code, summary, _ = run_launch(tmp_path, "paper-dynamic-12", "--timeout", "3", "--no-record")
     assert code == 3
     assert summary["ended"] == "timeout"
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_launcher_stops_everything(tmp_path: Path) -> None:
     with launched(tmp_path, "sigterm-test", "paper-dynamic-12", "--no-record") as launch:
         time.sleep(1.0)
@@ -126,6 +135,7 @@ def test_sigterm_to_the_launcher_stops_everything(tmp_path: Path) -> None:
     assert summary["ended"] == "interrupted"
 
 
+@pytest.mark.slow
 def test_dead_world_is_a_runtime_fault_and_dead_agent_is_reported(tmp_path: Path) -> None:
     log = tmp_path / "d.mcap"
     with launched(tmp_path, "kill-test", "paper-dynamic-12", "--out", str(log)) as launch:
@@ -140,6 +150,7 @@ def test_dead_world_is_a_runtime_fault_and_dead_agent_is_reported(tmp_path: Path
     assert summary["died"]["world"] == -signal.SIGKILL
 
 
+@pytest.mark.slow
 def test_a_killed_agent_is_reported_and_the_others_go_on(tmp_path: Path) -> None:
     log = tmp_path / "k.mcap"
     args = ("square-swap-4", "--out", str(log), "--set", "run.duration=20")
@@ -166,6 +177,8 @@ def test_a_killed_agent_is_reported_and_the_others_go_on(tmp_path: Path) -> None
     assert gone and all(names == ["agent-2"] for _, names in gone), gone[:3]
 
 
+@pytest.mark.slow
+@pytest.mark.realtime
 def test_under_the_wall_clock_a_killed_agent_is_gone_for_the_others_at_once(tmp_path: Path) -> None:
     """Liveliness, not the silence deadline: within a step or two of the SIGKILL every other
     agent plans with the dead one as gone (non-cooperative, held where it brakes to)."""
@@ -200,6 +213,7 @@ def _wait_for_ticks(log: Path, n: int, timeout: float = 30.0) -> None:
     raise AssertionError("the run did not start")
 
 
+@pytest.mark.slow
 def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) -> None:
     run = "garbage-test"
     log = tmp_path / "g.mcap"
@@ -209,7 +223,9 @@ def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) 
         *(keys.agent(i, kind) for i in (0, 1) for kind in ("state", "hull", "apt", "cmd", "diag")),
         keys.clock(), keys.ack("world"), keys.tube_state(), keys.obstacle(0), keys.event(),
     ]  # fmt: skip
-    with launched(tmp_path, run, "corridor-swap-2", "--out", str(log)) as launch:
+    # --insecure: anyone on the bus (what the receivers' own checks must survive; a secure
+    # launch lets no such client in, tests/test_hostile_client.py)
+    with launched(tmp_path, run, "corridor-swap-2", "--out", str(log), "--insecure") as launch:
         with Bus(BusConfig.member(launch.info["endpoints"][:1]), "attacker") as bus:
             pubs = [bus.publisher(k) for k in targets]
             deadline = time.monotonic() + 60
@@ -228,14 +244,18 @@ def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) 
     assert open_log(log).info().metadata.get("rejected"), "the recorder counts what it refused"
 
 
+@pytest.mark.slow
 def test_an_agent_started_by_hand_joins_from_a_second_endpoint(tmp_path: Path) -> None:
     from swarm_runtime.bus import free_tcp_endpoint
 
-    second = free_tcp_endpoint()
-    args = ("corridor-swap-2", "--no-record", "--listen", "tcp/127.0.0.1:0", "--listen", second,
+    second = "tls/" + free_tcp_endpoint().split("/", 1)[1]
+    args = ("corridor-swap-2", "--no-record", "--listen", "tls/127.0.0.1:0", "--listen", second,
             "--external-agent", "1")  # fmt: skip
     with launched(tmp_path, "join-test", *args) as launch:
-        agent_args = ("--connect", second, "--run", "join-test", "--id", "1")
+        certs = tmp_path / "runs" / "join-test" / "certs"
+        agent_args = ("--connect", second, "--run", "join-test", "--id", "1",
+                      "--cert", str(certs / "agent-1.pem"), "--key", str(certs / "agent-1.key"),
+                      "--ca", str(certs / "ca.pem"))  # fmt: skip
         with hand_started_agent(tmp_path, *agent_args) as agent:
             _, summary = launch.finish(90)
             assert agent.wait(timeout=15) == 0  # it leaves when the launcher does

@@ -1,4 +1,4 @@
-"""`swarm`: list scenarios, simulate in one process, and (later issues) launch, replay, analyse.
+"""`swarm`: list scenarios, simulate in one process, launch, replay, analyse and plot runs.
 
 Exit codes: 0 success, 1 a failed mission (collision, violation, not all arrived), 2 bad input,
 3 a runtime fault. Bad input gets one line on stderr, never a traceback.
@@ -13,6 +13,7 @@ from typing import Annotated, Any
 import msgspec
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from swarm_runtime.config import scenario as scenarios
@@ -47,20 +48,29 @@ class Activation(str, Enum):
 
 
 def fail(message: str, code: Exit = Exit.BAD_INPUT) -> typer.Exit:
-    errors.print(f"[red]error:[/] {message}", highlight=False, soft_wrap=True)
+    # escaped: a message quoting `[[agents]]` or `[geometry]` is text, not rich markup
+    errors.print(f"[red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(int(code))
 
 
 def load_scenario(
     source: str, overrides: list[str] | None = None, **named: Any
 ) -> scenarios.Scenario:
-    """Resolve built-in defaults -> scenario file -> `--set` overrides -> named flags."""
+    """Resolve built-in defaults -> scenario file -> `--set` overrides -> named flags; then lay
+    the swarm out in the tube, so that a slot outside it is named with the file too."""
+    from tube_service.layout import build_layout
+
     items = list(overrides or [])
     items += [f"{key}={_toml_literal(value)}" for key, value in named.items() if value is not None]
     try:
-        return scenarios.resolve(source, items)
+        s = scenarios.resolve(source, items)
     except scenarios.ScenarioError as exc:
         raise fail(str(exc)) from exc
+    try:
+        build_layout(s)
+    except scenarios.ScenarioError as exc:
+        raise fail(f"{source}: {exc}") from exc
+    return s
 
 
 def _toml_literal(value: Any) -> str:
@@ -219,6 +229,14 @@ def launch(
         ),
     ] = None,
     rt_priority: RtPriorityOption = 0,
+    insecure: Annotated[
+        bool,
+        typer.Option(
+            "--insecure",
+            help="Plain tcp, no certificates, no access control (anyone who reaches the router "
+            "may publish anything). Default: mutual TLS with a per-run CA and per-process rights.",
+        ),
+    ] = False,
 ) -> None:
     """Launch the swarm: every agent its own OS process over Zenoh, with world, tube, recorder."""
     from tools.launch import launch_run
@@ -239,7 +257,7 @@ def launch(
         clock=clock.value,
         record=not no_record,
         out=out,
-        listen=tuple(listen or ["tcp/127.0.0.1:0"]),
+        listen=tuple(listen or ["tcp/127.0.0.1:0" if insecure else "tls/127.0.0.1:0"]),
         external_agents=tuple(external_agent or ()),
         run_id=run_id,
         timeout=timeout,
@@ -249,6 +267,7 @@ def launch(
         vehicles=vehicles.value,
         mavlink_url=mavlink_url,
         rt_priority=rt_priority,
+        insecure=insecure,
     )
     raise typer.Exit(code)
 
@@ -280,6 +299,16 @@ def agent(
             "--rt-priority N runs its agents at N); 0: normal scheduling."
         ),
     ] = 0,
+    cert: Annotated[
+        str | None,
+        typer.Option(help="This agent's certificate (runs/<run>/certs/agent-<id>.pem)."),
+    ] = None,
+    key: Annotated[
+        str | None, typer.Option(help="Its private key (runs/<run>/certs/agent-<id>.key).")
+    ] = None,
+    ca: Annotated[
+        str | None, typer.Option(help="The launch's CA certificate (runs/<run>/certs/ca.pem).")
+    ] = None,
 ) -> None:
     """Run one agent process by hand and join a running launch (e.g. from another host)."""
     from agents.__main__ import main as agent_main
@@ -308,6 +337,9 @@ def agent(
         argv += ["--phase", str(phase)]
     if rt_priority:
         argv += ["--rt-priority", str(rt_priority)]
+    for flag, path in (("--cert", cert), ("--key", key), ("--ca", ca)):
+        if path is not None:
+            argv += [flag, path]
     raise typer.Exit(agent_main(argv))
 
 

@@ -8,13 +8,17 @@ bus traffic by the same analyzer `swarm analyze` uses, and the exit code
 
 from __future__ import annotations
 
+import math
+import os
 import shlex
+import socket
 import sys
 import time
 from pathlib import Path
 
 import msgspec
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn
 
 from swarm_runtime.config.scenario import Scenario, ScenarioError, to_toml
@@ -29,6 +33,7 @@ from swarm_runtime.launcher import (
 from swarm_runtime.launcher import Progress as RunProgress
 from swarm_runtime.metrics import Metrics
 from swarm_runtime.priority import range_problem, realtime_problem
+from swarm_runtime.validate import Guard
 from tools.analyze import RunAnalyzer
 from tools.report import metrics_table
 from tube_service.layout import explicit_scenario
@@ -40,12 +45,95 @@ def prepare(
     s: Scenario, run_id: str | None, root: Path = Path("runs")
 ) -> tuple[str, Path, Scenario]:
     """Run id, run folder with the explicit scenario in it, and that scenario."""
-    run = validate_run_id(run_id) if run_id else new_run_id()
+    try:
+        run = validate_run_id(run_id) if run_id else new_run_id()
+    except ValueError as exc:
+        raise ValueError(f"--run: {exc}") from None
     explicit = explicit_scenario(s)
     folder = root / run
-    folder.mkdir(parents=True, exist_ok=True)
+    root.mkdir(parents=True, exist_ok=True)
+    try:  # never into the folder of a run that ran or is running (its scenario, logs, certs)
+        folder.mkdir()
+    except FileExistsError:
+        raise ValueError(
+            f"--run {run}: {folder} exists (a run with this id ran or is running); "
+            "choose another --run"
+        ) from None
     (folder / "scenario.toml").write_text(to_toml(explicit))
     return run, folder, explicit
+
+
+LISTEN_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream")
+
+
+def listen_problem(endpoint: str) -> str:
+    """Why the launcher's router cannot listen on `endpoint` (one line), or "" when it can: the
+    form PROTO/HOST:PORT, and for TCP a port that is free now."""
+    head = f"--listen {endpoint!r}"
+    proto, sep, address = endpoint.partition("/")
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    if not sep or proto not in LISTEN_PROTOCOLS or not address:
+        return f"{head}: want PROTO/HOST:PORT with PROTO one of {', '.join(LISTEN_PROTOCOLS)}"
+    if proto == "unixsock-stream":
+        return ""
+    host, colon, port_text = address.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not colon or not host or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        return f"{head}: want HOST:PORT with a port in 0..65535, e.g. tcp/127.0.0.1:7447"
+    try:
+        infos = socket.getaddrinfo(host, int(port_text), type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError) as exc:
+        return f"{head}: unknown host {host!r} ({exc})"
+    if proto in ("tcp", "tls", "ws") and int(port_text) != 0:
+        family, kind, _, _, where = infos[0]
+        with socket.socket(family, kind) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(where)
+            except OSError as exc:
+                return f"{head}: cannot listen there: {exc.strerror or exc}"
+    return ""
+
+
+def out_problem(log: Path) -> str:
+    """Why the log cannot be written at `log` (one line), or "" when it can: checked before
+    anything starts (the recorder would only fail once the run is under way)."""
+    if log.exists():
+        return f"--out {log}: exists; choose another --out"
+    folder = next((p for p in log.parents if p.exists()), None)
+    if folder is not None and not folder.is_dir():
+        return f"--out {log}: cannot write there: {folder} is not a folder"
+    try:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except OSError as exc:
+        return f"--out {log}: cannot write there: {exc.strerror or exc}"
+    os.close(fd)
+    log.unlink()
+    return ""
+
+
+def input_problem(
+    s: Scenario,
+    listen: tuple[str, ...],
+    external_agents: tuple[int, ...],
+    timeout: float,
+    out: str | None,
+) -> str:
+    """The launch's own bad input, before anything is created or started (one line naming the
+    option), or ""."""
+    if not math.isfinite(timeout) or timeout <= 0:
+        return f"--timeout: must be a finite number of seconds > 0, not {timeout!r}"
+    n = s.swarm.agents
+    for i in external_agents:
+        if not 0 <= i < n:
+            return f"--external-agent {i}: not an agent of this swarm (ids 0..{n - 1})"
+    for endpoint in listen:
+        if problem := listen_problem(endpoint):
+            return problem
+    if out is not None:
+        return out_problem(Path(out))
+    return ""
 
 
 def summary_json(
@@ -61,8 +149,25 @@ def summary_json(
         startup_s=round(outcome.startup_s, 3),
         realtime_factor=round(m.t_end_s / max(outcome.wall_s - outcome.startup_s, 1e-9), 3),
         log=str(log) if log else None,
+        transport=outcome.transport,
+        log_complete=not outcome.log_problem,
+        log_problem=outcome.log_problem or None,
+        rejected=rejected_messages(outcome, analyzer),
+        rejoined=outcome.rejoined,
     )
     return out
+
+
+def rejected_messages(outcome: LaunchOutcome, analyzer: RunAnalyzer) -> dict[str, dict[str, int]]:
+    """Messages refused per process, per "<key> <reason>" (swarm_runtime.validate): each
+    child's last "rejected" event, the launcher's own and its analyzer's."""
+    out = {name: dict(v) for name, v in outcome.rejected_msgs.items()}
+    head = analyzer.keys.prefix + "/"
+    mine = out.setdefault("launcher", {})
+    for (key, kind), n in analyzer.rejections.by_kind.items():
+        tag = f"{key.removeprefix(head)} {kind}"
+        mine[tag] = max(mine.get(tag, 0), n)
+    return {name: dict(sorted(v.items())) for name, v in sorted(out.items()) if v}
 
 
 def launch_run(
@@ -81,17 +186,19 @@ def launch_run(
     vehicles: str = "world",
     mavlink_url: str | None = None,
     rt_priority: int = 0,
+    insecure: bool = False,
 ) -> int:
     problem = vehicles_problem(vehicles, clock, mavlink_url) or realtime_problem_for(
         rt_priority, clock
     )
+    problem = problem or input_problem(s, listen, external_agents, timeout, out if record else None)
     if problem:
-        errors.print(f"[red]error:[/] {problem}", highlight=False, soft_wrap=True)
+        errors.print(f"[red]error:[/] {escape(problem)}", highlight=False, soft_wrap=True)
         return EXIT_BAD_INPUT
     try:
         run, folder, explicit = prepare(s, run_id)
     except (ScenarioError, ValueError) as exc:
-        errors.print(f"[red]error:[/] {exc}", highlight=False)
+        errors.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return EXIT_BAD_INPUT
     log = (Path(out) if out else Path("runs") / f"{run}.mcap") if record else None
     if log is not None and log.exists():
@@ -114,8 +221,10 @@ def launch_run(
         vehicle_starts=vehicle_starts(explicit) if vehicles == "mavlink-sim" else (),
         vehicle_limits=(explicit.planner.v_max, explicit.planner.a_max),
         rt_priority=rt_priority,
+        secure=not insecure,
     )
-    analyzer = RunAnalyzer(explicit, Keys(run))
+    keys = Keys(run)
+    analyzer = RunAnalyzer(explicit, keys, guard=Guard.for_scenario(explicit, clock, keys))
     outcome = _run_with_progress(plan, analyzer, explicit, console, quiet=as_json)
     metrics = analyzer.finish()
     if as_json:
@@ -123,7 +232,7 @@ def launch_run(
     else:
         console.print(metrics_table(metrics, title=f"{explicit.name}  run {run}  clock {clock}"))
         _report(outcome, metrics, log, folder, console)
-    if outcome.reason in ("child-died", "start-failed", "timeout"):
+    if outcome.reason in ("child-died", "start-failed", "timeout") or outcome.log_problem:
         return EXIT_FAULT
     if outcome.reason == "interrupted":
         return 130
@@ -191,9 +300,29 @@ def _report(
         f"ended: {outcome.reason}   wall {outcome.wall_s:.1f} s "
         f"(start-up {outcome.startup_s:.1f} s)"
     )
+    if outcome.transport == "insecure":
+        console.print(
+            "[yellow]transport: INSECURE[/] (--insecure): plain tcp, no authentication and no "
+            "access control; anyone who reached the router could have steered the swarm"
+        )
+    elif outcome.transport:
+        console.print(
+            f"transport: tls, mutual, one certificate per process ({folder}/certs), "
+            "access control by certificate"
+        )
     for name, code in sorted(outcome.died.items()):
         console.print(
             f"[red]process {name} died[/] with exit code {code}; see {folder}/logs/{name}.log"
         )
+    for name in outcome.rejoined:
+        console.print(f"process {name} was frozen and rejoined the run")
+    for name, counts in sorted(outcome.rejected_msgs.items()):
+        console.print(
+            f"[yellow]{name} rejected {sum(counts.values())} messages[/]: "
+            + ", ".join(f"{k} x{n}" for k, n in sorted(counts.items())[:5])
+        )
     if log is not None:
-        console.print(f"log: {log}")
+        if outcome.log_problem:
+            console.print(f"[red]log: {log} is incomplete: {outcome.log_problem}[/]")
+        else:
+            console.print(f"log: {log}")

@@ -12,6 +12,9 @@ from typing import Literal
 import msgspec
 from scipy.special import erfinv
 
+MAX_K = 200  # horizon steps: the QP grows as K^2 (K = 10000 ran every agent out of memory)
+MAX_H = 10.0  # s: a planning step beyond this is no step (h = 1e300 overflowed the world)
+
 
 class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     # Model and horizon.
@@ -80,13 +83,14 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     osqp_max_iter: int = 4000
     slack_weight: float = 1e4  # penalty on slack of tube rows (rung 2)
     # Collision rows cost this many times more to violate than tube rows. 1: neither gives way
-    # first. With 100 (collision first) a block of agents meeting a narrowing pushed its wall-side
-    # members up to 0.4 m out of the effective tube (paper-dynamic-12, 8 of 10 seeds violated);
-    # with 1 none did and no collision appeared (docs/REPRODUCTION.md).
+    # first. Collision rows much dearer than the wall make a block of agents meeting a narrowing
+    # push its wall-side members out of the effective tube: neighbours can share a violated
+    # separation, the wall does not move out of the way (measured: docs/REPRODUCTION.md).
     collision_slack_factor: float = 1.0
     # ... except against a neighbour whose APT is stale (older than 1.5 steps) or who does not
     # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
-    # scaled). With 1 the fault frontier had collisions from 200 ms / 30 % drop on.
+    # scaled). Such a neighbour may not be where, or avoid us as, we assume, so its separation
+    # gives way after the tube (measured: docs/BENCHMARKS.md, "Faults").
     stale_collision_price: float = 10.0
     # On the slack rung of an agent outside its tube, also solve with the non-cooperative
     # neighbours' rows linearised along their direction to the agent's current position (any
@@ -102,8 +106,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     shortfall_margin: bool = True
     # An agent's first step after a (re)start publishes a braking plan (a hover, from rest)
     # instead of solving: it has no neighbour's APT yet, and a plan made without them may close
-    # in on a neighbour it has not heard from (hw-static-4, seed 27: 0.391 m planned on the
-    # first step). False: the paper's start, where every agent knows the others' positions.
+    # in on a neighbour it has not heard from (docs/REPRODUCTION.md). False: the paper's start,
+    # where every agent knows the others' positions.
     announce_first_step: bool = True
     # Step-1 separation rows cost this many times more to violate than the rest: step 1 is
     # flown before the next plan and the planned separation is judged there; a later step's
@@ -121,15 +125,14 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     altitude_margin_share: float = 0.25  # the band is tightened by at most this share of its height
     # Collision rows from step 2 on keep this much (m) more than r'_min/2: at the next step they
     # are the step-1 rows, which the new, noisy measurement must still be able to satisfy (an
-    # infeasible step 1 sends the step to the slack QP and the planned distance below r'_min:
-    # 0.395 m on paper-dynamic-12 seed 8 with 0; none below 0.404 m over 30 seeds of it and of
-    # hw-static-4 with 0.02). 0 is the paper.
+    # infeasible step 1 sends the step to the slack QP and the planned distance below r'_min;
+    # measured: docs/REPRODUCTION.md). 0 is the paper.
     collision_buffer: float = 0.02
 
     def __post_init__(self) -> None:
         checks = [
-            (self.h > 0, "h must be > 0"),
-            (self.K >= 2, "K must be >= 2"),
+            (0 < self.h <= MAX_H, f"h must be in (0, {MAX_H:g}] s"),
+            (2 <= self.K <= MAX_K, f"K must be in 2..{MAX_K}"),
             (self.r_phy > 0 and self.r_min > 0, "r_phy and r_min must be > 0"),
             (0 < self.delta < 1, "delta must be in (0, 1)"),
             (self.sigma >= 0, "sigma must be >= 0"),

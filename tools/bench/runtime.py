@@ -42,15 +42,23 @@ def _rss_kb(pid: int) -> int:
 
 
 def launch(
-    agents: int, clock: str, folder: Path, duration: float | None = None, rt_priority: int = 0
+    agents: int,
+    clock: str,
+    folder: Path,
+    duration: float | None = None,
+    rt_priority: int = 0,
+    insecure: bool = False,
 ) -> dict:
     run = f"bench-{clock}-{agents}" + (f"-rt{rt_priority}" if rt_priority else "")
+    run += "-tcp" if insecure else ""
     cmd = [sys.executable, "-m", "tools.cli", "launch", "paper-dynamic-12", "--agents",
            str(agents), "--clock", clock, "--no-record", "--json", "--run", run]  # fmt: skip
     if duration is not None:
         cmd += ["--stop-after", str(duration)]
     if rt_priority:
         cmd += ["--rt-priority", str(rt_priority)]
+    if insecure:
+        cmd.append("--insecure")
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
@@ -81,6 +89,7 @@ def launch(
         "agents": agents,
         "clock": clock,
         "rt_priority": rt_priority,
+        "transport": summary.get("transport", "tcp" if insecure else "tls"),
         "ended": summary["ended"],
         "arrived": summary["arrived"],
         "collisions": summary["collisions"],
@@ -108,13 +117,26 @@ def run(as_json: bool, argv: list[str]) -> dict:
         "--rt-priority", type=int, default=10, help="the second wall-clock run's (0: no such run)"
     )
     a = p.parse_args(argv)
-    results: dict = {"machine": f"{os.cpu_count()} cores", "sim": [], "wall": None, "wall_rt": None}
+    results: dict = {
+        "machine": f"{os.cpu_count()} cores",
+        "sim": [],
+        "wall": None,
+        "wall_tcp": None,
+        "wall_rt": None,
+        "tls_overhead_ms": None,
+    }
     rt_problem = realtime_problem_for(a.rt_priority, "wall") if a.rt_priority else "not asked for"
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(x) for x in a.agents.split(",")):
             results["sim"].append(launch(n, "sim", Path(tmp)))
         if not a.skip_wall:
+            # State-to-command over mutual TLS with access control (the default) beside plain
+            # tcp (--insecure), one after the other in this same run of the benchmark.
             results["wall"] = launch(a.wall_agents, "wall", Path(tmp), a.wall_duration)
+            results["wall_tcp"] = launch(
+                a.wall_agents, "wall", Path(tmp), a.wall_duration, insecure=True
+            )
+            results["tls_overhead_ms"] = tls_overhead(results["wall"], results["wall_tcp"])
             if rt_problem:
                 results["wall_rt_skipped"] = rt_problem
             else:
@@ -126,19 +148,32 @@ def run(as_json: bool, argv: list[str]) -> dict:
     return results
 
 
+def tls_overhead(tls: dict, tcp: dict) -> dict | None:
+    """TLS minus TCP state-to-command latency, p50 and p99 (ms), when both runs measured it."""
+    a, b = tls.get("state_to_cmd") or {}, tcp.get("state_to_cmd") or {}
+    out = {}
+    for q in ("p50_ms", "p99_ms"):
+        if isinstance(a.get(q), int | float) and isinstance(b.get(q), int | float):
+            out[q] = round(a[q] - b[q], 3)
+    return out or None
+
+
 def _print(results: dict) -> None:
     table = Table(title="swarm launch paper-dynamic-12 (sim clock unless stated)")
-    cols = ["agents", "clock", "ended", "arrived", "wall_s", "startup_s", "realtime_factor",
-            "cpu_cores", "rss_peak_mb", "solve_mean_ms"]  # fmt: skip
+    cols = ["agents", "clock", "transport", "ended", "arrived", "wall_s", "startup_s",
+            "realtime_factor", "cpu_cores", "rss_peak_mb", "solve_mean_ms"]  # fmt: skip
     for c in cols:
         table.add_column(c)
-    walls = [w for w in (results["wall"], results["wall_rt"]) if w]
+    walls = [w for w in (results["wall"], results.get("wall_tcp"), results["wall_rt"]) if w]
     for r in [*results["sim"], *walls]:
         table.add_row(*(str(r[c]) for c in cols))
     Console().print(table)
     for w in walls:
         how = f"SCHED_RR {w['rt_priority']}" if w["rt_priority"] else "normal priority"
+        how += f", {w['transport']}"
         Console().print(f"wall clock, {how}: state->command {w['state_to_cmd']}, "
                         f"deadlines missed {w['deadlines_missed']}")  # fmt: skip
+    if overhead := results.get("tls_overhead_ms"):
+        Console().print(f"TLS overhead on state->command (TLS - TCP): {overhead}")
     if skipped := results.get("wall_rt_skipped"):
         Console().print(f"no real-time wall-clock run: {skipped}")
