@@ -23,10 +23,13 @@ $(STAMP_DEV): pyproject.toml | $(BIN)/python
 demo: $(STAMP_RUN)
 	$(BIN)/swarm demo
 
+# The suite in two parts: everything that does not time itself on two workers (a test's flights
+# share its worker: --dist loadgroup), then the tests that measure wall-clock time, alone.
 test: $(STAMP_DEV)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not realtime"
+	$(BIN)/python -m pytest -q -m realtime
 
 check: $(STAMP_DEV)
 	$(BIN)/ruff check .

@@ -21,7 +21,7 @@ from swarm_runtime.messages import AgentState, Command, Event, decode, encode
 PEER_SCRIPT = Path(__file__).with_name("bus_peer.py")
 JOIN_TIMEOUT = 15.0  # a cold child imports numpy, msgspec and zenoh on a shared 2-core machine
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.realtime]  # timeouts measured on the wall clock
 
 
 # ------------------------------------------------------------------ config

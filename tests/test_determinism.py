@@ -26,6 +26,8 @@ from swarm_runtime.messages import AptMsg, decode
 from tools.logs import open_log
 from tools.simulate import simulate
 
+pytestmark = [pytest.mark.slow]  # whole flights, three ways
+
 FAULTED = [
     'faults.links=[{links=["agent-*->agent-*"], kinds=["apt"], latency=0.1, jitter=0.03, '
     "drop=0.1}]",
@@ -35,7 +37,6 @@ FAULTED = [
 # (scenario, --set overrides, BLAS threads the caller asks for: None leaves its environment)
 CASES = {
     "corridor-swap-2": ("corridor-swap-2", [], None),
-    "paper-static-10": ("paper-static-10", [], None),
     "paper-dynamic-12": ("paper-dynamic-12", [], None),
     "paper-dynamic-12-faulted": ("paper-dynamic-12", FAULTED, None),
     "paper-static-10-two-blas-threads": ("paper-static-10", [], 2),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import msgspec
 import numpy as np
+import pytest
 
 from swarm_runtime.config import scenario as scenarios
 from swarm_runtime.config.tube import HullConfig, TubeConfig
@@ -162,6 +163,7 @@ def test_subgoals_never_pass_the_agents_slot() -> None:
     assert hull.is_final and np.array_equal(hull.subgoal, slot)
 
 
+@pytest.mark.slow
 def test_a_reordered_swarm_still_all_arrives() -> None:
     """paper-dynamic-12, seed 3: the obstacles reorder the swarm; with fixed slots one agent
     ends boxed in behind a full row of parked agents, by arrival all twelve park."""

@@ -25,6 +25,8 @@ from agents.vehicles.mavlink_bridge import (
 )
 from tools.mavlink_vehicle import free_udp_port, spawn_vehicle
 
+pytestmark = [pytest.mark.realtime]  # timeouts measured on the wall clock
+
 mav = mavlink2()
 
 

@@ -31,6 +31,8 @@ from tools.mavlink_vehicle.vehicle import (
     px4_custom_mode,
 )
 
+pytestmark = [pytest.mark.realtime]  # rates measured on the wall clock
+
 mav = mavlink2()
 NAN3 = (np.nan, np.nan, np.nan)
 OFFBOARD = px4_custom_mode(6)

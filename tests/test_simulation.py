@@ -14,6 +14,8 @@ import pytest
 from swarm_runtime.config.scenario import resolve
 from tools.simulate import simulate
 
+pytestmark = [pytest.mark.slow]  # whole flights
+
 PAPER_T_FINISH_S = {"paper-static-10": 42.20, "paper-dynamic-12": 49.20}
 CASES = [
     *[(name, seed) for name in ("corridor-swap-2", "square-swap-4") for seed in (0, 1, 2)],
