@@ -23,6 +23,8 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from swarm_runtime.clock import step_ns
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys, agent_process
@@ -184,7 +186,11 @@ def apt_fits(m: AptMsg, h: float, K: int) -> str | None:
         return f"h: {m.h!r} != planner.h {h!r}"
     if len(m.points) != K:
         return f"K: {len(m.points)} points != planner.K {K}"
-    if not all(len(p) == 3 and _finite(*p) for p in m.points):
+    try:  # one array, not a Python loop: this runs for every neighbour at every planner step
+        pts = np.array(m.points)
+    except (TypeError, ValueError):
+        return "nonfinite: points"
+    if pts.shape != (K, 3) or pts.dtype.kind not in "fi" or not np.isfinite(pts).all():
         return "nonfinite: points"
     return None
 

@@ -33,6 +33,7 @@ FAULTED = [
     "drop=0.1}]",
     'faults.events=[{at=8.0, process="agent-5", action="kill"}, '
     '{at=5.0, process="tube", action="restart", duration=2.0}]',
+    "run.duration=30",  # past the others' arrivals: the killed agent never arrives
 ]
 # (scenario, --set overrides, BLAS threads the caller asks for: None leaves its environment)
 CASES = {

@@ -173,4 +173,6 @@ def test_a_reordered_swarm_still_all_arrives() -> None:
     layout = build_layout(s)
     assert len({tuple(t.exit_slot) for t in layout.tasks.values()}) == 12
     fixed = msgspec.structs.replace(s, tube=msgspec.structs.replace(s.tube, exits="fixed"))
+    # 40 s is well past the 12 arrivals by arrival order; the boxed-in agent never arrives
+    fixed = msgspec.structs.replace(fixed, run=msgspec.structs.replace(s.run, duration=40.0))
     assert simulate(fixed).metrics.arrived < 12

@@ -36,7 +36,11 @@ FAULTS: dict[str, list[str]] = {
         'faults.partitions=[{groups=[["agent-[0-5]"], ["agent-[6-9]", "agent-1[01]"]], '
         "start=5.0, end=8.0}]"
     ],
-    "agent-killed": ['faults.events=[{at=8.0, process="agent-5", action="kill"}]'],
+    # the dead agent never arrives: the run ends at 40 s, well past the others' arrivals
+    "agent-killed": [
+        'faults.events=[{at=8.0, process="agent-5", action="kill"}]',
+        "run.duration=40",
+    ],
     "agent-frozen-2s": [
         'faults.events=[{at=6.0, process="agent-4", action="freeze", duration=2.0}]'
     ],
