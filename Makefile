@@ -24,7 +24,7 @@ demo: $(STAMP_RUN)
 	$(BIN)/swarm demo
 
 # The suite in two parts: everything that does not time itself on two workers (a test's flights
-# share its worker: --dist loadgroup), then the tests that measure wall-clock time, alone.
+# share its worker: --dist loadgroup), then the wall-clock flights alone (their timing is the test).
 test: $(STAMP_DEV)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

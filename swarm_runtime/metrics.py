@@ -7,8 +7,9 @@ first point of each agent's new plan (where it commits to be one step later).
 
 The verdict (`Metrics.success`, `Metrics.failed`): no agent collision, no obstacle collision (a
 true centre within r_min / 2 of an obstacle's body), no tube violation, every agent arrived, and,
-in a run without injected faults, no pair of plans closer than r'_min (the paper's guarantee;
-with delays, drops or killed processes the planned separation is reported but not required).
+in the paper's synchronous scheme (sim clock, no injected faults), no pair of plans closer than
+r'_min (the paper's guarantee; with delays, drops, killed processes or the wall clock's
+asynchronous planning the planned separation is reported but not required).
 """
 
 from __future__ import annotations
@@ -55,7 +56,9 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     obstacle_collisions: int = 0
     # pairs of plans closer than r'_min, paired as d_min_planned is (announcements left out)
     planned_separation_violations: int = 0
-    faulted: bool = False  # the run had injected faults: planned separation is not required
+    # the paper's synchronous scheme (sim clock, no injected faults): only then is planned
+    # separation >= r'_min required (it is reported always)
+    synchronous: bool = True
     fallbacks: dict[str, int]  # rung -> count ("1" hard, "2" slack, "3" braking)
     mean_live_rows: float
     holding: list[int] = []  # agents that did not arrive
@@ -69,7 +72,7 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
             ("obstacle collisions", self.obstacle_collisions == 0),
             ("tube violations", self.tube_violations == 0),
             ("not all arrived", self.arrived == self.agents),
-            ("planned separation < r'_min", self.faulted or self.planned_ok),
+            ("planned separation < r'_min", not self.synchronous or self.planned_ok),
         ]
         return [name for name, ok in checks if not ok]
 
@@ -151,7 +154,7 @@ class MetricsAccumulator:
     r_min: float
     r_safe: float
     theta_z: float
-    faulted: bool = False  # injected faults: see Metrics.faulted
+    synchronous: bool = True  # see Metrics.synchronous
     d_min: float = float("inf")
     d_min_planned: float = float("inf")
     min_clearance: float = float("inf")
@@ -274,7 +277,7 @@ class MetricsAccumulator:
             else self.min_obstacle,
             obstacle_collisions=self.obstacle_collisions,
             planned_separation_violations=len(self.planned_violations),
-            faulted=self.faulted,
+            synchronous=self.synchronous,
             fallbacks={k: v for k, v in self.rungs.items() if k != "1"},
             mean_live_rows=float(np.mean(self.live_rows)) if self.live_rows else 0.0,
             holding=sorted(set(self.agent_ids) - set(arrival_times)),

@@ -133,24 +133,23 @@ def _finite(*values: float) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
-def _position(p: Iterable[float], ctx: Context, pad: float = 0.0) -> str | None:
+def _point(p: Iterable[float], ctx: Context, pad: float, axes: str) -> str | None:
+    """A point of len(axes) finite coordinates within the scenario's extent (+ pad)."""
     p = tuple(p)
-    if len(p) != 3 or not _finite(*p):
-        return f"position: {p!r} is not 3 finite values"
-    for v, lo, hi, axis in zip(p, ctx.lo, ctx.hi, "xyz", strict=False):
+    if len(p) != len(axes) or not _finite(*p):
+        return f"position: {p!r} is not {len(axes)} finite values"
+    for v, lo, hi, axis in zip(p, ctx.lo, ctx.hi, axes, strict=False):
         if not lo - pad <= v <= hi + pad:
             return f"position: {axis} = {v:.6g} outside [{lo - pad:.6g}, {hi + pad:.6g}]"
     return None
+
+
+def _position(p: Iterable[float], ctx: Context, pad: float = 0.0) -> str | None:
+    return _point(p, ctx, pad, "xyz")
 
 
 def _plane(p: Iterable[float], ctx: Context, pad: float = 0.0) -> str | None:
-    p = tuple(p)
-    if len(p) != 2 or not _finite(*p):
-        return f"position: {p!r} is not 2 finite values"
-    for v, lo, hi, axis in zip(p, ctx.lo, ctx.hi, "xy", strict=False):
-        if not lo - pad <= v <= hi + pad:
-            return f"position: {axis} = {v:.6g} outside [{lo - pad:.6g}, {hi + pad:.6g}]"
-    return None
+    return _point(p, ctx, pad, "xy")
 
 
 def _length(name: str, v: float) -> str | None:

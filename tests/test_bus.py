@@ -21,7 +21,8 @@ from swarm_runtime.messages import AgentState, Command, Event, decode, encode
 PEER_SCRIPT = Path(__file__).with_name("bus_peer.py")
 JOIN_TIMEOUT = 15.0  # a cold child imports numpy, msgspec and zenoh on a shared 2-core machine
 
-pytestmark = [pytest.mark.timeout(60), pytest.mark.realtime]  # timeouts measured on the wall clock
+# Timeouts measured on the wall clock (bounded loosely enough for a busy machine): one worker.
+pytestmark = [pytest.mark.timeout(60), pytest.mark.xdist_group("timed")]
 
 
 # ------------------------------------------------------------------ config

@@ -45,7 +45,7 @@ CASES = {
 # Figures of the flight itself: the rest of Metrics times the solver on the wall clock.
 FLIGHT = ("arrived", "t_finish_s", "t_end_s", "solves", "d_min_m", "d_min_planned_m",
           "min_boundary_clearance_m", "collisions", "tube_violations", "min_obstacle_distance_m",
-          "obstacle_collisions", "planned_separation_violations", "faulted",
+          "obstacle_collisions", "planned_separation_violations", "synchronous",
           "fallbacks", "mean_live_rows", "holding", "holding_why")  # fmt: skip
 
 

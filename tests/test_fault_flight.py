@@ -84,7 +84,7 @@ def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.collisions == 0, (fault, seed, m.d_min_m)
     assert m.d_min_m >= m.r_min_m
-    assert m.faulted  # planned separation is reported, not required, under faults
+    assert not m.synchronous  # planned separation is reported, not required, under faults
     killed = {5} if fault == "agent-killed" else set()
     assert set(m.holding) == killed, m.holding_why  # every agent alive arrives
     assert m.arrived == m.agents - len(killed)

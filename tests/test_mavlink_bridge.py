@@ -25,7 +25,8 @@ from agents.vehicles.mavlink_bridge import (
 )
 from tools.mavlink_vehicle import free_udp_port, spawn_vehicle
 
-pytestmark = [pytest.mark.realtime]  # timeouts measured on the wall clock
+# Timeouts measured on the wall clock (bounded loosely enough for a busy machine): one worker.
+pytestmark = [pytest.mark.xdist_group("timed")]
 
 mav = mavlink2()
 

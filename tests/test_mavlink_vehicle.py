@@ -31,7 +31,8 @@ from tools.mavlink_vehicle.vehicle import (
     px4_custom_mode,
 )
 
-pytestmark = [pytest.mark.realtime]  # rates measured on the wall clock
+# Rates measured on the wall clock (bounded loosely enough for a busy machine): one worker.
+pytestmark = [pytest.mark.xdist_group("timed")]
 
 mav = mavlink2()
 NAN3 = (np.nan, np.nan, np.nan)

@@ -138,7 +138,7 @@ def test_replay_over_zenoh_delivers_the_recorded_bytes_in_order(log: Path) -> No
     assert got == expected
 
 
-@pytest.mark.realtime
+@pytest.mark.xdist_group("timed")
 def test_replay_as_hub_prints_its_endpoint_and_keeps_the_timing(log: Path) -> None:
     recorded = list(open_log(log).messages(["*/truth"]))
     span = (recorded[-1].log_time_ns - recorded[0].log_time_ns) * 1e-9

@@ -43,6 +43,7 @@ class RunAnalyzer:
     # Semantic checks of a live feed (swarm_runtime.validate): what it refuses is counted in
     # `rejections` and does not enter the metrics. None: decoding checks only (a log).
     guard: Guard | None = None
+    ticks_seen: bool = False  # a sim-clock run (its lockstep ticks were on the bus)
     truth: dict[int, dict[int, np.ndarray]] = field(default_factory=lambda: defaultdict(dict))
     first_points: dict[int, dict[int, np.ndarray]] = field(
         default_factory=lambda: defaultdict(dict)
@@ -72,6 +73,8 @@ class RunAnalyzer:
             kind = self.keys.parse(key).kind
         except ValueError:
             return
+        if kind == "clock":  # ticks: the sim clock's lockstep (the wall clock has none)
+            self.ticks_seen = True
         if kind not in ANALYSED:
             return
         cls = KIND_TYPES[kind]
@@ -118,7 +121,7 @@ class RunAnalyzer:
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
-            faulted=not s.faults.empty,
+            synchronous=s.faults.empty and self.ticks_seen,
         )
         tubes = sorted(self.tubes, key=lambda m: (m.stamp_ns, m.seq))
         tube_at = _TubeTimeline(tubes)

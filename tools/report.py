@@ -57,7 +57,7 @@ def metrics_table(m: Metrics, title: str | None = None) -> Table:
         table.add_row(f"not arrived: {i}", m.holding_why.get(str(i), ""), "")
     failed = m.failed
     verdict = "[green]success[/]" if not failed else "[red]failed:[/] " + ", ".join(failed)
-    if m.faulted and not m.planned_ok:
-        verdict += " (planned separation not required: faults injected)"
+    if not m.synchronous and not m.planned_ok:
+        verdict += " (planned separation not required: faults or the wall clock)"
     table.add_row("verdict", verdict, "")
     return table

@@ -120,7 +120,7 @@ class SwarmSimulation:
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
-            faulted=not scenario.faults.empty,
+            synchronous=scenario.faults.empty,
         )
         self.snapshot: WorldSnapshot = self.world.snapshot()
         self.current_tube: Tube = layout.tube
