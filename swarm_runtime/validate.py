@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarm_runtime.clock import step_ns
+from swarm_runtime.clock import PHASES, step_ns
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import (
@@ -56,7 +56,6 @@ CLOCK_STALE_S = 1.0
 RESTART_SEQ = 64  # a new session on a known key starts again near seq 1 (a restart)
 SESSIONS_PER_KEY = 64  # sessions remembered per key (the event key has one per process)
 MAX_LENGTH_M = 1e4  # sizes, margins, radii, shortfalls
-PHASES = ("tube", "agents")
 
 
 def new_session() -> int:

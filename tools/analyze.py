@@ -13,12 +13,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm_runtime.clock import PHASES as LOCKSTEP_PHASES
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     KIND_TYPES,
     AgentState,
     AptMsg,
+    ClockTick,
     Diag,
     Event,
     ObstacleMsg,
@@ -43,7 +45,8 @@ class RunAnalyzer:
     # Semantic checks of a live feed (swarm_runtime.validate): what it refuses is counted in
     # `rejections` and does not enter the metrics. None: decoding checks only (a log).
     guard: Guard | None = None
-    ticks_seen: bool = False  # a sim-clock run (its lockstep ticks were on the bus)
+    # a sim-clock run: the lockstep's ticks were on the bus (the wall clock's are phase "wall")
+    lockstep: bool = False
     truth: dict[int, dict[int, np.ndarray]] = field(default_factory=lambda: defaultdict(dict))
     first_points: dict[int, dict[int, np.ndarray]] = field(
         default_factory=lambda: defaultdict(dict)
@@ -73,8 +76,9 @@ class RunAnalyzer:
             kind = self.keys.parse(key).kind
         except ValueError:
             return
-        if kind == "clock":  # ticks: the sim clock's lockstep (the wall clock has none)
-            self.ticks_seen = True
+        if kind == "clock" and not self.lockstep:  # a sim-clock run: its lockstep's ticks
+            tick = self.rejections.decode(key, ClockTick, data)
+            self.lockstep = tick is not None and tick.phase in LOCKSTEP_PHASES
         if kind not in ANALYSED:
             return
         cls = KIND_TYPES[kind]
@@ -121,7 +125,7 @@ class RunAnalyzer:
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
-            synchronous=s.faults.empty and self.ticks_seen,
+            synchronous=s.faults.empty and self.lockstep,
         )
         tubes = sorted(self.tubes, key=lambda m: (m.stamp_ns, m.seq))
         tube_at = _TubeTimeline(tubes)
