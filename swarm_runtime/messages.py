@@ -79,8 +79,8 @@ class Message(
     msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, omit_defaults=False
 ):
     """Fields every message carries: schema version, run-clock stamp, per-key sequence and the
-    sender's session (random per process start, set by `Node.put`; 0 in logs written before
-    sessions existed): seq is monotonic per session, so a restart, a new session whose seq
+    sender's session (random per process start, set by `Node.put`; 0: none, as in logs whose
+    senders set none): seq is monotonic per session, so a restart, a new session whose seq
     starts again from 1, is told apart from a replay (swarm_runtime.validate)."""
 
     v: int = SCHEMA_VERSION

@@ -52,7 +52,7 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     tube_violations: int  # agent-steps with the true centre outside the effective tube
     min_obstacle_distance_m: float | None
     # agent-steps whose true centre is within r_min / 2 of an obstacle's body (3-D, as
-    # tools.simulate.obstacle_distances measures it); 0 in logs from before it was counted
+    # tools.simulate.obstacle_distances measures it); 0 where a log does not say
     obstacle_collisions: int = 0
     # pairs of plans closer than r'_min, paired as d_min_planned is (announcements left out)
     planned_separation_violations: int = 0

@@ -1,4 +1,4 @@
-"""A hostile client against a secure launch (issue 19, items 2 and 3), in its own process
+"""A hostile client against a secure launch, in its own process
 (tests/hostile_client.py): without a certificate of the run's CA it cannot connect; with agent
 3's certificate it cannot put on any other agent's keys, the world's, the tube's, the clock or
 the run's events, cannot read what agent 3 does not read nor the router's admin space; and while

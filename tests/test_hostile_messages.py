@@ -1,4 +1,4 @@
-"""No message of any content can crash a receiver or change what it believes (issue 19, item 1).
+"""No message of any content can crash a receiver or change what it believes.
 
 Arbitrary and adversarial payloads of every message type (random bytes, JSON of the wrong
 types, well-formed structs with NaN, inf, huge, zero or negative h, K, u, positions, stamps, seq

@@ -1,4 +1,4 @@
-"""The launch's own bad input (issue 19, item 5): exit code 2, one line on stderr naming the
+"""The launch's own bad input: exit code 2, one line on stderr naming the
 option or field, no traceback, and nothing started; a full disk under the log is named and
 makes the verdict say the log is incomplete."""
 

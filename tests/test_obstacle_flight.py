@@ -1,4 +1,4 @@
-"""Obstacle contact counts in the verdict; agents never fly on into a blocked stretch (issue 16).
+"""Obstacle contact counts in the verdict; agents never fly on into a blocked stretch.
 
 One-process flights (tools.simulate): an obstacle on an agent's start is an obstacle collision
 and a failed run; in the new user's S-tube (tests/scenarios/) an obstacle crossing the second

@@ -93,8 +93,8 @@ def test_walls_are_looked_ahead_by_planning_steps_when_updates_come_faster() -> 
 
 
 def test_a_blocked_stretch_growing_back_over_an_agent_stops_it_and_backs_it_out() -> None:
-    """Issue 16: the blocked stretch grew backwards past a holding agent (13.30 -> 13.02 with the
-    agent at 13.09) and its hull, capped only by a stretch starting ahead, lost the cap. Here a
+    """A blocked stretch can grow backwards past a holding agent (13.30 -> 13.02 with the
+    agent at 13.09): a hull capped only by a stretch starting ahead would lose its cap. Here a
     wall across the whole tube comes towards an agent that stays put: while the stretch starts
     ahead the hull ends at it, and once it reaches over the agent the hull ends at the agent's
     own section and the sub-goal lies behind it, out of the stretch, while the agent is in its
