@@ -23,6 +23,7 @@ from collections.abc import Sequence
 
 import msgspec
 
+from agents.lead import CommandLead
 from agents.runner import AgentOutput, AgentRunner, deterministic
 from agents.vehicles.mavlink_agent import VehicleLink
 from agents.vehicles.mavlink_bridge import MavlinkBridge, MavlinkBridgeError, vehicle_url
@@ -56,6 +57,16 @@ class AgentShell:
         self.deadlines_missed = 0
         self._liveliness: LivelinessWatch | None = None
         self._seen_alive: set[int] = set()
+        # Wall clock with the world's plants: commands are schedules; with a lead (agents.lead)
+        # each plan is made for when its command lands.
+        self.schedule = False
+        self.lead: CommandLead | None = None
+
+    def fly_scheduled(self, lead: bool) -> None:
+        p = self.runner.config
+        self.schedule = True
+        if lead:
+            self.lead = CommandLead(p.h, p.v_max, p.a_max, self.runner.robustness)
 
     def watch_neighbours(self) -> None:
         """Wall clock: follow the neighbours' liveliness tokens (under the sim clock every
@@ -102,13 +113,23 @@ class AgentShell:
         if now_ns - state.stamp_ns > self.state_timeout_ns:
             return None
         apts = {j: m for j in self.others if isinstance(m := newest(k.apt(j)), AptMsg)}
-        out = self.runner.step(state.stamp_ns, state, hull, apts, self.gone(gone))
+        lead = self.lead
+        lead_ns = round(lead.lead_s * 1e9) if lead is not None else 0
+        share = lead.speed_share if lead is not None else 1.0
+        out = self.runner.step(
+            state.stamp_ns, state, hull, apts, self.gone(gone), lead_ns, share, self.schedule
+        )
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
+        if lead is not None:
+            lead.observe(state.stamp_ns * 1e-9, time.monotonic())
         rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
         diag = msgspec.structs.replace(
-            out.diag, rejected_msgs=rejected, deadlines_missed=self.deadlines_missed
-        )
+            out.diag, rejected_msgs=rejected, deadlines_missed=self.deadlines_missed,
+            lead_ms=lead_ns * 1e-6, speed_share=share,
+            response_ms=lead.last_response_s * 1e3 if lead is not None else 0.0,
+            late_steps=lead.late_steps if lead is not None else 0,
+        )  # fmt: skip
         self.node.put(k.diag(self.id), diag)
         return out
 
@@ -148,12 +169,16 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
     # the collector's full passes, which otherwise land on a planning step now and then.
     gc.freeze()
     slot: int | None = None
+    heard_ns: int | None = None  # the stamp of the newest measurement seen
     while True:
         node.pump(timeout=WALL_WAIT_S)
         newest = node.inbox.latest(key, now=float("inf"))  # the world's clock as last heard
         if not isinstance(newest, AgentState):
             continue
         t_ns = newest.stamp_ns
+        if t_ns != heard_ns and shell.lead is not None:  # its receipt, for the run clock
+            shell.lead.received(t_ns * 1e-9, time.monotonic())
+        heard_ns = t_ns
         slot = slots.first_at_or_after(t_ns) if slot is None else slot
         if not slots.due(t_ns, slot):
             continue
@@ -240,6 +265,7 @@ def body(node: Node, args: NodeArgs) -> int:
     subscribe_inputs(node, i, own_state=True, clock=args.clock == "sim")
     if args.clock == "wall":
         shell.watch_neighbours()
+        shell.fly_scheduled(lead=args.scenario.agent.command_lead)
     declare_alive(node)
     if args.clock == "sim":
         return run_sim(node, shell, args.scenario.faults.events)

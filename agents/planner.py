@@ -55,6 +55,9 @@ class PlanInput:
     # Announce a braking plan (rung 0) instead of solving: the agent has not heard from every
     # neighbour since it (re)started (agents.runner.AgentRunner).
     hold: bool = False
+    # The speed limit of this step (m/s) when lower than v_max: an agent that cannot keep up
+    # slows down (agents.lead). None: v_max.
+    speed_limit: float | None = None
 
 
 @dataclass(frozen=True)
@@ -401,7 +404,7 @@ class Planner:
         P0 = x0[:3] + self._steps * x0[3:]  # free response p_1..p_K (zero input)
         own = self._own_apt(t, P0)
         l, u = self.l0.copy(), self.u0.copy()
-        self._limit_bounds(l, u, x0[3:])
+        self._limit_bounds(l, u, x0[3:], inp.speed_limit)
         g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
@@ -535,12 +538,23 @@ class Planner:
         return x_pred + gain * (x_meas - x_pred)
 
     def _predicted(self, t: float) -> np.ndarray | None:
-        """The previous plan's state at t, if t is one of its steps."""
+        """The previous plan's state at t, from its first step on: at one of its steps its
+        planned point, between two (a wall-clock plan made for a later moment than one step
+        on, agents.lead) the plan's state flown on with that step's input."""
         if self._plan_apt is None or self._plan_vel is None or self._plan_t is None:
             return None
         steps = (t - self._plan_t) / self.h
         shift = round(steps)
-        if abs(steps - shift) > 1e-6 or not 1 <= shift <= self.K:
+        if abs(steps - shift) > 1e-6:
+            shift = math.floor(steps)
+            if not 1 <= shift < self.K or self._plan_inputs is None:
+                return None
+            at = np.concatenate([self._plan_apt.points[shift - 1], self._plan_vel[shift - 1]])
+            tau = t - (self._plan_t + shift * self.h)
+            P, V = rollout(at, self._plan_inputs[shift : shift + 1], tau)
+            x_pred = np.concatenate([P[0], V[0]])
+            return x_pred if np.all(np.isfinite(x_pred)) else None
+        if not 1 <= shift <= self.K:
             return None
         x_pred = np.concatenate([self._plan_apt.points[shift - 1], self._plan_vel[shift - 1]])
         return x_pred if np.all(np.isfinite(x_pred)) else None
@@ -558,16 +572,21 @@ class Planner:
             return x0[:3]
         return self._plan_apt.at(np.array([t]))[0]
 
-    def _limit_bounds(self, l: np.ndarray, u: np.ndarray, v0: np.ndarray) -> None:
+    def _limit_bounds(
+        self, l: np.ndarray, u: np.ndarray, v0: np.ndarray, speed_limit: float | None = None
+    ) -> None:
         """Velocity rows: the zero-input velocity is v0 at every step, so bounds shift by it."""
         cfg, lay = self.cfg, self.lay
+        v_max = cfg.v_max
+        if speed_limit is not None and math.isfinite(speed_limit) and 0 < speed_limit < v_max:
+            v_max = speed_limit
         tv = self._theta_v * v0
         if lay.box:
             shift = np.tile(tv, self.K)
-            l[self._vel] = -cfg.v_max - shift
-            u[self._vel] = cfg.v_max - shift
+            l[self._vel] = -v_max - shift
+            u[self._vel] = v_max - shift
         else:
-            u[self._vel] = np.tile(cfg.v_max * lay.rho_v - lay.Dv @ tv, self.K)
+            u[self._vel] = np.tile(v_max * lay.rho_v - lay.Dv @ tv, self.K)
 
     def _tube_bounds(
         self, hull: HullConstraint, x0: np.ndarray, P0: np.ndarray, l: np.ndarray, u: np.ndarray

@@ -32,8 +32,10 @@ from swarm_runtime.messages import (
     vec,
 )
 from swarm_runtime.validate import apt_fits
+from swarm_runtime.world import InputSchedule, fly
 
 COMMAND_VALID_STEPS = 2.5  # a command is valid this many steps; then the vehicle brakes
+SCHEDULED_INPUTS = math.ceil(COMMAND_VALID_STEPS)  # a wall-clock command's inputs, u first
 
 
 def deterministic(config: PlannerConfig) -> PlannerConfig:
@@ -72,6 +74,7 @@ class AgentRunner:
         self.others = frozenset(others) - {agent_id}
         self._started_at: float | None = None  # run time of the first step
         self._solving = False
+        self._flying: InputSchedule | None = None  # the last scheduled command's inputs
 
     def step(
         self,
@@ -80,38 +83,65 @@ class AgentRunner:
         hull: HullMsg,
         neighbours: Mapping[int, AptMsg],
         gone: AbstractSet[int] = frozenset(),
+        lead_ns: int = 0,
+        speed_share: float = 1.0,
+        schedule: bool = False,
     ) -> AgentOutput:
         """Plan step t_ns from the newest state, hull and neighbour APTs (keyed by agent id);
         `gone`: neighbours whose process is known to have left (liveliness). An APT that does
         not fit this planner (h, K, finite points; swarm_runtime.validate) is left out: the
-        shells reject it on receipt, this keeps the core safe whoever calls it."""
+        shells reject it on receipt, this keeps the core safe whoever calls it.
+
+        Wall clock (`schedule`): the command carries the plan's first inputs from its start,
+        which is `lead_ns` after the measurement (agents.lead): the plan is made for then, from
+        the state the previous command's inputs bring the vehicle to, with the speed limit
+        `speed_share` v_max. The sim clock: a command from t_ns, held, and no lead."""
         cfg = self.config
         neighbours = {j: m for j, m in neighbours.items() if apt_fits(m, cfg.h, cfg.K) is None}
+        plan_ns = t_ns + max(lead_ns, 0)
         x = np.array([*state.p, *state.vel])
-        hold = self._hold(t_ns * 1e-9, neighbours, gone)
+        u_prev = self.u_prev
+        if schedule and self._flying is not None:
+            if plan_ns > t_ns:
+                x = fly(x, self._flying, t_ns * 1e-9, (plan_ns - t_ns) * 1e-9, cfg.a_max)
+            u_prev = self._flying.at(plan_ns * 1e-9 - 1e-9)  # what flies until this plan does
+        hold = self._hold(plan_ns * 1e-9, neighbours, gone)
         out = self.planner.step(
             PlanInput(
-                t=t_ns * 1e-9,
+                t=plan_ns * 1e-9,
                 state=x,
                 hull=self._hull(hull),
-                neighbours=[self.neighbour_apt(j, m, t_ns, j in gone)
+                neighbours=[self.neighbour_apt(j, m, plan_ns, j in gone)
                             for j, m in sorted(neighbours.items()) if j != self.agent_id],
-                u_prev=self.u_prev,
+                u_prev=u_prev,
                 hold=hold,
+                speed_limit=cfg.v_max * speed_share if speed_share < 1.0 else None,
             )
         )  # fmt: skip
         self.u_prev = out.u
         self.steps += 1
         seq, h = self.steps, self.config.h
         d = out.diag
-        ages = {j: max(0.0, (t_ns - m.t0_ns) * 1e-6) for j, m in neighbours.items()}
+        ages = {j: max(0.0, (plan_ns - m.t0_ns) * 1e-6) for j, m in neighbours.items()}
+        valid_until_ns = plan_ns + round(COMMAND_VALID_STEPS * h * 1e9)
+        then: list[tuple[float, float, float]] = []
+        if schedule:
+            inputs = np.asarray(out.inputs, dtype=float).reshape(-1, 3)[:SCHEDULED_INPUTS]
+            if len(inputs) == 0 or not np.all(np.isfinite(inputs)):
+                inputs = np.asarray(out.u, dtype=float).reshape(1, 3)
+            then = [vec(u) for u in inputs[1:]]  # type: ignore[misc]
+            self._flying = InputSchedule(
+                np.vstack([np.asarray(out.u, dtype=float).reshape(1, 3), inputs[1:]]),
+                start=plan_ns * 1e-9, h=h, valid_until=valid_until_ns * 1e-9,
+            )  # fmt: skip
         return AgentOutput(
             apt=apt_to_msg(
-                self.agent_id, out.apt.points, t_ns, h, t_ns, seq, shortfalls=out.shortfalls
+                self.agent_id, out.apt.points, plan_ns, h, plan_ns, seq, shortfalls=out.shortfalls
             ),
             cmd=Command(
                 stamp_ns=t_ns, seq=seq, agent_id=self.agent_id, u=vec(out.u),  # type: ignore[arg-type]
-                valid_until_ns=t_ns + round(COMMAND_VALID_STEPS * h * 1e9),
+                valid_until_ns=valid_until_ns, start_ns=plan_ns if schedule else None,
+                then=then,
             ),
             diag=Diag(
                 stamp_ns=t_ns, seq=seq, agent_id=self.agent_id, assembly_ms=d.assembly_ms,

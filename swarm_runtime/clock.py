@@ -144,6 +144,14 @@ class Inbox:
             return message
         return None
 
+    def delivered_at(self, key: str, seq: int) -> float | None:
+        """The run time message `seq` on `key` is delivered at (0.0: on receipt; None: lost or
+        not filed)."""
+        for s, _message, deliver_t in reversed(self._by_key.get(key, ())):
+            if s == seq:
+                return deliver_t
+        return None
+
     def missing(self, expect: Mapping[str, int], keys: Iterable[str] | None = None) -> list[str]:
         """Keys (of `keys`, default all of `expect`) whose announced seq has not arrived."""
         wanted = expect if keys is None else {k: expect[k] for k in keys if k in expect}

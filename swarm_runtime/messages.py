@@ -104,11 +104,19 @@ class AgentState(Message, frozen=True):
 
 
 class Command(Message, frozen=True):
-    """Acceleration set-point; the world holds it until `valid_until_ns`, then brakes."""
+    """Acceleration set-point; the world holds it until `valid_until_ns`, then brakes.
+
+    Wall clock: the plan's inputs as a schedule. `u` applies from `start_ns` (the run time the
+    plan was made for: the state it was planned from, `stamp_ns`, plus the agent's command
+    lead), each of `then` for the planning step after it, so a command that lands late finds the
+    vehicle where the plan put it and a missed plan is flown on as announced. None and [] (the
+    sim clock): `u` from receipt, held."""
 
     agent_id: Id
     u: Vec3
     valid_until_ns: Count
+    start_ns: Count | None = None
+    then: Annotated[list[Vec3], msgspec.Meta(max_length=16)] = []
 
 
 class AptMsg(Message, frozen=True):
@@ -153,7 +161,8 @@ class HullMsg(Message, frozen=True):
 
 
 class Diag(Message, frozen=True):
-    """Per-step planner diagnostics (agent -> recorder)."""
+    """Per-step planner diagnostics (agent -> recorder), stamped with the measurement the plan
+    was made from (the plan's own time is that plus `lead_ms`)."""
 
     agent_id: Id
     assembly_ms: NonNeg = 0.0
@@ -169,6 +178,13 @@ class Diag(Message, frozen=True):
     gone_neighbours: Annotated[list[Id], _Max] = []  # treated as gone (liveliness), sorted
     rejected_msgs: SeqMap = {}
     deadlines_missed: Count = 0  # wall clock: planning steps that overran the next deadline
+    # Wall clock (agents.lead): how far ahead of its measurement this plan was made for, the
+    # last measured response (measurement stamp to command sent), the steps whose response
+    # exceeded their lead, and the speed limit as a share of v_max.
+    lead_ms: NonNeg = 0.0
+    response_ms: NonNeg = 0.0
+    late_steps: Count = 0
+    speed_share: NonNeg = 1.0
 
 
 class TubeState(Message, frozen=True):

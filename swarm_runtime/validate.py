@@ -174,6 +174,11 @@ def check_command(m: Command, ctx: Context) -> str | None:
         return f"u: {m.u!r} beyond a_max {ctx.a_max:g}"
     if not m.stamp_ns <= m.valid_until_ns <= m.stamp_ns + 10 * ctx.step_ns:
         return f"valid_until: {m.valid_until_ns} not within 10 steps after the stamp"
+    if m.start_ns is not None and not m.stamp_ns <= m.start_ns <= m.stamp_ns + ctx.step_ns:
+        return f"start: {m.start_ns} not within one step after the stamp"
+    for u in m.then:
+        if len(u) != 3 or not _finite(*u) or max(abs(x) for x in u) > limit:
+            return f"then: {u!r} beyond a_max {ctx.a_max:g}"
     return None
 
 

@@ -2,13 +2,17 @@
 
 A plain object with explicit state; `step(dt, commands)` advances it and returns what every process
 may see. The plants are exact discretisations of the double integrator under a zero-order hold of
-the last command, so any dt (the planning step, or finer in wall-clock runs) is exact.
+the last command, so any dt (the planning step, or finer in wall-clock runs) is exact. A
+wall-clock command is a schedule (`InputSchedule`: the plan's inputs from a start time, one per
+planning step): it takes effect at its start or, if it lands later, when it lands, and a step that
+spans a change of input is integrated piecewise, so the plant flies what the plan said by time.
 Measurement noise is drawn from one generator per agent seeded by (seed, agent id), so the noise
 an agent sees does not depend on how many other agents there are or in which order they step.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -23,6 +27,51 @@ def exact_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """Double integrator [p; v] under constant acceleration u for dt seconds (exact)."""
     p, v = x[:3], x[3:]
     return np.concatenate([p + dt * v + 0.5 * dt * dt * u, v + dt * u])
+
+
+@dataclass(frozen=True)
+class InputSchedule:
+    """Inputs (n, 3) from `start`, input k over [start + k h, start + (k + 1) h), the last one
+    held; after `valid_until` the vehicle brakes. One input with start -inf: a held command."""
+
+    inputs: np.ndarray
+    start: float = -math.inf
+    h: float = math.inf
+    valid_until: float = math.inf
+
+    def at(self, t: float) -> np.ndarray:
+        n = len(self.inputs)
+        if n == 1:
+            return self.inputs[0]
+        k = math.floor((t - self.start) / self.h + 1e-9)
+        return self.inputs[min(max(k, 0), n - 1)]
+
+    def next_change(self, t: float) -> float:
+        """The first time after t at which the input changes (inf if it never does)."""
+        n = len(self.inputs)
+        if n == 1:
+            return math.inf
+        k = math.floor((t - self.start) / self.h + 1e-9) + 1
+        return self.start + k * self.h if 1 <= k < n else math.inf
+
+
+def fly(
+    x: np.ndarray, sched: InputSchedule, t: float, dt: float, a_max: float = math.inf
+) -> np.ndarray:
+    """x after dt from run time t on `sched`, piecewise where its input changes; braking (at
+    most a_max, never overshooting) once it is no longer valid. One piece when nothing changes
+    (then exactly `exact_step(x, u, dt)`)."""
+    left = dt
+    while True:
+        change = sched.next_change(t)
+        piece = left if change >= t + left - 1e-12 else change - t
+        valid = t < sched.valid_until - 1e-12
+        brake = np.clip(-x[3:] / piece, -a_max, a_max)  # never overshoot
+        x = exact_step(x, sched.at(t) if valid else brake, piece)
+        left -= piece
+        if left <= 1e-12:
+            return x
+        t = change
 
 
 @dataclass(frozen=True)
@@ -60,15 +109,20 @@ class World:
     a_max: float = float("inf")  # braking authority when a command expires
     t: float = 0.0
     _x: dict[int, np.ndarray] = field(init=False)
-    _u: dict[int, np.ndarray] = field(init=False)
-    _valid_until: dict[int, float] = field(init=False)
+    _u: dict[int, InputSchedule] = field(init=False)
+    # A schedule that takes effect later (its start, or when it landed): at most a few.
+    _pending: dict[int, list[tuple[float, InputSchedule]]] = field(init=False)
+    late_commands: dict[int, int] = field(init=False)  # landed after their start
+    late_by: list[float] = field(init=False)  # how late (s), each late command
     _rng: dict[int, np.random.Generator] = field(init=False)
     _arrived_at: dict[int, float] = field(init=False)
 
     def __post_init__(self) -> None:
         self._x = {i: np.asarray(x, dtype=float).copy() for i, x in self.initial.items()}
-        self._u = {i: np.zeros(3) for i in self._x}
-        self._valid_until = {i: float("inf") for i in self._x}
+        self._u = {i: InputSchedule(np.zeros((1, 3))) for i in self._x}
+        self._pending = {i: [] for i in self._x}
+        self.late_commands = {i: 0 for i in self._x}
+        self.late_by = []
         self._rng = {i: np.random.default_rng([self.seed, i]) for i in self._x}
         self._arrived_at = {}
         self.exit_slots = {i: np.asarray(e, dtype=float).copy() for i, e in self.exit_slots.items()}
@@ -87,17 +141,63 @@ class World:
         after which the vehicle brakes to a hover (its flight controller's failsafe).
         Non-finite commands are refused."""
         u = np.asarray(u, dtype=float)
-        if u.shape == (3,) and np.all(np.isfinite(u)):
-            self._u[agent_id] = u.copy()
-            self._valid_until[agent_id] = valid_until
+        if u.shape == (3,) and np.all(np.isfinite(u)) and agent_id in self._x:
+            self._u[agent_id] = InputSchedule(u.reshape(1, 3).copy(), valid_until=valid_until)
+            self._pending[agent_id].clear()
+
+    def schedule_command(
+        self,
+        agent_id: int,
+        inputs: np.ndarray,
+        start: float,
+        h: float,
+        valid_until: float,
+        landed: float,
+    ) -> None:
+        """A plan's inputs from `start` (one per step h), as a vehicle gets them: in effect from
+        `start`, or from `landed` (the run time it arrived) if that is later, when it counts as
+        late. Replaces what was due from then on; refused if not finite (n, 3)."""
+        u = np.asarray(inputs, dtype=float)
+        ok = u.ndim == 2 and u.shape[0] >= 1 and u.shape[1] == 3 and np.all(np.isfinite(u))
+        if not (ok and agent_id in self._x and math.isfinite(start) and h > 0):
+            return
+        if landed > start + 1e-9:
+            self.late_commands[agent_id] += 1
+            self.late_by.append(landed - start)
+        due = max(start, landed)
+        pending = [(t, p) for t, p in self._pending[agent_id] if t < due]
+        sched = InputSchedule(u.copy(), start=start, h=h, valid_until=valid_until)
+        self._pending[agent_id] = [*pending, (due, sched)]
+
+    def commanded(self, agent_id: int, t: float | None = None) -> np.ndarray:
+        """The input the plant of `agent_id` flies at run time t (default: now) as far as it
+        has been told: the schedule due by then (before braking on expiry)."""
+        t = self.t if t is None else t
+        sched = self._u[agent_id]
+        for due, pending in self._pending[agent_id]:
+            if due <= t + 1e-12:
+                sched = pending
+        return sched.at(t).copy()
 
     def set_exit(self, agent_id: int, slot: Sequence[float] | np.ndarray) -> None:
         set_exit(self.exit_slots, agent_id, slot)
 
-    def _input(self, i: int, x: np.ndarray, dt: float) -> np.ndarray:
-        if self.t < self._valid_until[i] - 1e-12:
-            return self._u[i]
-        return np.clip(-x[3:] / dt, -self.a_max, self.a_max)  # brake, never overshoot
+    def _advance(self, i: int, x: np.ndarray, dt: float) -> np.ndarray:
+        """x after dt from self.t: each schedule takes effect when it is due, and in between the
+        plant flies the one in effect (`fly`)."""
+        pending = self._pending[i]
+        t, left = self.t, dt
+        while True:
+            while pending and pending[0][0] <= t + 1e-12:
+                self._u[i] = pending.pop(0)[1]
+            piece = left
+            if pending and pending[0][0] < t + left - 1e-12:
+                piece = pending[0][0] - t
+            x = fly(x, self._u[i], t, piece, self.a_max)
+            left -= piece
+            if left <= 1e-12:
+                return x
+            t += piece
 
     def step(
         self,
@@ -110,7 +210,7 @@ class World:
         for i, u in (commands or {}).items():
             self.set_command(i, u)
         for i, x in self._x.items():
-            self._x[i] = exact_step(x, self._input(i, x, dt), dt)
+            self._x[i] = self._advance(i, x, dt)
         self.t = self.t + dt if t_next is None else t_next
         return self.snapshot(self._check_arrivals())
 

@@ -65,10 +65,12 @@ class ExitTarget(Protocol):
 class WorldShell:
     """Publishes the world's snapshot and latches the agents' commands."""
 
-    def __init__(self, node: Node, world: World) -> None:
+    def __init__(self, node: Node, world: World, h: float = 0.2) -> None:
         self.node = node
         self.world = world
         self.keys = node.keys
+        self.world_h = h  # the planning step: a command's inputs are one per step
+        self._scheduled: dict[str, int] = {}  # cmd key -> seq scheduled last
 
     def publish(self, snap: WorldSnapshot, stamp_ns: int, measured: bool = True) -> None:
         """The measured states (unless the agents measure themselves), then truth and obstacles:
@@ -96,6 +98,26 @@ class WorldShell:
             hull = self.node.visible(self.keys.hull(i), upto, now)
             if isinstance(hull, HullMsg) and hull.exit_slot is not None:
                 target.set_exit(i, hull.exit_slot)
+
+    def schedule_commands(self, now: float, landed: Mapping[str, tuple[int, float]]) -> None:
+        """Wall clock: each agent's newest command delivered by `now`, as a schedule that takes
+        effect at its start or when it landed (`landed`: key -> (seq, run time it arrived)),
+        whichever is later; a command without a start takes effect when it landed. Each
+        command is scheduled once."""
+        h = self.world_h
+        for i in self.world.agent_ids:
+            key = self.keys.cmd(i)
+            cmd = self.node.visible(key, None, now)
+            if not isinstance(cmd, Command) or self._scheduled.get(key) == cmd.seq:
+                continue
+            self._scheduled[key] = cmd.seq
+            seq, arrived = landed.get(key, (cmd.seq, now))
+            at = arrived if seq == cmd.seq else now
+            # Never after `now`: a world running behind the wall clock latches it in this step.
+            at = min(max(at, self.node.inbox.delivered_at(key, cmd.seq) or 0.0), now)
+            start = at if cmd.start_ns is None else cmd.start_ns * 1e-9
+            inputs = np.asarray([cmd.u, *cmd.then], dtype=float)
+            self.world.schedule_command(i, inputs, start, h, cmd.valid_until_ns * 1e-9, at)
 
     def latch_commands(self, now: float, upto: dict[str, int] | None = None) -> None:
         """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
@@ -252,31 +274,54 @@ def _wait_barrier(node: Node, alive: LivelinessWatch, barrier: Barrier, k: Keys,
 
 
 def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> int:
-    """Real time: integrate at rate_hz, publish every step, latch the newest commands."""
+    """Real time: integrate at rate_hz, publish every step, schedule the newest commands.
+
+    The clock starts once every process has joined: on a busy computer processes start seconds
+    apart, and the obstacles would otherwise move (and the walls with them) while agents that
+    are not there yet cannot get out of the way."""
     s, k = args.scenario, node.keys
     node.subscribe(k.all_agents("cmd"), Command)
     node.subscribe(k.all_agents("hull"), HullMsg)
+    alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
+    members = {"tube", *map(agent_process, range(s.swarm.agents)), *args.extra.wait_for}
+    _wait_members(node, alive, members, k)
     world, dt = shell.world, 1.0 / rate_hz
     snap = world.snapshot()
     t0 = time.monotonic()
     step = 0
     latency = LatencyMeter()
+    landed: dict[str, tuple[int, float]] = {}  # cmd key -> (seq, run time it arrived)
     while True:
         t_ns = round(snap.t * 1e9)
         latency.published(t_ns)
         shell.publish(snap, t_ns)
+        published_at = time.monotonic()
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == s.swarm.agents:
-            node.event(t_ns, "latency", **latency.summary())
+            late = {"late_commands": sum(world.late_commands.values())}
+            if world.late_by:
+                late["late_p99_ms"] = float(np.percentile(world.late_by, 99) * 1e3)
+            node.event(t_ns, "latency", **latency.summary(), **late)
             return finish(node, t_ns, snap, s.swarm.agents)
         step += 1
         next_at = t0 + step * dt
-        while time.monotonic() < next_at:
-            for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
+        arrivals: dict[str, tuple[int, float]] = {}  # cmd key -> (seq, monotonic arrival)
+        while True:  # at least once, also when behind: the commands must be read
+            for key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
                 if isinstance(msg, Command):
                     latency.command(msg.stamp_ns)
+                    arrivals[key] = (msg.seq, time.monotonic())
+            if time.monotonic() >= next_at:
+                break
+        # The step's run time [t, t + dt] passed between publishing t and now: a command landed
+        # at its share of it (a world behind the wall clock stretches its steps, not its time).
+        span = max(time.monotonic() - published_at, 1e-9)
+        for key, (seq, at) in arrivals.items():
+            landed[key] = (seq, snap.t + dt * min(max((at - published_at) / span, 0.0), 1.0))
+        # The interval [snap.t, snap.t + dt] has just passed in wall time: what landed in it
+        # takes effect from when it landed (or its start), never earlier.
         shell.latch_exits(snap.t)
-        shell.latch_commands(snap.t)
+        shell.schedule_commands(snap.t + dt, landed)
         snap = world.step(dt)
 
 
@@ -370,12 +415,14 @@ def run_external(
             return finish(node, t_ns, snap, n)
         step += 1
         next_at = t0 + step * dt_ns * 1e-9
-        while time.monotonic() < next_at:
+        while True:  # at least once, also when behind
             for _key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
                 if isinstance(msg, AgentState):  # the agent's measurement, as heard here
                     latency.published(msg.stamp_ns)
                 elif isinstance(msg, Command):
                     latency.command(msg.stamp_ns)
+            if time.monotonic() >= next_at:
+                break
 
 
 class LatencyMeter:
@@ -419,7 +466,7 @@ def body(node: Node, args: NodeArgs) -> int:
         relay = external_from_scenario(args.scenario) if external else None
     except ValueError as exc:
         raise NodeError(str(exc)) from exc
-    shell = WorldShell(node, world)
+    shell = WorldShell(node, world, args.scenario.planner.h)
     if relay is not None:
         return run_external(node, args, shell, relay, args.extra.rate)
     if args.clock == "sim":

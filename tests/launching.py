@@ -48,11 +48,36 @@ def children_gone(info: dict[str, Any], timeout: float = 10.0) -> None:
     assert not left, f"processes left running: {left}"
 
 
-def start(cwd: Path, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+def pinned(cpus: set[int]) -> list[str]:
+    """The swarm CLI pinned to `cpus`, it and every process it starts (the affinity is set
+    before the CLI is executed, and children inherit it)."""
+    code = (
+        f"import os, sys; os.sched_setaffinity(0, {sorted(cpus)!r}); "
+        "os.execv(sys.executable, [sys.executable, '-m', 'tools.cli', *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", code]
+
+
+def start(
+    cwd: Path, *args: str, env: dict[str, str] | None = None, cpus: set[int] | None = None
+) -> subprocess.Popen[str]:
+    swarm = SWARM if cpus is None else pinned(cpus)
     return subprocess.Popen(
-        [*SWARM, "launch", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [*swarm, "launch", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, env=env,
     )  # fmt: skip
+
+
+@contextmanager
+def busy_processes(n: int) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """`n` processes that spin on a core each at normal priority; on leaving they are gone."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
 
 
 def finish(proc: subprocess.Popen[str], timeout: float = 120.0) -> tuple[int, str, str]:
@@ -81,12 +106,16 @@ class Launch:
 
 @contextmanager
 def launched(
-    cwd: Path, run: str, *args: str, env: dict[str, str] | None = None
+    cwd: Path,
+    run: str,
+    *args: str,
+    env: dict[str, str] | None = None,
+    cpus: set[int] | None = None,
 ) -> Iterator[Launch]:
-    """`swarm launch ARGS --run RUN --json` in cwd (in env, default this process's); on leaving,
-    it and every process it started are gone (killed by pid if need be, and the test fails if
-    any was left running)."""
-    launch = Launch(start(cwd, *args, "--run", run, "--json", env=env))
+    """`swarm launch ARGS --run RUN --json` in cwd (in env, default this process's; pinned to
+    `cpus` if given); on leaving, it and every process it started are gone (killed by pid if
+    need be, and the test fails if any was left running)."""
+    launch = Launch(start(cwd, *args, "--run", run, "--json", env=env, cpus=cpus))
     try:
         launch.info = launch_info(cwd, run)
         yield launch

@@ -328,15 +328,15 @@ def test_the_world_latches_no_rejected_command(items: list[tuple[str, bytes]]) -
     shell = WorldShell(n, world)
     _route(n, sub, KEYS.cmd(0), encode(command(0, 3, (0.1, 0.0, 0.0))))
     shell.latch_commands(3 * H)
-    latched = world._u[0].copy()
+    latched = world.commanded(0)
     for key, data in items:
         rejected = n.rejections.total
         _route(n, sub, key, data)
         shell.latch_commands(3 * H)
         if n.rejections.total > rejected:
-            np.testing.assert_array_equal(world._u[0], latched)
-        latched = world._u[0].copy()
-        assert np.all(np.abs(world._u[0]) <= SCENARIO.planner.a_max * 1.001)
+            np.testing.assert_array_equal(world.commanded(0), latched)
+        latched = world.commanded(0)
+        assert np.all(np.abs(world.commanded(0)) <= SCENARIO.planner.a_max * 1.001)
 
 
 def test_the_tube_runner_takes_what_the_guard_let_in() -> None:

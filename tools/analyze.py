@@ -71,6 +71,28 @@ class RunAnalyzer:
             last[d.agent_id] = max(last.get(d.agent_id, 0), d.deadlines_missed)
         return sum(last.values())
 
+    @property
+    def budget(self) -> dict[str, float | int] | None:
+        """Wall clock: how the agents kept to their compute budget (agents.lead), from their
+        diagnostics: the largest command lead, the steps whose response exceeded their lead, the
+        measured response (p50 / p99, ms) and the lowest speed limit (share of v_max). None
+        when no agent led (the sim clock)."""
+        led = [d for d in self.diags if d.lead_ms > 0 or d.speed_share < 1.0]
+        if not led:
+            return None
+        late: dict[int, int] = {}
+        for d in self.diags:
+            late[d.agent_id] = max(late.get(d.agent_id, 0), d.late_steps)
+        responses = np.array([d.response_ms for d in self.diags if d.response_ms > 0] or [0.0])
+        return {
+            "max_lead_ms": float(max(d.lead_ms for d in led)),
+            "late_steps": sum(late.values()),
+            "steps": len(self.diags),
+            "response_p50_ms": float(np.percentile(responses, 50)),
+            "response_p99_ms": float(np.percentile(responses, 99)),
+            "min_speed_share": float(min(d.speed_share for d in self.diags)),
+        }
+
     def feed(self, key: str, data: bytes) -> None:
         try:
             kind = self.keys.parse(key).kind
@@ -142,8 +164,8 @@ class RunAnalyzer:
             )
         announced: dict[int, set[int]] = defaultdict(set)
         for d in self.diags:
-            if d.rung == 0:
-                announced[d.stamp_ns].add(d.agent_id)
+            if d.rung == 0:  # the plan's time: its measurement's stamp plus the lead
+                announced[d.stamp_ns + round(d.lead_ms * 1e6)].add(d.agent_id)
         for t0 in sorted(self.first_points):
             acc.record_plans(self.first_points[t0], t0 * 1e-9, announced.get(t0, ()))
         for a, items in self.apts.items():

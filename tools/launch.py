@@ -136,6 +136,27 @@ def input_problem(
     return ""
 
 
+def real_time_line(analyzer: RunAnalyzer) -> str:
+    """Wall clock: the state-to-command latency, the commands that landed after their start,
+    and what the agents did about it (agents.lead); "" under the sim clock."""
+    lat, budget = analyzer.latency or {}, analyzer.budget
+    if not lat.get("n"):
+        return ""
+    line = (
+        f"real time: state to command p50 {float(lat['p50_ms']):.0f} ms, "
+        f"p99 {float(lat['p99_ms']):.0f} ms; {int(lat.get('late_commands', 0))} of "
+        f"{int(lat['n'])} commands landed after their start"
+    )
+    if "late_p99_ms" in lat:
+        line += f" (p99 {float(lat['late_p99_ms']):.0f} ms late)"
+    if budget is not None:
+        line += f"; lead up to {budget['max_lead_ms']:.0f} ms"
+        if budget["min_speed_share"] < 1.0:
+            line += f", slowed to {100 * budget['min_speed_share']:.0f} % of v_max"
+    missed = analyzer.deadlines_missed
+    return line + (f"; {missed} planning deadlines missed" if missed else "")
+
+
 def summary_json(
     m: Metrics, outcome: LaunchOutcome, log: Path | None, analyzer: RunAnalyzer
 ) -> dict[str, object]:
@@ -143,6 +164,7 @@ def summary_json(
     out.update(
         state_to_cmd=analyzer.latency,
         deadlines_missed=analyzer.deadlines_missed,
+        budget=analyzer.budget,
         ended=outcome.reason,
         died=outcome.died,
         wall_s=round(outcome.wall_s, 3),
@@ -231,7 +253,7 @@ def launch_run(
         print(msgspec.json.encode(summary_json(metrics, outcome, log, analyzer)).decode())
     else:
         console.print(metrics_table(metrics, title=f"{explicit.name}  run {run}  clock {clock}"))
-        _report(outcome, metrics, log, folder, console)
+        _report(outcome, metrics, log, folder, console, analyzer)
     if outcome.reason in ("child-died", "start-failed", "timeout") or outcome.log_problem:
         return EXIT_FAULT
     if outcome.reason == "interrupted":
@@ -294,12 +316,19 @@ def _run_with_progress(
 
 
 def _report(
-    outcome: LaunchOutcome, m: Metrics, log: Path | None, folder: Path, console: Console
+    outcome: LaunchOutcome,
+    m: Metrics,
+    log: Path | None,
+    folder: Path,
+    console: Console,
+    analyzer: RunAnalyzer,
 ) -> None:
     console.print(
         f"ended: {outcome.reason}   wall {outcome.wall_s:.1f} s "
         f"(start-up {outcome.startup_s:.1f} s)"
     )
+    if line := real_time_line(analyzer):
+        console.print(line)
     if outcome.transport == "insecure":
         console.print(
             "[yellow]transport: INSECURE[/] (--insecure): plain tcp, no authentication and no "

@@ -251,6 +251,8 @@ def summary_extras(analyzer: Any) -> dict[str, Any]:
         out["state_to_cmd"] = analyzer.latency
     if hasattr(analyzer, "deadlines_missed"):
         out["deadlines_missed"] = analyzer.deadlines_missed
+    if hasattr(analyzer, "budget"):
+        out["budget"] = analyzer.budget
     return out
 
 

@@ -8,8 +8,6 @@ every planning step h on its own timer with the newest states and obstacles it h
 
 from __future__ import annotations
 
-import contextlib
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -31,7 +29,6 @@ from tube_service.layout import build_layout
 from tube_service.runner import TubeRunner
 
 NAME = "tube"
-WALL_NICE = 5  # wall clock: niceness added to the service (see run_wall)
 
 
 class TubeShell:
@@ -52,7 +49,8 @@ class TubeShell:
         k = self.keys
         return [k.state(i) for i in self.agents] + [k.obstacle(o) for o in self.obstacle_ids]
 
-    def step(self, t_ns: int, upto: dict[str, int] | None) -> None:
+    def step(self, t_ns: int, upto: dict[str, int] | None, dt: float | None = None) -> None:
+        """Update at run time t_ns, `dt` after the previous update (default: the period)."""
         k, now = self.keys, t_ns * 1e-9
 
         def newest(key: str) -> Message | None:
@@ -62,7 +60,7 @@ class TubeShell:
         obstacles = [
             m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
         ]
-        out = self.runner.step(t_ns, self.dt, states, obstacles)
+        out = self.runner.step(t_ns, self.dt if dt is None else dt, states, obstacles)
         for i, hull in out.hulls.items():
             self.node.put(k.hull(i), hull, block=True)
         if out.tube_state is not None:
@@ -78,33 +76,37 @@ def run_sim(node: Node, shell: TubeShell, events: Sequence[ProcessEvent]) -> int
 
 
 def run_wall(node: Node, shell: TubeShell) -> int:
-    # Below the agents in CPU priority: a hull stays valid for up to t_max (1 s), while an
-    # agent's state-to-command path is what must not wait for a core. The service rebuilds
-    # every hull in one burst per step (about 30 ms of CPU at 12 agents), which otherwise lands
-    # on the agents' planning on two cores.
-    _lower_priority(WALL_NICE)
+    """Update every period with the newest states and obstacles, at the agents' CPU priority:
+    the hulls are what keeps the agents inside the moving walls, and a service niced below a
+    busy computer's agents updated them seconds apart (docs/BENCHMARKS.md, "Real time under
+    load"). The agents absorb the service's bursts in their command lead (agents.lead)."""
     period = shell.dt  # the update period: h / wall_updates_per_step
     t0 = time.monotonic()
     n = 0
+    last_ns: int | None = None
     while True:
         n += 1
         next_at = t0 + n * period
+        # At least once per update, also when behind: an update from an undrained inbox would
+        # see no new state, and a service that cannot keep up would stop its clock.
+        node.pump(timeout=max(0.0, next_at - time.monotonic()))
         while time.monotonic() < next_at:
             node.pump(timeout=max(0.0, next_at - time.monotonic()))
+        n = max(n, int((time.monotonic() - t0) / period))  # behind: skip, never burst
         # Run time: the newest stamp of any agent's state (any one agent may be dead).
         stamps = [
             m.stamp_ns
             for i in shell.agents
             if isinstance(m := node.inbox.latest(node.keys.state(i), now=float("inf")), AgentState)
         ]
-        if stamps:
-            shell.step(max(stamps), None)
+        if not stamps or (last_ns is not None and max(stamps) <= last_ns):
+            continue  # no time has passed on the run clock: nothing to update
+        t_ns = max(stamps)
+        # The walls move by the run time that passed, however late this update is.
+        dt = period if last_ns is None else (t_ns - last_ns) * 1e-9
+        shell.step(t_ns, None, dt)
+        last_ns = t_ns
     return EXIT_OK
-
-
-def _lower_priority(increment: int) -> None:
-    with contextlib.suppress(OSError):  # not permitted here: run at the normal priority
-        os.nice(increment)
 
 
 def body(node: Node, args: NodeArgs) -> int:
