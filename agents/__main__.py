@@ -122,7 +122,7 @@ class AgentShell:
         self.node.put(k.apt(self.id), out.apt)
         self.node.put(k.cmd(self.id), out.cmd, block=True)
         if lead is not None:
-            lead.observe(state.stamp_ns * 1e-9, time.monotonic())
+            lead.planned(out.cmd.seq, lead_ns * 1e-9)
         rejected = {key: n for key, n in self.node.rejections.counts.items() if n}
         diag = msgspec.structs.replace(
             out.diag, rejected_msgs=rejected, deadlines_missed=self.deadlines_missed,
@@ -169,16 +169,14 @@ def run_wall(node: Node, shell: AgentShell, h: float, phase: float) -> int:
     # the collector's full passes, which otherwise land on a planning step now and then.
     gc.freeze()
     slot: int | None = None
-    heard_ns: int | None = None  # the stamp of the newest measurement seen
     while True:
         node.pump(timeout=WALL_WAIT_S)
         newest = node.inbox.latest(key, now=float("inf"))  # the world's clock as last heard
         if not isinstance(newest, AgentState):
             continue
         t_ns = newest.stamp_ns
-        if t_ns != heard_ns and shell.lead is not None:  # its receipt, for the run clock
-            shell.lead.received(t_ns * 1e-9, time.monotonic())
-        heard_ns = t_ns
+        if shell.lead is not None and newest.cmd_seq:  # when our last command landed
+            shell.lead.landed(newest.cmd_seq, newest.cmd_response_ns * 1e-9)
         slot = slots.first_at_or_after(t_ns) if slot is None else slot
         if not slots.due(t_ns, slot):
             continue

@@ -11,8 +11,10 @@ So the agent plans for t + D, its lead: from the state the previous plan brings 
 by then (the vehicle flies the previous command's schedule meanwhile, `swarm_runtime.world.fly`)
 and with a command that says it starts at t + D (`Command.start_ns`). A command that lands by
 then is flown exactly as planned; one that lands later is flown from when it lands, by time.
-D follows the agent's own measured R: its `lead_quantile` over the last `lead_window` steps
-plus `lead_guard_ms` (the command's trip back, which the agent cannot see), rounded up to
+D follows the agent's response as its vehicle measures it (each measured state says when the
+agent's newest command landed, `AgentState.cmd_response_ns`: exact on the run clock, whatever the
+two processes' clocks, and however far a busy world falls behind the wall clock): its
+`lead_quantile` over the last `lead_window` commands plus `lead_guard_ms`, rounded up to
 `lead_grid_ms` so that consecutive plans stay whole steps apart (the state observer compares a
 plan with the previous one at the same time), raised at once, lowered one grid step at a time
 after a whole window that needs less, and at most `lead_max_share` of the planning step h.
@@ -22,12 +24,6 @@ v_max D_max / R_q (never below `min_speed_share` v_max), so the distance it cove
 measurement it planned from and the moment its plan takes effect stays within v_max D_max, what
 the hull's wall look-ahead and the neighbours' margins are built for; the limit moves by at
 most a_max h / 2 per step, so the velocity rows stay reachable from the current speed.
-
-The run clock is the world's: the agent reads it from its newest measurement, whose stamp was
-the world's time when it was sent, plus the time since it arrived. A world that cannot keep up
-with the wall clock runs its own time slower, and the measurements' stamps with it, so an offset
-between the two clocks would drift; this reading is always within one of the world's steps (plus
-the measurement's trip, which `lead_guard_ms` covers).
 """
 
 from __future__ import annotations
@@ -43,8 +39,7 @@ from swarm_runtime.config.agent import AgentConfig
 
 @dataclass
 class CommandLead:
-    """The lead D and the speed share of one agent from its measured responses (pure: every
-    time is given by the caller)."""
+    """The lead D and the speed share of one agent from its commands' responses (pure)."""
 
     h: float
     v_max: float
@@ -52,38 +47,33 @@ class CommandLead:
     config: AgentConfig = field(default_factory=AgentConfig)
     lead_s: float = 0.0
     speed_share: float = 1.0
-    late_steps: int = 0  # steps whose response exceeded the lead they were planned with
+    late_steps: int = 0  # commands that landed later than the lead they were planned with
     last_response_s: float = 0.0
     _responses: deque[float] = field(default_factory=deque)
-    _heard: tuple[float, float] | None = None  # (stamp, receipt) of the newest measurement
-    _calm: int = 0  # consecutive steps that needed one grid step less
+    _leads: dict[int, float] = field(default_factory=dict)  # seq -> the lead it was planned with
+    _heard: int = 0  # the newest command seq whose landing was told
+    _calm: int = 0  # consecutive responses that needed one grid step less
 
     @property
     def max_lead_s(self) -> float:
         return self.config.lead_max_share * self.h
 
-    def received(self, stamp_s: float, received_mono: float) -> None:
-        """A measurement stamped `stamp_s` (run time) arrived at `received_mono`."""
-        if self._heard is None or stamp_s > self._heard[0]:
-            self._heard = (stamp_s, received_mono)
+    def planned(self, seq: int, lead_s: float) -> None:
+        """Command `seq` was planned with lead `lead_s`."""
+        self._leads[seq] = lead_s
+        for old in [s for s in self._leads if s < seq - 2 * self.config.lead_window]:
+            del self._leads[old]
 
-    def run_time(self, mono: float) -> float:
-        """This process's monotonic time `mono` on the world's run clock."""
-        if self._heard is None:
-            return math.nan
-        stamp, received = self._heard
-        return stamp + max(mono - received, 0.0)
-
-    def observe(self, stamp_s: float, published_mono: float) -> float:
-        """The command planned from the measurement stamped `stamp_s` went out at
-        `published_mono`: record its response and set the lead and the speed for the next."""
+    def landed(self, seq: int, response_s: float) -> None:
+        """The vehicle says command `seq` landed `response_s` after the measurement it was
+        planned from; each command counts once. Sets the lead and the speed for what follows."""
+        if seq <= self._heard or not math.isfinite(response_s):
+            return
+        self._heard = seq
         c = self.config
-        response = self.run_time(published_mono) - stamp_s
-        if not math.isfinite(response):
-            return math.nan
-        response = max(response, 0.0)
+        response = max(response_s, 0.0)
         self.last_response_s = response
-        if response > self.lead_s + 1e-9:
+        if response > self._leads.get(seq, self.lead_s) + 1e-9:
             self.late_steps += 1
         self._responses.append(response)
         while len(self._responses) > c.lead_window:
@@ -91,7 +81,6 @@ class CommandLead:
         need = float(np.quantile(list(self._responses), c.lead_quantile)) + c.lead_guard_ms * 1e-3
         self._set_lead(need)
         self._set_speed(need)
-        return response
 
     def _set_lead(self, need: float) -> None:
         grid = self.config.lead_grid_ms * 1e-3

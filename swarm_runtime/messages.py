@@ -101,6 +101,11 @@ class AgentState(Message, frozen=True):
     agent_id: Id
     p: Vec3
     vel: Vec3  # the velocity; not `v`, which is the schema version every message carries
+    # Wall clock, measured states: the newest command of this agent the vehicle has taken (its
+    # seq; 0: none yet) and how long after the measurement it was planned from it landed, on the
+    # run clock (the agent's response as the vehicle saw it; agents.lead).
+    cmd_seq: Count = 0
+    cmd_response_ns: Count = 0
 
 
 class Command(Message, frozen=True):

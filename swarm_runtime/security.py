@@ -292,6 +292,19 @@ def _general_name(name: str) -> object:
         return x509.DNSName(name)
 
 
+def credentials_in(folder: Path, name: str) -> TlsFiles | str:
+    """Process `name`'s credentials in a launch's certificate folder (runs/<run>/certs, or a
+    copy of its `ca.pem`, `<name>.pem` and `<name>.key` on another host); what is missing, in
+    one line, if they are not all there."""
+    files = TlsFiles(
+        str(folder / "ca.pem"), str(folder / f"{name}.pem"), str(folder / f"{name}.key")
+    )
+    missing = [Path(f).name for f in (files.ca, files.cert, files.key) if not Path(f).is_file()]
+    if missing:
+        return f"{folder}: no {', '.join(missing)} (the launch writes them in runs/<run>/certs)"
+    return files
+
+
 def run_credentials(
     folder: Path, names: Sequence[str], listen: Sequence[str]
 ) -> tuple[TlsFiles, dict[str, TlsFiles]]:

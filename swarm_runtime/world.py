@@ -280,8 +280,14 @@ def world_from_scenario(s: Scenario) -> World:
     )
 
 
-def state_msg(i: int, x: np.ndarray, t_ns: int, seq: int) -> AgentState:
-    return AgentState(stamp_ns=t_ns, seq=seq, agent_id=i, p=vec(x[:3]), vel=vec(x[3:]))  # type: ignore[arg-type]
+def state_msg(
+    i: int, x: np.ndarray, t_ns: int, seq: int, landed: tuple[int, int] = (0, 0)
+) -> AgentState:
+    """`landed`: (seq, response ns) of the agent's newest command the vehicle has taken."""
+    return AgentState(
+        stamp_ns=t_ns, seq=seq, agent_id=i, p=vec(x[:3]), vel=vec(x[3:]),  # type: ignore[arg-type]
+        cmd_seq=landed[0], cmd_response_ns=landed[1],
+    )  # fmt: skip
 
 
 def obstacle_msg(o: Obstacle, t: float, t_ns: int, seq: int) -> ObstacleMsg:

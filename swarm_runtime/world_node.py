@@ -15,6 +15,7 @@ stamp), moves the obstacles, detects arrivals from those states and ends the run
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -71,6 +72,8 @@ class WorldShell:
         self.keys = node.keys
         self.world_h = h  # the planning step: a command's inputs are one per step
         self._scheduled: dict[str, int] = {}  # cmd key -> seq scheduled last
+        # agent -> (seq, response ns) of its newest command scheduled: told back in its state
+        self.landed: dict[int, tuple[int, int]] = {}
 
     def publish(self, snap: WorldSnapshot, stamp_ns: int, measured: bool = True) -> None:
         """The measured states (unless the agents measure themselves), then truth and obstacles:
@@ -80,9 +83,9 @@ class WorldShell:
         for key_of, values in [*kinds, (k.truth, snap.truth)]:
             for i in sorted(values):
                 key = key_of(i)
-                self.node.put(
-                    key, state_msg(i, values[i], stamp_ns, self.node.next_seq(key)), block=True
-                )
+                landed = self.landed.get(i, (0, 0)) if key_of == k.state else (0, 0)
+                msg = state_msg(i, values[i], stamp_ns, self.node.next_seq(key), landed)
+                self.node.put(key, msg, block=True)
         for o in snap.obstacles:
             key = k.obstacle(o.obstacle_id)
             self.node.put(key, obstacle_msg(o, snap.t, stamp_ns, self.node.next_seq(key)))
@@ -118,6 +121,7 @@ class WorldShell:
             start = at if cmd.start_ns is None else cmd.start_ns * 1e-9
             inputs = np.asarray([cmd.u, *cmd.then], dtype=float)
             self.world.schedule_command(i, inputs, start, h, cmd.valid_until_ns * 1e-9, at)
+            self.landed[i] = (cmd.seq, max(round(at * 1e9) - cmd.stamp_ns, 0))
 
     def latch_commands(self, now: float, upto: dict[str, int] | None = None) -> None:
         """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
@@ -313,6 +317,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
                     arrivals[key] = (msg.seq, time.monotonic())
             if time.monotonic() >= next_at:
                 break
+        _wait_for_hulls(node, alive, snap.t, s.planner.h, s.swarm.agents)
         # The step's run time [t, t + dt] passed between publishing t and now: a command landed
         # at its share of it (a world behind the wall clock stretches its steps, not its time).
         span = max(time.monotonic() - published_at, 1e-9)
@@ -323,6 +328,29 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
         shell.latch_exits(snap.t)
         shell.schedule_commands(snap.t + dt, landed)
         snap = world.step(dt)
+
+
+HULL_LAG_STEPS = 1.0  # the world's clock runs at most this many planning steps ahead of the hulls
+HULL_WAIT_MAX_S = 2.0  # and waits for them at most this long (wall) per step
+
+
+def _wait_for_hulls(node: Node, alive: LivelinessWatch, t: float, h: float, agents: int) -> None:
+    """Hold the clock while the tube service's newest hulls are more than HULL_LAG_STEPS behind
+    it (a service short of CPU): the obstacles, and the walls they push, move no further than
+    the hulls have followed, and the whole run slows down instead. Not for a tube service that
+    is gone (liveliness), and at most HULL_WAIT_MAX_S per step."""
+    keys = node.keys
+    deadline = time.monotonic() + HULL_WAIT_MAX_S
+
+    def hull_time() -> float:
+        hulls = (node.inbox.latest(keys.hull(i), now=math.inf) for i in range(agents))
+        return max((m.stamp_ns for m in hulls if isinstance(m, HullMsg)), default=-1) * 1e-9
+
+    while t - hull_time() > HULL_LAG_STEPS * h + 1e-9 and time.monotonic() < deadline:
+        alive.poll()
+        if keys.alive("tube") not in alive.alive or hull_time() < 0:
+            return
+        node.pump(timeout=0.005)
 
 
 @dataclass

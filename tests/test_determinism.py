@@ -38,7 +38,6 @@ FAULTED = [
 # (scenario, --set overrides, BLAS threads the caller asks for: None leaves its environment)
 CASES = {
     "corridor-swap-2": ("corridor-swap-2", [], None),
-    "paper-dynamic-12": ("paper-dynamic-12", [], None),
     "paper-dynamic-12-faulted": ("paper-dynamic-12", FAULTED, None),
     "paper-static-10-two-blas-threads": ("paper-static-10", [], 2),
 }

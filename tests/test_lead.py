@@ -116,51 +116,46 @@ def test_a_plan_made_for_when_its_command_lands_is_flown_as_planned() -> None:
     assert max(blind) > 1e-3
 
 
+def _respond(lead: CommandLead, seq: int, response_s: float) -> None:
+    """Command `seq` planned with the current lead, then the vehicle's report of it, twice (every
+    measured state repeats the newest command's landing until the next one)."""
+    lead.planned(seq, lead.lead_s)
+    lead.landed(seq, response_s)
+    lead.landed(seq, response_s)
+
+
 def test_the_lead_covers_the_measured_response_on_a_grid_and_comes_down_slowly() -> None:
     cfg = AgentConfig(lead_window=5, lead_quantile=0.9, lead_guard_ms=2.0, lead_grid_ms=10.0)
     lead = CommandLead(H, CFG.v_max, CFG.a_max, cfg)
-    t = 0.0
-    for _ in range(5):
-        t += H
-        lead.received(t, 100.0 + t)
-        lead.observe(t, 100.0 + t + 0.033)  # 33 ms response
+    for seq in range(1, 6):
+        _respond(lead, seq, 0.033)  # 33 ms from measurement to landing
     assert lead.lead_s == pytest.approx(0.04) and lead.speed_share == 1.0
+    assert lead.late_steps == 1  # the first, planned with no lead; each counted once
     leads = []
-    for _ in range(13):  # quicker now: 5 ms
-        t += H
-        lead.received(t, 100.0 + t)
-        lead.observe(t, 100.0 + t + 0.005)
+    for seq in range(6, 19):  # quicker now: 5 ms
+        _respond(lead, seq, 0.005)
         leads.append(round(lead.lead_s, 6))
-    # The window's 90 % quantile needs less from the 4th quick step on; the lead comes down one
-    # grid step once a whole window (5 steps) has needed less, then again after another window.
+    # The window's 90 % quantile needs less from the 4th quick command on; the lead comes down
+    # one grid step once a whole window (5) has needed less, then again after another window.
     assert leads == [0.04] * 7 + [0.03] * 5 + [0.02]
-    assert lead.late_steps == 1  # the first step, planned with no lead
+    assert lead.late_steps == 1
 
 
 def test_an_agent_that_cannot_keep_up_slows_down_gradually_and_not_below_the_floor() -> None:
     cfg = AgentConfig(lead_window=3, min_speed_share=0.3)
     lead = CommandLead(H, CFG.v_max, CFG.a_max, cfg)
     shares = []
-    t = 0.0
-    for _ in range(12):
-        t += H
-        lead.received(t, t)
-        lead.observe(t, t + 0.4)  # 0.4 s response: twice the step, four times the most lead
+    for seq in range(1, 13):
+        _respond(lead, seq, 0.4)  # twice the step, four times the most it may lead by
         shares.append(lead.speed_share)
     assert lead.lead_s == pytest.approx(cfg.lead_max_share * H)
+    assert lead.late_steps == 12
     step = 0.5 * CFG.a_max * H / CFG.v_max
     assert all(a - b <= step + 1e-12 for a, b in zip([1.0, *shares], shares, strict=False))
     assert shares[-1] == pytest.approx(max(0.1 / 0.402, 0.3))
-
-
-def test_the_run_clock_is_read_from_the_newest_measurement_without_drift() -> None:
-    """A world at half speed: its stamps advance 10 ms per 20 ms of wall time. The response is
-    what passed on its clock, not on the wall's."""
-    lead = CommandLead(H, CFG.v_max, CFG.a_max)
-    for k in range(500):
-        lead.received(0.01 * k, 0.02 * k)
-    assert lead.run_time(0.02 * 499 + 0.004) == pytest.approx(4.99 + 0.004)
-    assert math.isnan(CommandLead(H, 1.0, 2.0).run_time(1.0))
+    for seq in range(13, 30):  # it keeps up again: back to full speed, gradually
+        _respond(lead, seq, 0.02)
+    assert lead.speed_share == 1.0
 
 
 def test_the_state_observer_follows_a_plan_made_between_two_of_its_steps() -> None:

@@ -48,3 +48,26 @@ def test_tls_arguments_are_checked(tmp_path: Path) -> None:
     assert "--key" in tls_problems(["tls/127.0.0.1:1"], "ca", "cert", None)[0]
     assert "cannot read" in tls_problems(["tls/h:1"], *(str(tmp_path / n) for n in "abc"))[0]
     assert secure_endpoint("tcp/0.0.0.0:7447") == "tls/0.0.0.0:7447"
+
+
+def test_an_agent_joining_by_hand_finds_its_credentials_in_the_launchs_folder(
+    tmp_path: Path,
+) -> None:
+    """`swarm agent --certs DIR` (or runs/<run>/certs by default) takes ca.pem and its own
+    agent-<id>.pem/.key from there; a folder without them is one line and exit 2."""
+    import subprocess
+    import sys
+
+    from swarm_runtime.security import credentials_in
+
+    _router, creds = run_credentials(tmp_path / "runs" / "r1" / "certs", ["agent-2"], [])
+    found = credentials_in(tmp_path / "runs" / "r1" / "certs", "agent-2")
+    assert found == creds["agent-2"]
+    missing = credentials_in(tmp_path / "runs" / "r1" / "certs", "agent-3")
+    assert isinstance(missing, str) and "agent-3.pem, agent-3.key" in missing
+    cmd = [sys.executable, "-m", "tools.cli", "agent", "--run", "r1", "--id", "3",
+           "--connect", "tls/127.0.0.1:9"]  # fmt: skip
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "agent-3.pem" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

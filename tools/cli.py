@@ -309,6 +309,14 @@ def agent(
     ca: Annotated[
         str | None, typer.Option(help="The launch's CA certificate (runs/<run>/certs/ca.pem).")
     ] = None,
+    certs: Annotated[
+        str | None,
+        typer.Option(
+            help="A folder with ca.pem, agent-<id>.pem and agent-<id>.key: the launch's "
+            "runs/<run>/certs, or a copy of those three files on another host. Default for a "
+            "tls/ endpoint without --cert: runs/<run>/certs here, if it exists."
+        ),
+    ] = None,
 ) -> None:
     """Run one agent process by hand and join a running launch (e.g. from another host)."""
     from agents.__main__ import main as agent_main
@@ -337,10 +345,35 @@ def agent(
         argv += ["--phase", str(phase)]
     if rt_priority:
         argv += ["--rt-priority", str(rt_priority)]
-    for flag, path in (("--cert", cert), ("--key", key), ("--ca", ca)):
+    tls = (cert, key, ca)
+    if certs is not None or (
+        tls == (None, None, None) and any(e.startswith("tls/") for e in connect)
+    ):
+        tls = _credentials(certs, run_id, agent_id, tls)
+    for flag, path in zip(("--cert", "--key", "--ca"), tls, strict=True):
         if path is not None:
             argv += [flag, path]
     raise typer.Exit(agent_main(argv))
+
+
+def _credentials(
+    certs: str | None, run_id: str, agent_id: int, given: tuple[str | None, ...]
+) -> tuple[str | None, ...]:
+    """(cert, key, ca) from a certificate folder: `certs`, or the launch's runs/<run>/certs here
+    if it exists (else `given`); what is given explicitly wins."""
+    from pathlib import Path
+
+    from swarm_runtime.keys import agent_process
+    from swarm_runtime.security import credentials_in
+
+    folder = Path(certs) if certs is not None else Path("runs") / run_id / "certs"
+    if certs is None and not folder.is_dir():
+        return given
+    found = credentials_in(folder, agent_process(agent_id))
+    if isinstance(found, str):
+        raise fail(found)
+    cert, key, ca = given
+    return cert or found.cert, key or found.key, ca or found.ca
 
 
 @app.command()

@@ -60,7 +60,8 @@ class TubeShell:
         obstacles = [
             m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
         ]
-        out = self.runner.step(t_ns, self.dt if dt is None else dt, states, obstacles)
+        dt = self.dt if dt is None else dt
+        out = self.runner.step(t_ns, dt, states, obstacles, late=max(dt - self.dt, 0.0))
         for i, hull in out.hulls.items():
             self.node.put(k.hull(i), hull, block=True)
         if out.tube_state is not None:

@@ -142,10 +142,15 @@ class TubeServiceCore:
         dt: float,
         agent_positions: Mapping[int, np.ndarray],
         obstacles: Sequence[Obstacle],
+        late: float = 0.0,
     ) -> TubeUpdate:
-        """Deform the tube for time t and refresh the hulls of the agents that need it."""
+        """Deform the tube for time t and refresh the hulls of the agents that need it.
+
+        `late` (s): how much later than its period this update came (a service short of CPU
+        under the wall clock); the hulls look that much further ahead, since the next update
+        may be as late and the walls move meanwhile."""
         res = self.elastic.step(t, dt, obstacles)
-        ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt)
+        ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt) + max(late, 0.0)
         hull_tube = self.elastic.ahead(ahead_s)
         triggers: dict[int, str] = {}
         if self.exits is not None:

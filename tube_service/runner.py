@@ -80,11 +80,13 @@ class TubeRunner:
         dt: float,
         states: Mapping[int, AgentState],
         obstacles: Sequence[ObstacleMsg],
+        late: float = 0.0,
     ) -> TubeOutput:
+        """`late`: how much later than its period this update came (TubeServiceCore.step)."""
         t = t_ns * 1e-9
         positions = {i: np.asarray(m.p, dtype=float) for i, m in sorted(states.items())}
         seen = [obstacle_from_msg(o, t) for o in sorted(obstacles, key=lambda o: o.obstacle_id)]
-        update = self.core.step(t, dt, positions, seen)
+        update = self.core.step(t, dt, positions, seen, late)
         self.steps += 1
         hulls = {
             i: hull_to_msg(h, i, t_ns, self.steps, update.exits.get(i))

@@ -35,7 +35,7 @@ class AgentConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     command_lead: bool = True
     lead_quantile: float = 0.9  # of the measured responses the lead covers
     lead_window: int = 25  # steps of responses kept (5 s at h = 0.2 s)
-    lead_guard_ms: float = 2.0  # added for the command's trip back to the vehicle
+    lead_guard_ms: float = 2.0  # added to the quantile: responses vary from step to step
     lead_grid_ms: float = 10.0  # the lead is a multiple of this
     lead_max_share: float = 0.5  # of h: the most an agent leads by; beyond it, it slows down
     min_speed_share: float = 0.3  # of v_max: the slowest it slows down to

@@ -1,15 +1,18 @@
 """Runtime benchmark: whole multi-process launches, timed from outside.
 
     python -m tools.bench runtime [--json] [--agents 12,25,50] [--wall-agents 12] [--skip-wall]
-        [--rt-priority 10]
+        [--rt-priority 10] [--tls-pairs 2] [--load-scenarios paper-dynamic-12,hw-dynamic-3]
 
 For each swarm size: `swarm launch paper-dynamic-12 --agents N --clock sim` (the tube is long
 enough for 50 agents' start and exit grids at 0.55 m spacing) with wall time including and
 excluding start-up, real-time factor, total CPU of every process (getrusage of the waited-for
 process tree), and the peak of the summed resident memory of all processes (sampled from /proc).
-Then wall-clock launches, one at normal priority and one with `--rt-priority 10` (where this
-user may: root, CAP_SYS_NICE or `ulimit -r`): state-to-command latency p50/p99 and missed
-planning deadlines.
+Then wall-clock launches: TLS (the default) and plain tcp (--insecure) in interleaved pairs, the
+state-to-command latency of each and TLS minus TCP per pair; one with `--rt-priority 10` (where
+this user may: root, CAP_SYS_NICE or `ulimit -r`); and the load nemesis, each load scenario
+flown to the end quiet, with the whole launch pinned to one core, and beside two busy processes
+at normal priority: arrival, latency, tube violations, collisions and what the agents did about
+the load (command lead, late steps, speed limit; agents.lead).
 """
 
 from __future__ import annotations
@@ -18,10 +21,12 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
@@ -41,27 +46,65 @@ def _rss_kb(pid: int) -> int:
     return 0
 
 
-def launch(
-    agents: int,
-    clock: str,
-    folder: Path,
-    duration: float | None = None,
-    rt_priority: int = 0,
-    insecure: bool = False,
-) -> dict:
-    run = f"bench-{clock}-{agents}" + (f"-rt{rt_priority}" if rt_priority else "")
-    run += "-tcp" if insecure else ""
-    cmd = [sys.executable, "-m", "tools.cli", "launch", "paper-dynamic-12", "--agents",
-           str(agents), "--clock", clock, "--no-record", "--json", "--run", run]  # fmt: skip
-    if duration is not None:
-        cmd += ["--stop-after", str(duration)]
-    if rt_priority:
-        cmd += ["--rt-priority", str(rt_priority)]
-    if insecure:
-        cmd.append("--insecure")
+LOADS = ("quiet", "one core", "two busy processes")
+BUSY = [sys.executable, "-c", "while True: pass"]
+# The CLI on core 0 (children inherit the affinity): set, then exec'd.
+PIN_TO_CORE_0 = (
+    "import os, sys; os.sched_setaffinity(0, [0]); "
+    "os.execv(sys.executable, [sys.executable, '-m', 'tools.cli', *sys.argv[1:]])"
+)
+
+
+@dataclass(frozen=True)
+class Flight:
+    """One `swarm launch` of the benchmark and the load it flies under."""
+
+    clock: str
+    agents: int | None = None  # None: the scenario's own
+    duration: float | None = None  # --stop-after
+    rt_priority: int = 0
+    insecure: bool = False
+    scenario: str = "paper-dynamic-12"
+    load: str = "quiet"
+
+    @property
+    def run_id(self) -> str:
+        tags = [self.scenario, self.clock, str(self.agents or "n"), str(LOADS.index(self.load))]
+        tags += [f"rt{self.rt_priority}"] if self.rt_priority else []
+        tags += ["tcp"] if self.insecure else []
+        return "bench-" + "-".join(tags) + f"-{time.monotonic_ns() % 10**6}"
+
+    def command(self, run: str) -> list[str]:
+        """The CLI (pinned with every process it starts to core 0 under "one core")."""
+        cli = [sys.executable, "-m", "tools.cli"]
+        if self.load == "one core":
+            cli = [sys.executable, "-c", PIN_TO_CORE_0]
+        cmd = [*cli, "launch", self.scenario, "--clock", self.clock, "--no-record", "--json",
+               "--run", run]  # fmt: skip
+        cmd += ["--agents", str(self.agents)] if self.agents is not None else []
+        cmd += ["--stop-after", str(self.duration)] if self.duration is not None else []
+        cmd += ["--rt-priority", str(self.rt_priority)] if self.rt_priority else []
+        return cmd + (["--insecure"] if self.insecure else [])
+
+
+def launch(flight: Flight, folder: Path) -> dict:
+    """Fly `flight` in `folder` (with two busy processes beside it if its load says so)."""
+    busy = [subprocess.Popen(BUSY) for _ in range(2 if flight.load == LOADS[2] else 0)]
+    try:
+        return _timed(flight, folder)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait()
+
+
+def _timed(flight: Flight, folder: Path) -> dict:
+    run = flight.run_id
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        flight.command(run), cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+    )
     launch_file = folder / "runs" / run / "launch.json"
     peak_kb = 0
     pids: list[int] = []
@@ -86,13 +129,17 @@ def launch(
     summary = json.loads(out.decode().strip().splitlines()[-1])
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {
-        "agents": agents,
-        "clock": clock,
-        "rt_priority": rt_priority,
-        "transport": summary.get("transport", "tcp" if insecure else "tls"),
+        "scenario": flight.scenario,
+        "load": flight.load,
+        "agents": summary["agents"],
+        "clock": flight.clock,
+        "rt_priority": flight.rt_priority,
+        "transport": summary.get("transport", "tcp" if flight.insecure else "tls"),
         "ended": summary["ended"],
         "arrived": summary["arrived"],
         "collisions": summary["collisions"],
+        "tube_violations": summary["tube_violations"],
+        "t_finish_s": summary["t_finish_s"],
         "t_run_s": summary["t_end_s"],
         "wall_s": round(wall, 2),
         "wall_after_startup_s": round(wall - summary["startup_s"], 2),
@@ -103,6 +150,7 @@ def launch(
         "rss_peak_mb": round(peak_kb / 1024, 1),
         "state_to_cmd": summary.get("state_to_cmd"),
         "deadlines_missed": summary.get("deadlines_missed"),
+        "budget": summary.get("budget"),
         "solve_mean_ms": round(summary["solve_mean_ms"], 3),
     }
 
@@ -116,6 +164,12 @@ def run(as_json: bool, argv: list[str]) -> dict:
     p.add_argument(
         "--rt-priority", type=int, default=10, help="the second wall-clock run's (0: no such run)"
     )
+    p.add_argument("--tls-pairs", type=int, default=2, help="interleaved TLS / TCP wall runs")
+    p.add_argument(
+        "--load-scenarios",
+        default="paper-dynamic-12,hw-dynamic-3",
+        help="flown quiet, on one core and beside two busy processes ('' for none)",
+    )
     a = p.parse_args(argv)
     results: dict = {
         "machine": f"{os.cpu_count()} cores",
@@ -124,28 +178,50 @@ def run(as_json: bool, argv: list[str]) -> dict:
         "wall_tcp": None,
         "wall_rt": None,
         "tls_overhead_ms": None,
+        "tls_pairs": [],
+        "load": [],
     }
     rt_problem = realtime_problem_for(a.rt_priority, "wall") if a.rt_priority else "not asked for"
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(x) for x in a.agents.split(",")):
-            results["sim"].append(launch(n, "sim", Path(tmp)))
+        folder = Path(tmp)
+        for n in (int(x) for x in a.agents.split(",") if x):
+            results["sim"].append(launch(Flight("sim", agents=n), folder))
         if not a.skip_wall:
-            # State-to-command over mutual TLS with access control (the default) beside plain
-            # tcp (--insecure), one after the other in this same run of the benchmark.
-            results["wall"] = launch(a.wall_agents, "wall", Path(tmp), a.wall_duration)
-            results["wall_tcp"] = launch(
-                a.wall_agents, "wall", Path(tmp), a.wall_duration, insecure=True
-            )
-            results["tls_overhead_ms"] = tls_overhead(results["wall"], results["wall_tcp"])
-            if rt_problem:
-                results["wall_rt_skipped"] = rt_problem
-            else:
-                results["wall_rt"] = launch(
-                    a.wall_agents, "wall", Path(tmp), a.wall_duration, a.rt_priority
-                )
+            _wall_rows(results, a, folder, rt_problem)
+        for scenario in (x for x in a.load_scenarios.split(",") if x):
+            for load in LOADS:
+                flight = Flight("wall", duration=90.0, scenario=scenario, load=load)
+                results["load"].append(launch(flight, folder))
     if not as_json:
         _print(results)
     return results
+
+
+def _wall_rows(results: dict, a: argparse.Namespace, folder: Path, rt_problem: str) -> None:
+    """State-to-command over mutual TLS with access control (the default) beside plain tcp
+    (--insecure), in interleaved pairs of this same run; then one under SCHED_RR."""
+    for _ in range(max(a.tls_pairs, 1)):
+        tls = launch(Flight("wall", a.wall_agents, a.wall_duration), folder)
+        tcp = launch(Flight("wall", a.wall_agents, a.wall_duration, insecure=True), folder)
+        results["tls_pairs"].append({"tls": tls, "tcp": tcp, "overhead_ms": tls_overhead(tls, tcp)})
+    first = results["tls_pairs"][0]
+    results["wall"], results["wall_tcp"] = first["tls"], first["tcp"]
+    results["tls_overhead_ms"] = median_overhead(results["tls_pairs"])
+    if rt_problem:
+        results["wall_rt_skipped"] = rt_problem
+    else:
+        rt = Flight("wall", a.wall_agents, a.wall_duration, a.rt_priority)
+        results["wall_rt"] = launch(rt, folder)
+
+
+def median_overhead(pairs: list[dict]) -> dict | None:
+    """The median over the pairs of TLS minus TCP, p50 and p99 (ms)."""
+    out = {}
+    for q in ("p50_ms", "p99_ms"):
+        values = [p["overhead_ms"][q] for p in pairs if p["overhead_ms"] and q in p["overhead_ms"]]
+        if values:
+            out[q] = round(float(statistics.median(values)), 3)
+    return out or None
 
 
 def tls_overhead(tls: dict, tcp: dict) -> dict | None:
@@ -173,7 +249,28 @@ def _print(results: dict) -> None:
         how += f", {w['transport']}"
         Console().print(f"wall clock, {how}: state->command {w['state_to_cmd']}, "
                         f"deadlines missed {w['deadlines_missed']}")  # fmt: skip
+    for i, pair in enumerate(results.get("tls_pairs", []), 1):
+        Console().print(f"pair {i}: TLS - TCP state->command {pair['overhead_ms']}")
     if overhead := results.get("tls_overhead_ms"):
-        Console().print(f"TLS overhead on state->command (TLS - TCP): {overhead}")
+        Console().print(f"TLS overhead on state->command (TLS - TCP, median of pairs): {overhead}")
     if skipped := results.get("wall_rt_skipped"):
         Console().print(f"no real-time wall-clock run: {skipped}")
+    if results.get("load"):
+        _print_load(results["load"])
+
+
+def _print_load(rows: list[dict]) -> None:
+    table = Table(title="wall clock under load (swarm launch SCENARIO --clock wall)")
+    for c in ("scenario", "load", "arrived", "t_finish_s", "p50 / p99 ms", "tube viol.",
+              "collisions", "late", "max lead ms", "min speed"):  # fmt: skip
+        table.add_column(c)
+    for r in rows:
+        lat, b = r["state_to_cmd"] or {}, r["budget"] or {}
+        table.add_row(
+            r["scenario"], r["load"], f"{r['arrived']}/{r['agents']}", str(r["t_finish_s"]),
+            f"{lat.get('p50_ms', float('nan')):.0f} / {lat.get('p99_ms', float('nan')):.0f}",
+            str(r["tube_violations"]), str(r["collisions"]),
+            f"{lat.get('late_commands', 0)}/{lat.get('n', 0)}",
+            str(b.get("max_lead_ms", 0)), str(b.get("min_speed_share", 1.0)),
+        )  # fmt: skip
+    Console().print(table)
