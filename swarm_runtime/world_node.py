@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -29,7 +29,15 @@ from swarm_runtime.clock import Barrier, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.delivery import restarts_due
 from swarm_runtime.keys import Keys, agent_process
-from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, HullMsg, state_arrays
+from swarm_runtime.messages import (
+    Ack,
+    AgentState,
+    ClockTick,
+    Command,
+    HullMsg,
+    Message,
+    state_arrays,
+)
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
     Node,
@@ -296,6 +304,14 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
     step = 0
     latency = LatencyMeter()
     landed: dict[str, tuple[int, float]] = {}  # cmd key -> (seq, run time it arrived)
+    arrivals: dict[str, tuple[int, float]] = {}  # this step's: cmd key -> (seq, monotonic)
+
+    def take(msgs: list[tuple[str, Message]]) -> None:
+        for key, msg in msgs:
+            if isinstance(msg, Command):
+                latency.command(msg.stamp_ns)
+                arrivals[key] = (msg.seq, time.monotonic())
+
     while True:
         t_ns = round(snap.t * 1e9)
         latency.published(t_ns)
@@ -309,15 +325,12 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
             return finish(node, t_ns, snap, s.swarm.agents)
         step += 1
         next_at = t0 + step * dt
-        arrivals: dict[str, tuple[int, float]] = {}  # cmd key -> (seq, monotonic arrival)
+        arrivals.clear()
         while True:  # at least once, also when behind: the commands must be read
-            for key, msg in node.pump(timeout=max(0.0, next_at - time.monotonic())):
-                if isinstance(msg, Command):
-                    latency.command(msg.stamp_ns)
-                    arrivals[key] = (msg.seq, time.monotonic())
+            take(node.pump(timeout=max(0.0, next_at - time.monotonic())))
             if time.monotonic() >= next_at:
                 break
-        _wait_for_hulls(node, alive, snap.t, s.planner.h, s.swarm.agents)
+        _wait_for_hulls(node, alive, snap.t, s.planner.h, s.swarm.agents, take)
         # The step's run time [t, t + dt] passed between publishing t and now: a command landed
         # at its share of it (a world behind the wall clock stretches its steps, not its time).
         span = max(time.monotonic() - published_at, 1e-9)
@@ -334,7 +347,14 @@ HULL_LAG_STEPS = 1.0  # the world's clock runs at most this many planning steps 
 HULL_WAIT_MAX_S = 2.0  # and waits for them at most this long (wall) per step
 
 
-def _wait_for_hulls(node: Node, alive: LivelinessWatch, t: float, h: float, agents: int) -> None:
+def _wait_for_hulls(
+    node: Node,
+    alive: LivelinessWatch,
+    t: float,
+    h: float,
+    agents: int,
+    take: Callable[[list[tuple[str, Message]]], None],
+) -> None:
     """Hold the clock while the tube service's newest hulls are more than HULL_LAG_STEPS behind
     it (a service short of CPU): the obstacles, and the walls they push, move no further than
     the hulls have followed, and the whole run slows down instead. Not for a tube service that
@@ -350,7 +370,7 @@ def _wait_for_hulls(node: Node, alive: LivelinessWatch, t: float, h: float, agen
         alive.poll()
         if keys.alive("tube") not in alive.alive or hull_time() < 0:
             return
-        node.pump(timeout=0.005)
+        take(node.pump(timeout=0.005))  # what arrives meanwhile is not lost on the caller
 
 
 @dataclass

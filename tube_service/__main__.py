@@ -61,7 +61,9 @@ class TubeShell:
             m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
         ]
         dt = self.dt if dt is None else dt
-        out = self.runner.step(t_ns, dt, states, obstacles, late=max(dt - self.dt, 0.0))
+        # Late by more than a whole period (an update skipped): the hulls look that much further.
+        late = max(dt - 2 * self.dt, 0.0)
+        out = self.runner.step(t_ns, dt, states, obstacles, late=late)
         for i, hull in out.hulls.items():
             self.node.put(k.hull(i), hull, block=True)
         if out.tube_state is not None:

@@ -102,9 +102,8 @@ def _timed(flight: Flight, folder: Path) -> dict:
     run = flight.run_id
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
-    proc = subprocess.Popen(
-        flight.command(run), cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
-    )
+    err = (folder / f"{run}.stderr").open("w+")
+    proc = subprocess.Popen(flight.command(run), cwd=folder, stdout=subprocess.PIPE, stderr=err)
     launch_file = folder / "runs" / run / "launch.json"
     peak_kb = 0
     pids: list[int] = []
@@ -126,7 +125,17 @@ def _timed(flight: Flight, folder: Path) -> dict:
             proc.wait()
     wall = time.monotonic() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    summary = json.loads(out.decode().strip().splitlines()[-1])
+    lines = out.decode().strip().splitlines()
+    if not lines:  # the launch printed no summary: say why instead of failing the benchmark
+        err.seek(0)
+        tail = err.read().strip().splitlines()[-3:]
+        return {
+            "scenario": flight.scenario,
+            "load": flight.load,
+            "error": tail,
+            "exit": proc.returncode,
+        }
+    summary = json.loads(lines[-1])
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {
         "scenario": flight.scenario,
