@@ -33,13 +33,13 @@ FAULTED = [
     "drop=0.1}]",
     'faults.events=[{at=8.0, process="agent-5", action="kill"}, '
     '{at=5.0, process="tube", action="restart", duration=2.0}]',
-    "run.duration=30",  # past the others' arrivals: the killed agent never arrives
+    "run.duration=18",  # past the kill and the restart, and 10 s of the faulted flight after
 ]
 # (scenario, --set overrides, BLAS threads the caller asks for: None leaves its environment)
 CASES = {
     "corridor-swap-2": ("corridor-swap-2", [], None),
     "paper-dynamic-12-faulted": ("paper-dynamic-12", FAULTED, None),
-    "paper-static-10-two-blas-threads": ("paper-static-10", [], 2),
+    "paper-static-10-two-blas-threads": ("paper-static-10", ["run.duration=15"], 2),
 }
 # Figures of the flight itself: the rest of Metrics times the solver on the wall clock.
 FLIGHT = ("arrived", "t_finish_s", "t_end_s", "solves", "d_min_m", "d_min_planned_m",

@@ -3,8 +3,9 @@
 The suite runs in one process (tools.simulate applies the same receiver-side fault model and the
 same process schedule as the launched processes: test_faults.py checks the model's draws agree
 bit for bit across processes, test_determinism.py that launch and simulate fly alike), on
-paper-dynamic-12, each fault over three seeds: 0 collisions on true positions, every agent that is
-alive arrives (a killed one is named, with the reason), and 0 tube violations, in every case.
+paper-dynamic-12, each fault over two seeds (more with `python -m tools.bench faults`): 0
+collisions on true positions, every agent that is alive arrives (a killed one is named, with the
+reason), and 0 tube violations, in every case.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ FAULTS: dict[str, list[str]] = {
 CASES = [
     pytest.param(fault, seed, marks=pytest.mark.xdist_group(f"flight-{fault}-{seed}"))
     for fault in sorted(FAULTS)
-    for seed in (0, 1, 2)
+    for seed in (0, 1)
 ]
 # While the tube service is down no process tells an agent where an obstacle is: the planner
 # sees obstacles only through its hull, so an agent holding on its last hull is reached by an
@@ -70,7 +71,7 @@ OBSTACLE_CASES = [
         ],
     )
     for fault in sorted(FAULTS)
-    for seed in (0, 1, 2)
+    for seed in (0, 1)
 ]
 
 

@@ -27,7 +27,7 @@ def _fly(tmp_path: Path, scenario: str, cpus: set[int] | None = None) -> dict[st
     brief = {k: summary.get(k) for k in ("arrived", "t_finish_s", "collisions", "d_min_m",
              "tube_violations", "min_boundary_clearance_m", "obstacle_collisions", "ended",
              "died", "state_to_cmd", "budget")}  # fmt: skip
-    assert code == 0, str(brief)
+    assert code in (0, 1), str(brief)  # 1: the verdict failed; the test says which check
     return summary
 
 

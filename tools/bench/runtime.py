@@ -251,9 +251,9 @@ def _print(results: dict) -> None:
         table.add_column(c)
     walls = [w for w in (results["wall"], results.get("wall_tcp"), results["wall_rt"]) if w]
     for r in [*results["sim"], *walls]:
-        table.add_row(*(str(r[c]) for c in cols))
+        table.add_row(*(str(r.get(c, r.get("error", ""))) for c in cols))
     Console().print(table)
-    for w in walls:
+    for w in (w for w in walls if "error" not in w):
         how = f"SCHED_RR {w['rt_priority']}" if w["rt_priority"] else "normal priority"
         how += f", {w['transport']}"
         Console().print(f"wall clock, {how}: state->command {w['state_to_cmd']}, "
@@ -274,6 +274,9 @@ def _print_load(rows: list[dict]) -> None:
               "collisions", "late", "max lead ms", "min speed"):  # fmt: skip
         table.add_column(c)
     for r in rows:
+        if "error" in r:
+            Console().print(f"{r['scenario']}, {r['load']}: no summary: {r['error']}")
+            continue
         lat, b = r["state_to_cmd"] or {}, r["budget"] or {}
         table.add_row(
             r["scenario"], r["load"], f"{r['arrived']}/{r['agents']}", str(r["t_finish_s"]),
