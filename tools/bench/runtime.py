@@ -69,10 +69,12 @@ class Flight:
 
     @property
     def run_id(self) -> str:
-        tags = [self.scenario, self.clock, str(self.agents or "n"), str(LOADS.index(self.load))]
+        """A new run id (at most 40 characters, as run ids are)."""
+        load = str(LOADS.index(self.load))
+        tags = [self.scenario[:16], self.clock, str(self.agents or "n"), load]
         tags += [f"rt{self.rt_priority}"] if self.rt_priority else []
         tags += ["tcp"] if self.insecure else []
-        return "bench-" + "-".join(tags) + f"-{time.monotonic_ns() % 10**6}"
+        return "-".join(tags) + f"-{time.monotonic_ns() % 10**5}"
 
     def command(self, run: str) -> list[str]:
         """The CLI (pinned with every process it starts to core 0 under "one core")."""
