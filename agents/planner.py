@@ -58,6 +58,10 @@ class PlanInput:
     # The speed limit of this step (m/s) when lower than v_max: an agent that cannot keep up
     # slows down (agents.lead). None: v_max.
     speed_limit: float | None = None
+    # The previous plan is flown by time (wall-clock command schedules, agents.runner): the
+    # state observer may compare with it between two of its steps. False: only at its steps
+    # (a vehicle whose own controller follows the plan's setpoints does not fly it exactly).
+    flown_by_time: bool = False
 
 
 @dataclass(frozen=True)
@@ -392,7 +396,7 @@ class Planner:
         x0 = np.asarray(inp.state, dtype=float).reshape(6)
         if not (math.isfinite(t) and np.all(np.isfinite(x0))):
             return self._fallback(t, None, t_start, "non-finite state or time")
-        x0 = self._estimate(t, x0)
+        x0 = self._estimate(t, x0, inp.flown_by_time)
         if (self._plan_apt is None and self.cfg.announce_first_step) or inp.hold:
             U = self._braking_plan(x0, np.zeros((0, 3))).ravel()
             note = "waiting for every neighbour's plan" if inp.hold else "first step"
@@ -515,7 +519,7 @@ class Planner:
             return np.concatenate([pts[shift:], np.repeat(pts[-1:], shift, axis=0)])
         return self._plan_apt.at(t + self._kh[1:])
 
-    def _estimate(self, t: float, x_meas: np.ndarray) -> np.ndarray:
+    def _estimate(self, t: float, x_meas: np.ndarray, between: bool = False) -> np.ndarray:
         """The state to plan from: the previous plan's prediction corrected by the measurement.
 
         The paper plans from the raw measurement, so every step re-injects the localisation
@@ -526,7 +530,7 @@ class Planner:
         deviation beyond `state_reset` m resets to the measurement. L = 1 is the paper.
         """
         L = self.cfg.state_filter_gain
-        x_pred = self._predicted(t) if L < 1.0 else None
+        x_pred = self._predicted(t, between) if L < 1.0 else None
         if x_pred is None or np.linalg.norm(x_meas[:3] - x_pred[:3]) > self.cfg.state_reset:
             self._filtered = 1
             return x_meas
@@ -537,15 +541,18 @@ class Planner:
         gain = max(L, 1.0 / self._filtered)
         return x_pred + gain * (x_meas - x_pred)
 
-    def _predicted(self, t: float) -> np.ndarray | None:
+    def _predicted(self, t: float, between: bool = False) -> np.ndarray | None:
         """The previous plan's state at t, from its first step on: at one of its steps its
-        planned point, between two (a wall-clock plan made for a later moment than one step
-        on, agents.lead) the plan's state flown on with that step's input."""
+        planned point; with `between` (the plan is flown by time), also between two (a
+        wall-clock plan made for a later moment than one step on, agents.lead): the plan's
+        state flown on with that step's input."""
         if self._plan_apt is None or self._plan_vel is None or self._plan_t is None:
             return None
         steps = (t - self._plan_t) / self.h
         shift = round(steps)
         if abs(steps - shift) > 1e-6:
+            if not between:
+                return None
             shift = math.floor(steps)
             if not 1 <= shift < self.K or self._plan_inputs is None:
                 return None

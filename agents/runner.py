@@ -116,6 +116,7 @@ class AgentRunner:
                 u_prev=u_prev,
                 hold=hold,
                 speed_limit=cfg.v_max * speed_share if speed_share < 1.0 else None,
+                flown_by_time=schedule,
             )
         )  # fmt: skip
         self.u_prev = out.u

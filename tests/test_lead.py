@@ -179,7 +179,10 @@ def test_the_state_observer_follows_a_plan_made_between_two_of_its_steps() -> No
     t = 3 * H + 0.013  # 13 ms past the previous plan's first step
     true = fly(np.concatenate([out.positions[0], out.velocities[0]]),
                InputSchedule(out.inputs[1:2]), 3 * H, 0.013)  # fmt: skip
-    np.testing.assert_allclose(planner._predicted(t), true, atol=1e-12)
+    np.testing.assert_allclose(planner._predicted(t, between=True), true, atol=1e-12)
     noisy = true + np.array([0.05, -0.05, 0.0, 0.0, 0.0, 0.0])
-    estimate = planner._estimate(t, noisy)
+    estimate = planner._estimate(t, noisy, between=True)
     assert np.linalg.norm(estimate[:3] - true[:3]) < 0.5 * 0.05 * math.sqrt(2)
+    # A plan not flown by time (a vehicle's own controller follows its setpoints): between its
+    # steps the observer has nothing to compare with and takes the measurement.
+    assert planner._predicted(t) is None

@@ -150,6 +150,7 @@ def _timed(flight: Flight, folder: Path) -> dict:
         "arrived": summary["arrived"],
         "collisions": summary["collisions"],
         "tube_violations": summary["tube_violations"],
+        "min_boundary_clearance_m": summary["min_boundary_clearance_m"],
         "t_finish_s": summary["t_finish_s"],
         "t_run_s": summary["t_end_s"],
         "wall_s": round(wall, 2),
