@@ -28,7 +28,7 @@ import datetime
 import ipaddress
 import os
 import socket
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,9 +93,16 @@ def rights(keys: Keys, name: str, *, mavlink: bool = False) -> Rights:
     raise ValueError(f"no rights defined for process {name!r}")
 
 
-def access_control(keys: Keys, names: Iterable[str], *, mavlink: bool = False) -> dict[str, object]:
+def access_control(
+    keys: Keys,
+    names: Iterable[str],
+    *,
+    mavlink: bool = False,
+    rights_of: Callable[[str], Rights] | None = None,
+) -> dict[str, object]:
     """Zenoh's `access_control` section for a run whose members are `names` (by certificate
-    common name), everything not allowed denied."""
+    common name), everything not allowed denied; `rights_of` (default `rights`) says what each
+    may put and subscribe to."""
     k = keys
     everyone = [
         {  # every member: its liveliness token is under alive/, and it learns of the others'
@@ -132,7 +139,7 @@ def access_control(keys: Keys, names: Iterable[str], *, mavlink: bool = False) -
     subjects: list[dict[str, object]] = []
     policies: list[dict[str, object]] = []
     for name in sorted(set(names)):
-        r = rights(keys, name, mavlink=mavlink)
+        r = rights(keys, name, mavlink=mavlink) if rights_of is None else rights_of(name)
         own: list[str] = []
         if r.put:
             rules.append(_rule(f"{name}-put", ["put"], ["ingress"], r.put))

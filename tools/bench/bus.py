@@ -11,8 +11,11 @@ its own key and subscribing to every agent's state, as agents will. Reported per
 - kill_detect_ms: SIGKILL of one child to the hub's liveliness "left" event;
 - stop_detect_ms: SIGSTOP of another child to its "left" event (bounded by the link lease).
 
-Topologies: "router" (hub in router mode, children clients of it) and "peer" (hub a listening
-peer, children peers that connect to it and to each other through gossip: a full mesh).
+Topologies: "router" (hub in router mode, children clients of it), "peer" (hub a listening
+peer, children peers that connect to it and to each other through gossip: a full mesh) and
+"router-tls" (the router with mutual TLS and a certificate per child, as a secure launch has
+it, without its access control: what TLS alone costs beside "router") and "router-tls-acl"
+(with access control too: each child may put only its own state, as a secure launch's rules).
 """
 
 from __future__ import annotations
@@ -20,22 +23,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from swarm_runtime.bus import Bus, BusConfig, Mode, exit_on_signals, poll
+from swarm_runtime.bus import Bus, BusConfig, Mode, TlsPaths, exit_on_signals, poll
 from swarm_runtime.keys import Keys, new_run_id
 from swarm_runtime.messages import AgentState, Rejections, encode
+from swarm_runtime.security import Rights, access_control, run_credentials
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-TOPOLOGIES = ("router", "peer")
+TOPOLOGIES = ("router", "peer", "router-tls", "router-tls-acl")
 
 
 # --------------------------------------------------------------------------- child process
@@ -154,11 +160,30 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
 
 
-def _configs(topology: str, lease_ms: int) -> tuple[BusConfig, Mode]:
+def _configs(
+    topology: str, lease_ms: int, n: int, folder: Path, run_id: str
+) -> tuple[BusConfig, Mode, dict[int, TlsPaths]]:
+    """The hub's config, the children's mode and, for TLS, each child's credentials."""
     if topology == "router":
-        return BusConfig.hub(lease_ms=lease_ms), "client"
+        return BusConfig.hub(lease_ms=lease_ms), "client", {}
     if topology == "peer":
-        return BusConfig(mode="peer", listen=("tcp/127.0.0.1:0",), lease_ms=lease_ms), "peer"
+        hub = BusConfig(mode="peer", listen=("tcp/127.0.0.1:0",), lease_ms=lease_ms)
+        return hub, "peer", {}
+    if topology in ("router-tls", "router-tls-acl"):
+        names = [f"agent-{i}" for i in range(n)]
+        router, creds = run_credentials(folder / "certs", names, ["tls/127.0.0.1:0"])
+        acl = None
+        if topology == "router-tls-acl":
+            k = Keys(run_id)
+
+            def states(name: str) -> Rights:
+                return Rights((k.state(int(name.split("-")[1])),), (k.all_agents("state"),))
+
+            acl = json.dumps(access_control(k, names, rights_of=states))
+        tls_hub = (router.ca, router.cert, router.key)
+        hub = BusConfig.hub(("tls/127.0.0.1:0",), lease_ms, tls_hub, access_control=acl)
+        tls = {i: (c.ca, c.cert, c.key) for i, c in enumerate(creds[name] for name in names)}
+        return hub, "client", tls
     raise ValueError(f"unknown topology {topology!r}")
 
 
@@ -205,15 +230,21 @@ def run_topology(
     res = TopologyResult(topology=topology, n=n, lease_ms=lease_ms)
     run_id = new_run_id()
     keys = Keys(run_id)
-    hub_cfg, child_mode = _configs(topology, lease_ms)
+    folder = Path(tempfile.mkdtemp(prefix="bench-bus-"))
+    hub_cfg, child_mode, tls = _configs(topology, lease_ms, n, folder, run_id)
     children: list[Child] = []
     wall = (0, 0)
     with Bus(hub_cfg, "launcher") as hub:
         try:
             watch = hub.watch_liveliness(keys.all_alive())
-            child_cfg = BusConfig.member(hub.locators(), mode=child_mode, lease_ms=lease_ms)
+
+            def child_cfg(i: int) -> BusConfig:
+                return BusConfig.member(
+                    hub.locators(), mode=child_mode, lease_ms=lease_ms, tls=tls.get(i)
+                )
+
             t_start = time.monotonic()
-            children = [_spawn(i, child_cfg, run_id, rate) for i in range(n)]
+            children = [_spawn(i, child_cfg(i), run_id, rate) for i in range(n)]
             names = {keys.alive(f"agent-{i}") for i in range(n)}
             while not names <= watch.alive and time.monotonic() - t_start < 30.0:
                 watch.poll()
@@ -232,6 +263,7 @@ def run_topology(
                 )
         finally:
             _stop_all(children)
+            shutil.rmtree(folder, ignore_errors=True)
     _latency(res, children, wall, rate)
     return res
 
