@@ -55,6 +55,11 @@ class InputSchedule:
         return self.start + k * self.h if 1 <= k < n else math.inf
 
 
+def _brake(x: np.ndarray, dt: float, a_max: float) -> np.ndarray:
+    """The flight controller's failsafe: brake to a hover within a_max, never overshooting."""
+    return np.clip(-x[3:] / dt, -a_max, a_max)
+
+
 def fly(
     x: np.ndarray, sched: InputSchedule, t: float, dt: float, a_max: float = math.inf
 ) -> np.ndarray:
@@ -65,9 +70,8 @@ def fly(
     while True:
         change = sched.next_change(t)
         piece = left if change >= t + left - 1e-12 else change - t
-        valid = t < sched.valid_until - 1e-12
-        brake = np.clip(-x[3:] / piece, -a_max, a_max)  # never overshoot
-        x = exact_step(x, sched.at(t) if valid else brake, piece)
+        u = sched.at(t) if t < sched.valid_until - 1e-12 else _brake(x, piece, a_max)
+        x = exact_step(x, u, piece)
         left -= piece
         if left <= 1e-12:
             return x

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tools.bench.runtime import pinned_cli
+
 SWARM = [sys.executable, "-m", "tools.cli"]
 
 
@@ -48,20 +50,10 @@ def children_gone(info: dict[str, Any], timeout: float = 10.0) -> None:
     assert not left, f"processes left running: {left}"
 
 
-def pinned(cpus: set[int]) -> list[str]:
-    """The swarm CLI pinned to `cpus`, it and every process it starts (the affinity is set
-    before the CLI is executed, and children inherit it)."""
-    code = (
-        f"import os, sys; os.sched_setaffinity(0, {sorted(cpus)!r}); "
-        "os.execv(sys.executable, [sys.executable, '-m', 'tools.cli', *sys.argv[1:]])"
-    )
-    return [sys.executable, "-c", code]
-
-
 def start(
     cwd: Path, *args: str, env: dict[str, str] | None = None, cpus: set[int] | None = None
 ) -> subprocess.Popen[str]:
-    swarm = SWARM if cpus is None else pinned(cpus)
+    swarm = SWARM if cpus is None else pinned_cli(cpus)
     return subprocess.Popen(
         [*swarm, "launch", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True, env=env,

@@ -48,11 +48,16 @@ def _rss_kb(pid: int) -> int:
 
 LOADS = ("quiet", "one core", "two busy processes")
 BUSY = [sys.executable, "-c", "while True: pass"]
-# The CLI on core 0 (children inherit the affinity): set, then exec'd.
-PIN_TO_CORE_0 = (
-    "import os, sys; os.sched_setaffinity(0, [0]); "
-    "os.execv(sys.executable, [sys.executable, '-m', 'tools.cli', *sys.argv[1:]])"
-)
+
+
+def pinned_cli(cpus: set[int]) -> list[str]:
+    """The swarm CLI pinned to `cpus`, it and every process it starts (the affinity is set
+    before the CLI is executed, and children inherit it)."""
+    code = (
+        f"import os, sys; os.sched_setaffinity(0, {sorted(cpus)!r}); "
+        "os.execv(sys.executable, [sys.executable, '-m', 'tools.cli', *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", code]
 
 
 @dataclass(frozen=True)
@@ -80,7 +85,7 @@ class Flight:
         """The CLI (pinned with every process it starts to core 0 under "one core")."""
         cli = [sys.executable, "-m", "tools.cli"]
         if self.load == "one core":
-            cli = [sys.executable, "-c", PIN_TO_CORE_0]
+            cli = pinned_cli({0})
         cmd = [*cli, "launch", self.scenario, "--clock", self.clock, "--no-record", "--json",
                "--run", run]  # fmt: skip
         cmd += ["--agents", str(self.agents)] if self.agents is not None else []
