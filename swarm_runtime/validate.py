@@ -93,6 +93,12 @@ class Context:
         pts += [(c[0] - r, c[1] - r), (c[0] + r, c[1] + r)]
         pts += [(g.start[0] + g.length, g.start[1] + g.amplitude)]
         pts += [(g.start[0], g.start[1] - g.amplitude)]
+        # No point of a segments centreline is farther from its start than its whole length,
+        # nor of an S-bend (turned by `heading`) than its length plus its lateral shift.
+        reach = sum(seg.arc_length for seg in g.segments)
+        if g.kind == "s_bend":
+            reach = abs(g.length) + abs(g.amplitude)
+        pts += [(g.start[0] - reach, g.start[1] - reach), (g.start[0] + reach, g.start[1] + reach)]
         zs = [g.z_min, g.z_max]
         for a in s.agents:
             for p in (a.start, a.exit):

@@ -173,6 +173,14 @@ def test_a_log_without_run_metadata_is_bad_input(
     assert len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("command", ["info", "analyze"])
+def test_a_log_path_with_brackets_is_named_as_written(tmp_path: Path, command: str) -> None:
+    """Rich markup would eat `[[agents]]` in the message: it is escaped."""
+    path = tmp_path / "[[agents]].mcap"
+    code, err = _invoke(command, str(path))
+    assert code == 2 and f"{path}: no such log file" in err, err
+
+
 def test_bad_input_from_the_real_entry_point_has_no_traceback(bad_logs: dict[str, Path]) -> None:
     r = _swarm("info", str(bad_logs["version"]))
     assert r.returncode == 2 and "format version" in r.stderr

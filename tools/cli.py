@@ -139,6 +139,37 @@ def scenarios_show(
     print(scenarios.to_toml(load_scenario(name, overrides)), end="")
 
 
+@scenarios_app.command("generate")
+def scenarios_generate(
+    family: Annotated[
+        str, typer.Option(help="curved, bottleneck, altitude, crossing, stopping, opposite, mixed.")
+    ],
+    seed: Annotated[int, typer.Option(help="Generator seed: a family and a seed name a scenario.")],
+    out: Annotated[
+        str | None, typer.Option(help="Write the TOML here (default: print it).")
+    ] = None,
+) -> None:
+    """Write a generated scenario of a family (docs/SCENARIOS.md, "Generated scenarios")."""
+    from pathlib import Path
+
+    from tools.generate import GenerationError, generate_toml
+
+    if seed < 0:
+        raise fail(f"--seed must be >= 0, not {seed}")
+    try:
+        text = generate_toml(family, seed)
+    except GenerationError as exc:
+        raise fail(str(exc)) from exc
+    if out is None:
+        print(text, end="")
+        return
+    try:
+        Path(out).write_text(text)
+    except OSError as exc:
+        raise fail(f"cannot write {out}: {exc}") from exc
+    errors.print(f"wrote {escape(out)}", highlight=False)
+
+
 @app.command()
 def simulate(
     scenario: Annotated[str, typer.Argument(help="Built-in scenario name or TOML path.")],

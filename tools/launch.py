@@ -224,7 +224,9 @@ def launch_run(
         return EXIT_BAD_INPUT
     log = (Path(out) if out else Path("runs") / f"{run}.mcap") if record else None
     if log is not None and log.exists():
-        errors.print(f"[red]error:[/] {log} exists; choose another --out", highlight=False)
+        errors.print(
+            f"[red]error:[/] {escape(str(log))} exists; choose another --out", highlight=False
+        )
         return EXIT_BAD_INPUT
     plan = LaunchPlan(
         run_id=run,
@@ -252,7 +254,8 @@ def launch_run(
     if as_json:
         print(msgspec.json.encode(summary_json(metrics, outcome, log, analyzer)).decode())
     else:
-        console.print(metrics_table(metrics, title=f"{explicit.name}  run {run}  clock {clock}"))
+        title = f"{escape(explicit.name)}  run {run}  clock {clock}"
+        console.print(metrics_table(metrics, title=title))
         _report(outcome, metrics, log, folder, console, analyzer)
     if outcome.reason in ("child-died", "start-failed", "timeout") or outcome.log_problem:
         return EXIT_FAULT
@@ -305,7 +308,7 @@ def _run_with_progress(
     started = time.monotonic()
     with Progress(*columns, console=console, transient=True, disable=quiet) as bar:
         task = bar.add_task(
-            s.name, total=s.run.duration, sim=0.0, arrived=0, n=s.swarm.agents, rtf=0.0
+            escape(s.name), total=s.run.duration, sim=0.0, arrived=0, n=s.swarm.agents, rtf=0.0
         )
 
         def on_progress(p: RunProgress) -> None:
@@ -352,6 +355,7 @@ def _report(
         )
     if log is not None:
         if outcome.log_problem:
-            console.print(f"[red]log: {log} is incomplete: {outcome.log_problem}[/]")
+            problem = escape(f"log: {log} is incomplete: {outcome.log_problem}")
+            console.print(f"[red]{problem}[/]")
         else:
-            console.print(f"log: {log}")
+            console.print(f"log: {escape(str(log))}")

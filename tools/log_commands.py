@@ -31,6 +31,7 @@ import msgspec
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from swarm_runtime.keys import Keys
@@ -287,7 +288,7 @@ def _metadata_table(info: LogInfo) -> Table:
     for name, values in sorted(info.metadata.items()):
         for k, v in sorted(values.items()):
             shown = v if len(v) <= 120 else f"{v[:60]!r}... ({len(v)} chars)"
-            table.add_row(name, k, shown)
+            table.add_row(escape(name), escape(k), escape(shown))
     return table
 
 
@@ -308,7 +309,8 @@ def links_table(a: LogAnalysis) -> Table:
 
 
 def _bad(message: str) -> typer.Exit:
-    _err.print(f"[red]error:[/] {message}", highlight=False, soft_wrap=True)
+    # escaped: paths and log contents are text, not rich markup (`[x].mcap`, `[[agents]]`)
+    _err.print(f"[red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(EXIT_BAD_INPUT)
 
 
@@ -354,7 +356,8 @@ def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
     else:
         m = result.metrics
         note = "  [red](truncated log)[/]" if result.truncated else ""
-        _out.print(metrics_table(m, title=f"{m.scenario}  {Path(log).name}{note}"))
+        title = f"{escape(m.scenario)}  {escape(Path(log).name)}{note}"
+        _out.print(metrics_table(m, title=title))
         _out.print(links_table(result))
     raise typer.Exit(0 if result.metrics.success else 1)
 
@@ -427,7 +430,7 @@ def plot(
     except OSError as exc:
         raise _bad(f"cannot write to {out}: {exc.strerror or exc}") from None
     for f in files:
-        _out.print(str(f), highlight=False)
+        _out.print(escape(str(f)), highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -33,6 +33,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.summary import Summary
+from rich.markup import escape
 from rich.table import Table
 from zstandard import ZstdError
 
@@ -526,7 +527,8 @@ def info_table(info: LogInfo) -> Table:
     state = "[bold red]TRUNCATED[/]" if info.truncated else "complete"
     table = Table(
         title=(
-            f"{info.path.name}: {info.message_count} messages, {info.duration_s:.2f} s, {state}"
+            f"{escape(info.path.name)}: {info.message_count} messages, "
+            f"{info.duration_s:.2f} s, {state}"
         ),
         caption=_caption(info),
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from rich.markup import escape
 from rich.table import Table
 
 from swarm_runtime.metrics import Metrics
@@ -44,7 +45,8 @@ def _fmt(value: object, pattern: str) -> str:
 
 def metrics_table(m: Metrics, title: str | None = None) -> Table:
     paper = PAPER.get(m.scenario, {})
-    table = Table(title=title or f"{m.scenario}  seed {m.seed}  activation {m.activation}")
+    # the scenario name is the user's text, not rich markup
+    table = Table(title=title or f"{escape(m.scenario)}  seed {m.seed}  activation {m.activation}")
     table.add_column("metric")
     table.add_column("this run", justify="right")
     table.add_column("paper", justify="right")

@@ -13,7 +13,7 @@ costly (the polygon) is computed once per instance and cached.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -299,14 +299,17 @@ class Tube:
         z_band: tuple[float, float],
         r_safe: float,
         spacing: float = 0.25,
+        corner_radius: float | None = None,
     ) -> Tube:
         """Tube through `waypoints`, corners rounded, resampled at about `spacing`.
 
         The paper fits a continuously differentiable centreline to the waypoints; here every
         corner gets a circular fillet of radius 1.5 x the largest effective radius (smaller if the
         adjacent segments are short, but never below 1.02 x: a tighter turn would fold the tube,
-        which is a TubeGeometryError). `radii` is per input waypoint (or a scalar), interpolated
-        in arc length of the input polyline.
+        which is a TubeGeometryError), or of exactly `corner_radius` if given (a
+        TubeGeometryError naming the corner if it does not fit or would fold the tube). A fillet
+        may take all of a first or last segment and half of one between two corners. `radii` is
+        per input waypoint (or a scalar), interpolated in arc length of the input polyline.
         """
         w = np.asarray(waypoints, dtype=float)
         if w.ndim != 2 or w.shape[1] != 2 or w.shape[0] < 2:
@@ -318,9 +321,13 @@ class Tube:
             i = int(np.flatnonzero(r <= 0.0)[0])
             raise TubeGeometryError(f"radius at waypoint {i} is {r[i]} m: radii must be > 0")
         waypoint_frames(w)  # names coincident waypoints and reversals in the caller's indices
-        rt_max = float(np.max(np.maximum(r - 0.5 * r_safe, 0.5 * r_safe)))
-        path = _filleted(w, rt_max, spacing)
+        effective = np.maximum(r - 0.5 * r_safe, 0.5 * r_safe)
         cum_w = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))])
+        if corner_radius is None:
+            fillet = _default_fillet(float(np.max(effective)))
+        else:
+            fillet = _requested_fillet(float(corner_radius), cum_w, effective)
+        path = _filleted(w, spacing, fillet)
         s_orig = np.array([_project_polyline(w, cum_w, q) for q in path])
         return cls(path, np.interp(s_orig, cum_w, r), z_band[0], z_band[1], r_safe)
 
@@ -414,7 +421,65 @@ class Tube:
         return cls(pts, radii, z_band[0], z_band[1], r_safe)
 
 
-def _filleted(w: np.ndarray, rt_max: float, spacing: float) -> np.ndarray:
+# The radius of the fillet at waypoint i for a turn of `turn` rad with `room` m of straight on
+# each side; raises TubeGeometryError when no radius is admissible there.
+FilletRule = Callable[[int, float, float], float]
+
+
+def _default_fillet(rt_max: float) -> FilletRule:
+    """1.5 x the largest effective radius, less where the segments are short, >= 1.02 x."""
+
+    def radius_at(i: int, turn: float, room: float) -> float:
+        half = math.tan(abs(turn) / 2.0)
+        radius = min(1.5 * rt_max, room / half)
+        if radius < 1.02 * rt_max:
+            raise TubeGeometryError(
+                f"the turn of {math.degrees(abs(turn)):.0f} deg at waypoint {i} is sharper than "
+                f"the radius allows: a fillet of radius >= {1.02 * rt_max:.2f} m needs "
+                f"{1.02 * rt_max * half:.2f} m of straight on each side, there is {room:.2f} m "
+                "(the tube would fold: a U-turn tighter than the radius)"
+            )
+        return radius
+
+    return radius_at
+
+
+def _requested_fillet(radius: float, cum_w: np.ndarray, effective: np.ndarray) -> FilletRule:
+    """Exactly `radius` at every corner: it must fit the straights beside the corner and be
+    larger than the effective radius along the fillet (the inner wall would fold otherwise)."""
+
+    def radius_at(i: int, turn: float, room: float) -> float:
+        half = math.tan(abs(turn) / 2.0)
+        largest = room / half
+        corner = f"waypoint {i} (a turn of {math.degrees(abs(turn)):.0f} deg)"
+        if radius > largest * (1.0 + 1e-9):
+            raise TubeGeometryError(
+                f"corner_radius {radius:g} m does not fit the corner at {corner}: its fillet needs "
+                f"{radius * half:.2f} m of straight on each side, there is {room:.2f} m; the "
+                f"largest radius that fits there is {largest:.2f} m"
+            )
+        reach = radius * half  # arc length of the polyline the fillet replaces on each side
+        stations = np.array([cum_w[i] - reach, cum_w[i], cum_w[i] + reach])
+        inner = float(np.max(np.interp(stations, cum_w, effective)))
+        if radius <= inner:
+            fits = (
+                f"use a corner_radius above {inner:.2f} m (the largest that fits there is "
+                f"{largest:.2f} m)"
+                if largest > inner
+                else f"the largest radius that fits there is {largest:.2f} m, so no radius "
+                "does: move the waypoints apart or make the tube narrower"
+            )
+            raise TubeGeometryError(
+                f"corner_radius {radius:g} m at {corner} is not larger than the tube's effective "
+                f"radius there ({inner:.2f} m, radius - r'_min/2): the tube would fold on the "
+                f"inside of the turn; {fits}"
+            )
+        return radius
+
+    return radius_at
+
+
+def _filleted(w: np.ndarray, spacing: float, fillet: FilletRule) -> np.ndarray:
     """Points along the polyline w with circular fillets at the corners, at about `spacing`."""
     seg = np.diff(w, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
@@ -430,14 +495,7 @@ def _filleted(w: np.ndarray, rt_max: float, spacing: float) -> np.ndarray:
             seg_len[i - 1] * (1.0 if i == 1 else 0.5),
             seg_len[i] * (1.0 if i == len(d) - 1 else 0.5),
         )
-        radius = min(1.5 * rt_max, room / half)
-        if radius < 1.02 * rt_max:
-            raise TubeGeometryError(
-                f"the turn of {math.degrees(abs(turn)):.0f} deg at waypoint {i} is sharper than "
-                f"the radius allows: a fillet of radius >= {1.02 * rt_max:.2f} m needs "
-                f"{1.02 * rt_max * half:.2f} m of straight on each side, there is {room:.2f} m "
-                "(the tube would fold: a U-turn tighter than the radius)"
-            )
+        radius = fillet(i, turn, float(room))
         t_in, t_out = w[i] - radius * half * d[i - 1], w[i] + radius * half * d[i]
         pieces.append(_line(cursor, t_in, spacing))
         centre = t_in + radius * np.sign(turn) * np.array([-d[i - 1][1], d[i - 1][0]])

@@ -44,15 +44,60 @@ class _Spec(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tru
     pass
 
 
-class GeometrySpec(_Spec):
-    """The nominal tube. `polyline` takes waypoints and a radius per waypoint (or one radius)."""
+class SegmentSpec(_Spec):
+    """One piece of a `segments` centreline: a straight `line` or a circular `arc`."""
 
-    kind: Literal["straight", "arc", "s_bend", "polyline"] = "polyline"
+    kind: Literal["line", "arc"]
+    length: float | None = None  # line (m)
+    radius: float | None = None  # arc: radius of curvature of the centreline (m)
+    angle: float | None = None  # arc (degrees): positive turns left (counter-clockwise)
+    tube_radius: float | None = None  # tube radius at the segment's end (m); None: unchanged
+
+    def __post_init__(self) -> None:
+        line, arc = self.kind == "line", self.kind == "arc"
+        checks = [
+            (
+                not line or (self.radius is None and self.angle is None),
+                'a line takes length (and tube_radius); radius and angle are for kind = "arc"',
+            ),
+            (not line or (self.length or 0.0) > 0, "a line needs length = L (m), > 0"),
+            (
+                not arc or self.length is None,
+                "an arc's length is radius x angle: give radius and angle, not length",
+            ),
+            (not arc or (self.radius or 0.0) > 0, "an arc needs radius = R (m), > 0"),
+            (
+                not arc or 0 < abs(self.angle or 0.0) <= 360,
+                "an arc needs angle = A (degrees; positive turns left, negative right), "
+                "0 < |A| <= 360",
+            ),
+            (self.tube_radius is None or self.tube_radius > 0, "tube_radius must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @property
+    def arc_length(self) -> float:
+        """Length of the segment along the centreline (m)."""
+        if self.kind == "line":
+            return float(self.length or 0.0)
+        return float(self.radius or 0.0) * math.radians(abs(self.angle or 0.0))
+
+
+class GeometrySpec(_Spec):
+    """The nominal tube. `polyline` takes waypoints and a radius per waypoint (or one radius);
+    `segments` takes a start, a heading and a chain of lines and arcs."""
+
+    kind: Literal["straight", "arc", "s_bend", "polyline", "segments"] = "polyline"
     waypoints: list[Vec2] = []  # polyline
     radii: list[float] = []  # polyline: one per waypoint; others: (start, end); [] = `radius`
     radius: float = 1.0
-    start: Vec2 = (0.0, 0.0)  # straight, s_bend
+    corner_radius: float | None = None  # polyline: centreline radius of every corner (m)
+    start: Vec2 = (0.0, 0.0)  # straight, s_bend, segments
     end: Vec2 = (10.0, 0.0)  # straight
+    heading: float = 0.0  # segments, s_bend: initial direction (rad, counter-clockwise from +x)
+    segments: list[SegmentSpec] = []  # segments
     length: float = 10.0  # s_bend: along-track length
     amplitude: float = 1.0  # s_bend: lateral offset of the bend
     centre: Vec2 = (0.0, 0.0)  # arc
@@ -68,6 +113,9 @@ class GeometrySpec(_Spec):
             raise ValueError("z_max must be greater than z_min")
         if self.radius <= 0 or any(r <= 0 for r in self.radii):
             raise ValueError("tube radii must be > 0")
+        if not self.spacing > 0:
+            raise ValueError("spacing must be > 0")
+        self._check_kind_fields()
         if self.kind == "polyline" and len(self.waypoints) < 2:
             raise ValueError("a polyline tube needs at least 2 waypoints")
         if self.kind == "polyline" and self.radii and len(self.radii) != len(self.waypoints):
@@ -75,12 +123,35 @@ class GeometrySpec(_Spec):
                 f"radii must have one value per waypoint ({len(self.waypoints)} waypoints, "
                 f"{len(self.radii)} radii), or be left out to use `radius` everywhere"
             )
-        if self.kind != "polyline" and self.radii and len(self.radii) != 2:
+        if self.kind not in ("polyline", "segments") and self.radii and len(self.radii) != 2:
             raise ValueError(
                 f'radii with kind = "{self.kind}" takes two values, the tube radius at the '
                 f"start and at the end (a linear profile), not {len(self.radii)}; or leave "
                 "radii out and set one `radius`"
             )
+
+    def _check_kind_fields(self) -> None:
+        """Fields of one kind given with another: say so rather than ignore them silently."""
+        if self.segments and self.kind != "segments":
+            raise ValueError(
+                f'[[geometry.segments]] is read only with kind = "segments" (kind is "{self.kind}")'
+            )
+        if self.kind == "segments" and not self.segments:
+            raise ValueError(
+                'kind = "segments" needs at least one [[geometry.segments]] table, e.g. '
+                'kind = "line", length = 5.0 or kind = "arc", radius = 3.0, angle = 90.0'
+            )
+        if self.kind == "segments" and self.radii:
+            raise ValueError(
+                'radii does not apply to kind = "segments": `radius` is the tube radius at the '
+                "start, and each segment's tube_radius the radius at its end"
+            )
+        if self.corner_radius is not None and self.kind != "polyline":
+            raise ValueError(
+                f'corner_radius rounds the corners of kind = "polyline" (kind is "{self.kind}")'
+            )
+        if self.corner_radius is not None and not self.corner_radius > 0:
+            raise ValueError("corner_radius must be > 0 (m)")
 
 
 class ObstacleSpec(_Spec, kw_only=True):
@@ -116,6 +187,9 @@ class SwarmSpec(_Spec):
     spacing: float = 0.55  # grid spacing of start and exit slots (m), > r'_min
     start_s: float = 0.3  # arc length of the first start row (m)
     exit_margin: float = 0.3  # arc length from the tube end to the last exit row (m)
+    # > 0: the tube gets a straight stretch past its end and the exit rows start this far past
+    # the end of the geometry (tube_service.layout); 0: the exits are inside the geometry.
+    exit_beyond: float = 0.0
     altitude: float | None = None  # flight altitude; default: middle of the band
 
     def __post_init__(self) -> None:
@@ -123,6 +197,8 @@ class SwarmSpec(_Spec):
             raise ValueError("a swarm needs at least 1 agent")
         if self.spacing <= 0 or self.start_s < 0 or self.exit_margin < 0:
             raise ValueError("spacing must be > 0, start_s and exit_margin >= 0")
+        if self.exit_beyond < 0:
+            raise ValueError("exit_beyond must be >= 0 (m past the tube's end; 0: exits inside)")
 
 
 class AgentSpec(_Spec):
@@ -165,6 +241,11 @@ class Scenario(_Spec):
             raise ValueError("[[agents]] ids must be distinct")
         if len({o.id for o in self.obstacles}) != len(self.obstacles):
             raise ValueError("obstacle ids must be distinct")
+        if self.tube.elastic.v_shift > self.planner.v_max:
+            raise ValueError(
+                f"tube.elastic.v_shift ({self.tube.elastic.v_shift} m/s) must not exceed "
+                f"planner.v_max ({self.planner.v_max} m/s): agents could not follow the walls"
+            )
 
 
 # --- loading -------------------------------------------------------------------------------------
@@ -238,7 +319,13 @@ def resolve(source: str | Path, overrides: dict[str, Any] | list[str] | None = N
     `overrides` is either a list of `dotted.key=value` strings or a dict of dotted keys to values.
     """
     label, text = _read_source(source)
-    tree = parse_toml(label, text)
+    return from_tree(label, overridden(parse_toml(label, text), overrides))
+
+
+def overridden(
+    tree: dict[str, Any], overrides: dict[str, Any] | list[str] | None = None
+) -> dict[str, Any]:
+    """A copy of a scenario tree with the overrides (as `resolve` takes them) applied."""
     items: list[tuple[list[str], Any]] = []
     if isinstance(overrides, dict):
         items = [(k.split("."), v) for k, v in overrides.items() if v is not None]
@@ -247,7 +334,7 @@ def resolve(source: str | Path, overrides: dict[str, Any] | list[str] | None = N
     tree = copy.deepcopy(tree)
     for parts, value in items:
         _apply_override(tree, parts, value)
-    return from_tree(label, tree)
+    return tree
 
 
 def from_tree(label: str, tree: dict[str, Any]) -> Scenario:
@@ -292,6 +379,11 @@ def _describe(exc: msgspec.ValidationError) -> str:
 def to_toml(scenario: Scenario) -> str:
     """The fully resolved scenario as TOML (what `swarm scenarios show` prints)."""
     return _dump_toml(msgspec.to_builtins(scenario))
+
+
+def tree_to_toml(tree: dict[str, Any]) -> str:
+    """A scenario tree as TOML, only the fields it sets (defaults stay the defaults)."""
+    return _dump_toml(tree)
 
 
 def _toml_value(value: Any) -> str:
