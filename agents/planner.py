@@ -409,7 +409,7 @@ class Planner:
         own = self._own_apt(t, P0)
         l, u = self.l0.copy(), self.u0.copy()
         self._limit_bounds(l, u, x0[3:], inp.speed_limit)
-        g, hull_note, dirty = self._tube_bounds(inp.hull, x0, P0, l, u)
+        g, hull_note, dirty = self._tube_bounds(inp.hull, t, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
         active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l, band)
@@ -596,10 +596,18 @@ class Planner:
             u[self._vel] = np.tile(v_max * lay.rho_v - lay.Dv @ tv, self.K)
 
     def _tube_bounds(
-        self, hull: HullConstraint, x0: np.ndarray, P0: np.ndarray, l: np.ndarray, u: np.ndarray
+        self,
+        hull: HullConstraint,
+        t: float,
+        x0: np.ndarray,
+        P0: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
     ) -> tuple[np.ndarray, str, bool]:
-        """Hull faces and altitude band over all K steps; returns (sub-goal, note, A changed)."""
+        """Hull faces and altitude band over all K steps; returns (sub-goal, note, A changed).
+        A drifting hull's faces move with it step by step, its sub-goal to where it holds."""
         A, b, z_lo, z_hi, g, note = self._hull_data(hull, x0)
+        shifts = self._drift(hull, t)  # (K, 2)
         bo = self.backoff
         # The plan starts from the MEASURED state, and the true p_1 is the planned one minus the
         # measurement error: a plan touching the boundary puts the truth outside about half of
@@ -616,8 +624,13 @@ class Planner:
             hi[0] = max(hi[0], min(-reach, z_hi - P0[0, 2] - bo))
             l[self._alt_lo], u[self._alt_hi] = lo, hi
         M = A.shape[0]
+        if shifts is not None:
+            g = g.copy()
+            g[:2] += shifts[-1]
         if M:
             clear = b[:, None] - A @ P0[:, :2].T - bo  # (M, K)
+            if shifts is not None:
+                clear += A @ shifts.T
             first = clear[:, 0].copy()
             clear -= tight
             step1 = -reach * np.sum(np.abs(A), axis=1)
@@ -633,6 +646,18 @@ class Planner:
             self._hull_key = key
             dirty = True
         return g, note, dirty
+
+    def _drift(self, hull: HullConstraint, t: float) -> np.ndarray | None:
+        """(K, 2) how far a drifting hull has moved at steps 1..K of a plan made at t; None
+        for a hull that holds still (or whose drift is not finite: it is then held still)."""
+        drift = np.asarray(getattr(hull, "drift", np.zeros(2)), dtype=float).reshape(-1)
+        span = float(getattr(hull, "drift_for", 0.0))
+        if drift.shape != (2,) or not np.all(np.isfinite(drift)) or not math.isfinite(span):
+            return None
+        if span <= 0.0 or not np.any(drift):
+            return None
+        tau = np.clip(t + self._kh[1:] - float(hull.stamp), 0.0, span)
+        return tau[:, None] * drift[None, :]
 
     def _hull_data(self, hull: HullConstraint, x0: np.ndarray):
         """Validated hull: faces with non-finite data are dropped, never passed to the solver."""

@@ -22,6 +22,10 @@ class HullConstraint:
     then the nearest valid region and the planner softens its tube rows instead of failing.
     `blocked` says the tube ahead is blocked by an obstacle that no deformation can clear: the agent
     should hold before it (its sub-goal is already placed before the blocked section).
+    `drift` (m/s, x-y) is how the region moves while the walls around it move: at run time
+    stamp + tau it is {A (p_xy - drift min(tau, drift_for)) <= b}, and its sub-goal moves with it.
+    The tube service sends a drifting hull only where it checked the moved region against the
+    tube it predicts `drift_for` s ahead; otherwise drift is zero and the region holds as it is.
     """
 
     A: np.ndarray  # (M, 2) outward unit normals
@@ -35,6 +39,13 @@ class HullConstraint:
     is_final: bool = False  # the sub-goal is the agent's exit slot
     stamp: float = 0.0  # run time (s) at which the hull was built
     vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2), for display
+    drift: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) m/s
+    drift_for: float = 0.0  # s after `stamp` over which the region drifts, then holds
+
+    def shift_at(self, t: float) -> np.ndarray:
+        """(2,) how far the region has drifted at run time t (zero before its stamp)."""
+        tau = min(max(t - self.stamp, 0.0), self.drift_for)
+        return np.asarray(self.drift, dtype=float).reshape(2) * tau
 
     def contains(self, p: np.ndarray, tol: float = 1e-9) -> bool:
         """True if the point p (x, y[, z]) lies in the hull (and altitude band if p has z)."""

@@ -160,6 +160,10 @@ class HullMsg(Message, frozen=True):
     # The agent's exit slot as the tube service assigns it (tube_service.exits): the world
     # detects arrival there. None from a service that does not say.
     exit_slot: Vec3 | None = None
+    # How the region moves with the walls around it (geometry.HullConstraint): m/s in x-y, for
+    # drift_for s after the stamp; zero from a service that does not say.
+    drift: Vec2 = (0.0, 0.0)
+    drift_for: NonNeg = 0.0
 
     def __post_init__(self) -> None:
         _shape(len(self.normals) == len(self.offsets), "normals and offsets differ in length")
@@ -427,6 +431,8 @@ def hull_to_msg(
         is_final=bool(h.is_final),
         vertices=np.asarray(h.vertices, dtype=float).reshape(-1, 2).tolist(),
         exit_slot=None if exit_slot is None else vec(exit_slot),  # type: ignore[arg-type]
+        drift=vec(np.asarray(h.drift, dtype=float).reshape(2)),  # type: ignore[arg-type]
+        drift_for=float(h.drift_for),
     )
 
 
@@ -444,6 +450,8 @@ def hull_from_msg(m: HullMsg) -> HullConstraint:
         is_final=m.is_final,
         stamp=m.stamp_ns * 1e-9,
         vertices=np.asarray(m.vertices, dtype=float).reshape(-1, 2),
+        drift=np.asarray(m.drift, dtype=float),
+        drift_for=m.drift_for,
     )
 
 

@@ -233,6 +233,9 @@ def check_hull(m: HullMsg, ctx: Context) -> str | None:
         return f"hull: z band [{m.z_min!r}, {m.z_max!r}]"
     if m.z_min < ctx.lo[2] or m.z_max > ctx.hi[2]:
         return f"hull: z band [{m.z_min:.6g}, {m.z_max:.6g}] outside the scenario's"
+    # a region drifting faster than an agent can fly, or for longer than a plan, is no tube's
+    if math.hypot(*m.drift) > ctx.v_max or m.drift_for > ctx.K * ctx.h:
+        return f"hull: drift {m.drift!r} for {m.drift_for!r} s beyond v_max or the horizon"
     return _first(
         _position(m.subgoal, ctx),
         None if m.exit_slot is None else _position(m.exit_slot, ctx),

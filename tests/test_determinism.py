@@ -1,7 +1,8 @@
 """Determinism that does not depend on the caller: in-process `simulate()`, `swarm simulate` and
-`swarm launch --clock sim` fly the same run to the bit (`==`, no tolerance), on the paper
-scenarios and on a faulted run (latency with jitter, drop, an agent killed, the tube service
-restarted), also when the caller's environment asks for two BLAS threads.
+`swarm launch --clock sim` fly the same run to the bit (`==`, no tolerance), on a paper
+scenario with faults (latency with jitter, drop, an agent killed, the tube service restarted)
+and on generated scenarios (the same verdict, from the same flight), also when the caller's
+environment asks for two BLAS threads.
 
 Promised on one machine only: across CPU vendors OpenBLAS runs other kernels, whose last bits
 differ (docs/ARCHITECTURE.md, Determinism).
@@ -36,10 +37,13 @@ FAULTED = [
     "run.duration=18",  # past the kill and the restart, and 10 s of the faulted flight after
 ]
 # (scenario, --set overrides, BLAS threads the caller asks for: None leaves its environment)
+GENERATED = Path(__file__).parent / "scenarios"  # from `swarm scenarios generate`
 CASES = {
     "corridor-swap-2": ("corridor-swap-2", [], None),
     "paper-dynamic-12-faulted": ("paper-dynamic-12", FAULTED, None),
-    "paper-static-10-two-blas-threads": ("paper-static-10", ["run.duration=15"], 2),
+    # generated scenarios nobody tuned for: a neck in a bend, and two crossing obstacles
+    "gen-bottleneck-15-two-blas-threads": (str(GENERATED / "gen-bottleneck-15.toml"), [], 2),
+    "gen-crossing-13": (str(GENERATED / "gen-crossing-13.toml"), [], None),
 }
 # Figures of the flight itself: the rest of Metrics times the solver on the wall clock.
 FLIGHT = ("arrived", "t_finish_s", "t_end_s", "solves", "d_min_m", "d_min_planned_m",

@@ -23,7 +23,7 @@ from swarm_runtime.geometry import HullConstraint
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
 from tube_service.exits import ExitAssigner
-from tube_service.hull import AgentTask, HullManager
+from tube_service.hull import AgentTask, HullManager, clear_of
 from tube_service.tube import Tube
 
 
@@ -136,6 +136,26 @@ class TubeServiceCore:
             return None
         return p[:2] + v * (dt + 0.5 * speed / self.cfg.hull.brake_decel)
 
+    def _keep_out(self, t: float, obstacles: Sequence[Obstacle]) -> list[shapely.Geometry]:
+        """Per obstacle reaching into the altitude band: the convex hull of its footprints now
+        and over predict_horizon, grown by r'/2 (hull.clear_of cuts hulls clear of them)."""
+        horizon = self.cfg.elastic.predict_horizon
+        grow = 0.5 * self.elastic.nominal.r_safe
+        out = []
+        for ob in obstacles:
+            if ob.height <= self.elastic.nominal.z_min:
+                continue
+            prints = [ob.footprint(t + tau) for tau in np.linspace(0.0, horizon, 3)]
+            out.append(shapely.convex_hull(shapely.union_all(prints)).buffer(grow, quad_segs=8))
+        return out
+
+    def _last_xy(self, aid: int, positions: Mapping[int, np.ndarray]) -> np.ndarray:
+        p = positions.get(aid)
+        if p is not None:
+            return np.asarray(p, dtype=float)[:2]
+        known = self._motion.get(aid)  # not heard this step: where it was last
+        return known[1] if known is not None else np.full(2, np.nan)
+
     def step(
         self,
         t: float,
@@ -152,6 +172,7 @@ class TubeServiceCore:
         res = self.elastic.step(t, dt, obstacles)
         ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt) + max(late, 0.0)
         hull_tube = self.elastic.ahead(ahead_s)
+        motion = self.elastic.motion(ahead_s) if self.cfg.hull.drift else None
         triggers: dict[int, str] = {}
         if self.exits is not None:
             known = {a: p for a, p in agent_positions.items() if a in self.managers}
@@ -163,10 +184,17 @@ class TubeServiceCore:
             moved = self._tube_moved_near(aid, p[:2], res.tube, res.blocked)
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
             stop = self._stop_point(aid, t, dt, p)
-            _, trigger = mgr.update(t, p, hull_tube, moved or intruder, res.blocked, stop)
+            _, trigger = mgr.update(t, p, hull_tube, moved or intruder, res.blocked, stop, motion)
             if trigger is not None:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, res.blocked)
-        hulls = {aid: m.hull for aid, m in self.managers.items() if m.hull is not None}
+        keep_out, cap = self._keep_out(t, obstacles), self.cfg.hull.max_vertices
+        hulls = {
+            aid: clear_of(m.hull, self._last_xy(aid, agent_positions), keep_out, cap)
+            if keep_out
+            else m.hull
+            for aid, m in self.managers.items()
+            if m.hull is not None
+        }
         exits = {aid: m.task.exit_slot for aid, m in self.managers.items()}
         return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, exits, triggers)

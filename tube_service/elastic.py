@@ -40,6 +40,7 @@ o_i; the deformed centreline is l_i + o_i n_i and R_tube is untouched. Per updat
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,7 +54,51 @@ from swarm_runtime.obstacles import Obstacle
 from tube_service.tube import Tube, TubeGeometryError
 
 _AHEAD_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for the look-ahead tube
+_SWEEP_SAMPLES = 3  # footprints joined to cover an obstacle's path over the prediction horizon
 _AREA_TOL = 1e-8  # m^2: an overlap smaller than this is touching, not intrusion
+
+
+@dataclass(frozen=True, eq=False)
+class WallMotion:
+    """How the tube moves over the next `lookahead` s, as `ElasticTube.ahead` predicts it: the
+    tube now and then, and each waypoint's velocity (its offset rate along its nominal normal)."""
+
+    now: Tube
+    later: Tube
+    lookahead: float
+    nominal: Tube
+    offsets: tuple[np.ndarray, np.ndarray]  # (n,) now and then, along the nominal normals
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """(n, 2) m/s per waypoint."""
+        rate = (self.offsets[1] - self.offsets[0]) / self.lookahead
+        return rate[:, None] * self.nominal.normals
+
+    def velocity_at(self, station: float) -> np.ndarray:
+        """(2,) the velocity of the tube's section at a station (fractional waypoint index)."""
+        v = self.velocities
+        i = np.arange(v.shape[0])
+        return np.array([np.interp(station, i, v[:, k]) for k in (0, 1)])
+
+    def carried(self, drift: np.ndarray, extra: float = 0.0) -> Tube | None:
+        """The part of the tube of now whose points, moved by drift * lookahead, are in the tube
+        then: where the walls move with the drift it is the whole section, where they move
+        otherwise it gives way by the difference (as ElasticTube.ahead does for drift 0). None
+        if it would fold."""
+        nom = self.nominal
+        o_now, o_then = self.offsets
+        back = o_then - (nom.normals @ np.asarray(drift, dtype=float)) * self.lookahead
+        half = 0.5 * np.abs(back - o_now)
+        mid = 0.5 * (back + o_now)
+        radii = np.maximum(nom.radii - half - extra * (half > 1e-9), 1e-3)
+        try:
+            return Tube(
+                nom.centreline + mid[:, None] * nom.normals, radii, nom.z_min, nom.z_max,
+                nom.r_safe, self.now.version,
+            )  # fmt: skip
+        except TubeGeometryError:
+            return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,12 +159,14 @@ class ElasticTube:
         self._rt = nom.effective_radii
         self._s = nom.cum_length
         self.offset = np.zeros(nom.n)
+        self.velocity = np.zeros(nom.n)  # offset rate over the last update (m/s)
         self.target = np.zeros(nom.n)  # shaped target of the last update
         self.target_rate = np.zeros(nom.n)  # its change per second over the last update
         self.tube = nom
         self.updates = 0
         self.ahead_fallbacks = 0  # look-ahead tubes refused (not inside the current one, or fold)
         self._ahead: tuple[float, int, Tube] | None = None  # (lookahead, update, look-ahead tube)
+        self._motion: tuple[float, int, WallMotion | None] | None = None  # cached as _ahead
         self.fold_rejections = 0  # updates refused because the bent tube would fold
         self._side: dict[int, float] = {}  # push side remembered per obstacle
         self._inflated: dict[int, tuple[Obstacle, np.ndarray]] = {}
@@ -235,18 +282,24 @@ class ElasticTube:
     # --- motion -------------------------------------------------------------------------------
 
     def _move(self, target: np.ndarray, dt: float) -> np.ndarray:
-        """Rate-limited move of the offsets towards the target (push fast, relax by spring)."""
+        """Rate-limited move of the offsets towards the target: a push straight there, otherwise
+        the restoring spring; at most v_shift, and the wall's speed changing by at most
+        wall_accel per second, so that an agent at a wall can always follow it."""
         cfg = self.cfg
         o = self.offset
         pushing = (target * o >= 0.0) & (np.abs(target) > np.abs(o))
         relaxed = target + (o - target) * math.exp(-cfg.restore_rate * dt)
-        step = np.where(pushing, target - o, relaxed - o)
         cap = cfg.v_shift * dt
-        new = o + np.clip(step, -cap, cap)
+        ease = cfg.wall_accel * dt
+        lo = np.maximum((self.velocity - ease) * dt, -cap)
+        hi = np.minimum((self.velocity + ease) * dt, cap)
+        step = np.where(pushing, target - o, relaxed - o)
+        step = np.clip(step, lo, np.maximum(lo, hi))
+        new = np.clip(o + step, -cfg.max_offset, cfg.max_offset)
         snap = ~pushing & (np.abs(new - target) < cfg.snap_tolerance)
         new = np.where(snap & (np.abs(target - o) <= cap), target, new)
         new[0] = new[-1] = 0.0
-        return new
+        return np.minimum(np.abs(new), np.maximum(self._taper, np.abs(o))) * np.sign(new)
 
     def ahead(self, lookahead: float) -> Tube:
         """The tube whose effective region is the current one intersected with the one `lookahead`
@@ -255,38 +308,92 @@ class ElasticTube:
 
         Each waypoint's effective section spans o +- R_tube along the nominal normal; over the
         look-ahead it moves from o to o', so the part common to both is centred at (o + o') / 2 with
-        a radius smaller by |o' - o| / 2. The result is checked against the current tube (the
-        deformed sections tilt with the bend) and falls back to the current tube if it is not
-        inside, or would fold.
+        a radius smaller by |o' - o| / 2. The deformed sections tilt with the bend, so that tube
+        can poke out of the current one; then the current centreline with every radius smaller by
+        the whole move |o' - o| is taken (inside the current tube, and a wall that moves by d
+        along the nominal normal moves by at most d along the tilted one). Only if that folds too
+        is it the current tube (`ahead_fallbacks` counts it): a wall's move is never ignored
+        because the bend tilts its sections.
         """
         if lookahead <= 0.0:
             return self.tube
         cached = self._ahead
         if cached is not None and cached[:2] == (lookahead, self.updates):
             return cached[2]
-        later = self._move(self.target + self.target_rate * lookahead, lookahead)
-        half = 0.5 * np.abs(later - self.offset)
+        later = self._later(lookahead)
+        move = np.abs(later - self.offset)
         out = self.tube
-        if np.any(half > 1e-9):
-            mid = 0.5 * (later + self.offset)
-            nom = self.nominal
-            shape = self._base + mid[:, None] * self._norm
-            for extra in _AHEAD_EXTRA:  # the sections tilt with the bend: give way a little more
-                radii = np.maximum(nom.radii - half - extra * (half > 1e-9), 1e-3)
-                try:
-                    cand = Tube(shape, radii, nom.z_min, nom.z_max, nom.r_safe, self.tube.version)
-                except TubeGeometryError:
-                    break
-                if self.tube.covers(cand.polygon(True)):
-                    out = cand
-                    break
-            if out is self.tube:
-                self.ahead_fallbacks += 1
+        if np.any(move > 1e-9):
+            out = self._common_part(later, move)
         self._ahead = (lookahead, self.updates, out)
         return out
 
+    def _later(self, lookahead: float) -> np.ndarray:
+        """The offsets `lookahead` s ahead: moving at the same rates towards the target
+        extrapolated at its last rate."""
+        return self._move(self.target + self.target_rate * lookahead, lookahead)
+
+    def motion(self, lookahead: float) -> WallMotion | None:
+        """The tube's predicted motion over `lookahead` s; None while nothing moves (or the
+        tube it predicts would fold)."""
+        if lookahead <= 0.0:
+            return None
+        cached = self._motion
+        if cached is not None and cached[:2] == (lookahead, self.updates):
+            return cached[2]
+        later = self._later(lookahead)
+        out: WallMotion | None = None
+        if np.any(np.abs(later - self.offset) > 1e-9):
+            try:
+                tube = self.nominal.with_centreline(
+                    self._base + later[:, None] * self._norm, self.tube.version
+                )
+            except TubeGeometryError:
+                tube = None
+            if tube is not None:
+                offsets = (self.offset.copy(), later)
+                out = WallMotion(self.tube, tube, lookahead, self.nominal, offsets)
+        self._motion = (lookahead, self.updates, out)
+        return out
+
+    def _common_part(self, later: np.ndarray, move: np.ndarray) -> Tube:
+        nom, moving = self.nominal, move > 1e-9
+        mid = 0.5 * (later + self.offset)
+        candidates = [
+            (self._base + mid[:, None] * self._norm, nom.radii - 0.5 * move - extra * moving)
+            for extra in _AHEAD_EXTRA
+        ]
+        candidates.append((self.tube.centreline, nom.radii - move - _AHEAD_EXTRA[-1] * moving))
+        for shape, radii in candidates:
+            try:
+                cand = Tube(
+                    shape, np.maximum(radii, 1e-3), nom.z_min, nom.z_max, nom.r_safe,
+                    self.tube.version,
+                )  # fmt: skip
+            except TubeGeometryError:
+                continue
+            if self.tube.covers(cand.polygon(True)):
+                return cand
+        self.ahead_fallbacks += 1
+        return self.tube
+
+    def _swept(self, ob: Obstacle, t: float) -> shapely.Geometry:
+        """The ground the obstacle covers from t to t + predict_horizon (its footprint at a few
+        times along the way, each pair joined by their convex hull)."""
+        horizon = self.cfg.predict_horizon
+        times = np.linspace(t, t + horizon, _SWEEP_SAMPLES)
+        at = [ob.position_at(float(tk)) for tk in times]
+        if horizon <= 0.0 or all(np.array_equal(p, at[0]) for p in at):
+            return ob.footprint(t)  # still over the horizon (or yet to start beyond it)
+        prints = [ob.footprint(float(tk)) for tk in times]
+        return shapely.union_all(
+            [shapely.convex_hull(shapely.union(a, b)) for a, b in itertools.pairwise(prints)]
+        )
+
     def _blocked(self, tube: Tube, t: float, obstacles: Sequence[Obstacle]) -> list[tuple]:
-        """Arc-length sections of `tube` whose effective quadrangles meet footprint + r'_min/2."""
+        """Arc-length sections of `tube` whose effective quadrangles meet footprint + r'_min/2,
+        the footprint swept over predict_horizon: an agent holds before where the obstacle is
+        going, not only where it is, so that it is not overtaken while it holds."""
         out: list[tuple[float, float]] = []
         half = 0.5 * tube.r_safe
         reach_base = float(np.max(tube.radii)) + half + float(np.max(np.diff(tube.cum_length)))
@@ -296,12 +403,14 @@ class ElasticTube:
                 continue
             c = ob.position_at(t)
             d = np.hypot(*(tube.centreline - c).T)
-            near = np.flatnonzero(d <= reach_base + ob.bounding_radius())
+            times = np.linspace(t, t + self.cfg.predict_horizon, _SWEEP_SAMPLES)
+            sweep = max(float(np.linalg.norm(ob.position_at(float(tk)) - c)) for tk in times)
+            near = np.flatnonzero(d <= reach_base + ob.bounding_radius() + sweep)
             if near.size == 0:
                 continue
             segs = np.unique(np.clip(np.concatenate([near - 1, near]), 0, tube.n - 2))
             quads = shapely.polygons(tube.quads(True)[segs])
-            keep = ob.footprint(t).buffer(half, quad_segs=8)
+            keep = self._swept(ob, t).buffer(half, quad_segs=8)
             shapely.prepare(keep)
             hit = shapely.intersects(keep, quads)
             if not np.any(hit):
@@ -327,9 +436,12 @@ class ElasticTube:
             try:
                 shape = self._base + new[:, None] * self._norm
                 self.tube = self.nominal.with_centreline(shape, self.tube.version + 1)
+                self.velocity = (new - self.offset) / dt
                 self.offset = new
             except TubeGeometryError:
                 self.fold_rejections += 1
                 changed, max_shift = False, 0.0
+        if not changed:
+            self.velocity = np.zeros_like(self.velocity)
         blocked = _merge(self._blocked(self.tube, t, obstacles))
         return ElasticResult(self.tube, changed, max_shift, blocked)

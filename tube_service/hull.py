@@ -15,17 +15,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
+import shapely.affinity
 
 from swarm_runtime.config.tube import HullConfig
 from swarm_runtime.geometry import HullConstraint
+from tube_service.elastic import WallMotion
 from tube_service.tube import Tube
 
 _MIN_SLICE = 0.05  # stations: half-width of the always-valid slice around the agent
 _EDGE_EPS = 1e-9
+_CARRIED_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for a drifting hull's region
 
 
 @dataclass(frozen=True, eq=False)
@@ -492,6 +495,84 @@ def _bisect(
     return best
 
 
+def drifting_hull(
+    motion: WallMotion,
+    p: np.ndarray,
+    task: AgentTask,
+    s_goal: float,
+    cfg: HullConfig,
+    t: float,
+    blocked: Sequence[tuple[float, float]] = (),
+    stop: np.ndarray | None = None,
+) -> HullConstraint | None:
+    """The agent's hull drifting with the walls at the agent's section, or None where that
+    cannot be checked safe (then the hull holds still, in the part of the tube that stays
+    admissible, ElasticTube.ahead).
+
+    A wall moving sideways at up to v_shift narrows the part common to now and the look-ahead by
+    the whole move; a swarm a few agents abreast is squeezed there, and the agent at the wall
+    trades its separation against the tube. A hull that moves with the tube keeps the width
+    where the walls move as the agent's section does: it is built in the part of the tube of now
+    that the drift carries into the tube predicted then (WallMotion.carried), and sent only if
+    it lies in the tube now and, moved for the look-ahead, in the tube then (both checked).
+    `s_goal` is the sub-goal's arc length on the tube of now."""
+    p = np.asarray(p, dtype=float)
+    now, later = motion.now, motion.later
+    if not now.contains(p[:2]):
+        return None  # an agent outside gets the nearest region of the tube, holding still
+    drift = motion.velocity_at(now.station(now.project(p[:2])))
+    if not np.all(np.isfinite(drift)) or float(np.hypot(*drift)) < 1e-6:
+        return None
+    shift = drift * motion.lookahead
+    for extra in _CARRIED_EXTRA:  # the sections tilt with the bend: give way a little more
+        tube = motion.carried(drift, extra)
+        if tube is None or not tube.contains(p[:2]):
+            return None
+        hull = build_hull(tube, p, task, tube.s_at_station(now.station(s_goal)), cfg, t,
+                          blocked, stop)  # fmt: skip
+        region = shapely.Polygon(hull.vertices)
+        moved = shapely.Polygon(hull.vertices + shift)
+        if not hull.outside and now.covers(region) and later.covers(moved):
+            return replace(hull, drift=drift, drift_for=motion.lookahead)
+    return None
+
+
+def clear_of(
+    hull: HullConstraint, p_xy: np.ndarray, keep_out: Sequence[shapely.Geometry], max_vertices: int
+) -> HullConstraint:
+    """The hull with every convex keep-out region it meets (an obstacle's footprint over the
+    next predict_horizon, plus r'/2) cut off along the region's tangent at its point nearest the
+    agent: what the agent plans in never reaches into where an obstacle will be. A drifting hull
+    is cut so that it stays clear drifted too (by the region moved back by its drift), and keeps
+    drifting; an agent already inside a region keeps its hull (no side of it to cut to). A cut
+    hull is flagged blocked."""
+    if hull.vertices.shape[0] < 3 or not keep_out or not np.all(np.isfinite(p_xy)):
+        return hull
+    poly = shapely.Polygon(hull.vertices)
+    shift = np.asarray(hull.drift, dtype=float) * hull.drift_for
+    regions = list(keep_out)
+    if np.any(shift):  # the drifted hull clear of g <=> the hull clear of g moved back
+        regions += [shapely.affinity.translate(g, -shift[0], -shift[1]) for g in keep_out]
+    hits = [g for g in regions if poly.intersects(g)]
+    if not hits:
+        return hull
+    ring, agent = hull.vertices, shapely.Point(p_xy)
+    for region in hits:
+        if region.contains(agent):
+            continue
+        q = np.asarray(shapely.get_coordinates(shapely.shortest_line(region, agent))[0])
+        n = np.asarray(p_xy, dtype=float) - q
+        if float(np.linalg.norm(n)) < 1e-12:
+            continue  # on its edge: no side of it to cut to, as inside
+        n /= float(np.linalg.norm(n))
+        cut = _clip_halfplane(ring, -n, -float(n @ q))  # keep n . (x - q) >= 0
+        if cut.shape[0] >= 3 and _area(cut) > 0.0:
+            ring = cut
+    ring = simplify(ring, max_vertices, [np.asarray(p_xy, dtype=float)])
+    A, b = halfspaces(ring)
+    return replace(hull, A=A, b=b, vertices=ring, blocked=True)
+
+
 # --- per-agent manager ------------------------------------------------------------------------
 
 
@@ -541,9 +622,12 @@ class HullManager:
         obstacles_changed_near: bool,
         blocked: Sequence[tuple[float, float]] = (),
         stop: np.ndarray | None = None,
+        motion: WallMotion | None = None,
     ) -> tuple[HullConstraint, str | None]:
         """The current hull and the trigger that rebuilt it this call ("init", "task",
-        "obstacle", "time"), or None if the previous hull still holds. `stop`: see build_hull."""
+        "obstacle", "time"), or None if the previous hull still holds. `stop`: see build_hull.
+        `motion`: how the tube of now moves, for a hull that drifts with the walls
+        (drifting_hull); `tube` is the part that stays admissible, for one that holds still."""
         p = np.asarray(p, dtype=float)
         s_p = tube.project(p[:2])
         trigger: str | None = None
@@ -560,8 +644,25 @@ class HullManager:
         self._retasked = False
         if trigger is not None:
             assert self.goal_station is not None
-            s_goal = tube.s_at_station(self.goal_station)
-            self.hull = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop)
+            self.hull = self._build(t, p, tube, blocked, stop, motion)
             self.builds += 1
         assert self.hull is not None
         return self.hull, trigger
+
+    def _build(
+        self,
+        t: float,
+        p: np.ndarray,
+        tube: Tube,
+        blocked: Sequence[tuple[float, float]],
+        stop: np.ndarray | None,
+        motion: WallMotion | None,
+    ) -> HullConstraint:
+        assert self.goal_station is not None
+        s_goal = tube.s_at_station(self.goal_station)
+        still = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop)
+        if motion is None:
+            return still
+        s_now = motion.now.s_at_station(self.goal_station)
+        drifting = drifting_hull(motion, p, self.task, s_now, self.cfg, t, blocked, stop)
+        return still if drifting is None else drifting
