@@ -175,6 +175,8 @@ class MetricsAccumulator:
     rungs: dict[str, int] = field(default_factory=lambda: {"1": 0, "2": 0, "3": 0})
     last_truth: dict[int, np.ndarray] = field(default_factory=dict)
     last_planned: dict[int, float] = field(default_factory=dict)  # agent -> time of its last plan
+    # agent -> what its newest hull said: (blocked ahead, sub-goal is its slot, sub-goal (3,))
+    last_hull: dict[int, tuple[bool, bool, np.ndarray]] = field(default_factory=dict)
     t_end: float = 0.0  # set by finish
 
     def record_truth(
@@ -232,6 +234,10 @@ class MetricsAccumulator:
         self.apts.setdefault(agent_id, []).append((t0_ns, h, np.asarray(points, dtype=float)))
         if announced:
             self.announced.setdefault(t0_ns, set()).add(agent_id)
+
+    def record_hull(self, i: int, blocked: bool, is_final: bool, subgoal: np.ndarray) -> None:
+        """Agent i's newest hull (in time order): why it holds, if it does, at the end."""
+        self.last_hull[i] = (bool(blocked), bool(is_final), np.asarray(subgoal, dtype=float))
 
     def record_solve(self, total_ms: float, qp_ms: float, rung: int, live_rows: int) -> None:
         if rung == 0:  # a first step's announcement: no QP was solved (PlannerConfig)
@@ -296,14 +302,33 @@ class MetricsAccumulator:
         if x is None:
             return "no state at the end of the run"
         speed = float(np.linalg.norm(x[3:6])) if x.size >= 6 else 0.0
-        others = [y[:3] for j, y in self.last_truth.items() if j != i]
-        nearest = (
-            float(pair_distances(np.array([x[:3], *others]), self.theta_z)[: len(others)].min())
+        others = {j: y[:3] for j, y in self.last_truth.items() if j != i}
+        ids = list(others)
+        dist = (
+            pair_distances(np.array([x[:3], *others.values()]), self.theta_z)[: len(others)]
             if others
-            else float("inf")
+            else np.zeros(0)
         )
+        nearest = float(dist.min()) if dist.size else float("inf")
+        cause = self._hull_cause(i, x)
         if speed >= MOVING_MPS:
-            return f"still flying at {speed:.2f} m/s"
-        if nearest < self.r_safe + BOXED_MARGIN_M:
-            return f"stopped, boxed in (nearest neighbour {nearest:.2f} m)"
-        return f"stopped in the open (nearest neighbour {nearest:.2f} m)"
+            return f"still flying at {speed:.2f} m/s{cause}"
+        boxing = [ids[k] for k in np.flatnonzero(dist < self.r_safe + BOXED_MARGIN_M)]
+        if boxing:
+            who = ", ".join(str(j) for j in sorted(boxing))
+            return f"stopped, boxed in by agents {who} (nearest neighbour {nearest:.2f} m){cause}"
+        return f"stopped in the open (nearest neighbour {nearest:.2f} m){cause}"
+
+    def _hull_cause(self, i: int, x: np.ndarray) -> str:
+        """What the agent's newest hull says it was doing: holding before a blocked stretch,
+        short of its slot, or short of a sub-goal it does not reach ('' without a hull)."""
+        hull = self.last_hull.get(i)
+        if hull is None:
+            return ""
+        blocked, is_final, goal = hull
+        if blocked:
+            return "; holding before a stretch an obstacle blocks"
+        away = float(np.linalg.norm(goal[:2] - x[:2]))
+        if is_final:
+            return f"; {away:.2f} m short of its slot"
+        return f"; its sub-goal {away:.2f} m away, its slot beyond"

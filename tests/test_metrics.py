@@ -53,10 +53,21 @@ def test_holding_agents_are_named_with_the_reason() -> None:
         acc.record_plans(planned, t=0.2 * step)
     m = acc.finish({3: 8.0}, t_end=1.8)
     assert m.holding == [0, 1, 2]
-    assert m.holding_why["0"].startswith("stopped, boxed in")
+    assert m.holding_why["0"].startswith("stopped, boxed in by agents 1 (nearest")
     assert m.holding_why["1"].startswith("no plan in its last 1.4 s")
     assert m.holding_why["2"] == "still flying at 0.30 m/s"
     assert "3" not in m.holding_why
+    # what their newest hulls said: the cause, not only the symptom
+    acc.record_hull(0, blocked=False, is_final=True, subgoal=np.array([0.0, 0.47, 1.0]))
+    acc.record_hull(2, blocked=True, is_final=False, subgoal=np.array([4.5, 0.0, 1.0]))
+    m = acc.finish({3: 8.0}, t_end=1.8)
+    assert m.holding_why["0"].endswith("; 0.47 m short of its slot")
+    assert m.holding_why["2"] == (
+        "still flying at 0.30 m/s; holding before a stretch an obstacle blocks"
+    )
+    acc.record_hull(0, blocked=False, is_final=False, subgoal=np.array([0.59, 0.0, 1.0]))
+    m = acc.finish({3: 8.0}, t_end=1.8)
+    assert m.holding_why["0"].endswith("; its sub-goal 0.59 m away, its slot beyond")
 
 
 def test_announcements_are_neither_solves_nor_plans() -> None:

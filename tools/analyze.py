@@ -23,6 +23,7 @@ from swarm_runtime.messages import (
     ClockTick,
     Diag,
     Event,
+    HullMsg,
     ObstacleMsg,
     Rejections,
     TubeState,
@@ -34,7 +35,7 @@ from tools.simulate import obstacle_distances, truth_clearance
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
 
-ANALYSED = frozenset({"truth", "apt", "diag", "tube_state", "obstacle", "event"})
+ANALYSED = frozenset({"truth", "apt", "diag", "tube_state", "obstacle", "event", "hull"})
 
 
 @dataclass
@@ -59,6 +60,7 @@ class RunAnalyzer:
     tubes: list[TubeState] = field(default_factory=list)
     obstacles: dict[int, dict[int, ObstacleMsg]] = field(default_factory=lambda: defaultdict(dict))
     arrivals: dict[int, float] = field(default_factory=dict)
+    hulls: dict[int, HullMsg] = field(default_factory=dict)  # agent -> its newest hull
     finished: Event | None = None
     latency: dict[str, str | int | float | bool] | None = None  # wall clock: state -> command
     messages: int = 0
@@ -118,6 +120,10 @@ class RunAnalyzer:
             self.apts[msg.agent_id].append((msg.t0_ns, msg.h, apt_points(msg)))
         elif isinstance(msg, Diag):
             self.diags.append(msg)
+        elif isinstance(msg, HullMsg):
+            newest = self.hulls.get(msg.agent_id)
+            if newest is None or (msg.stamp_ns, msg.seq) >= (newest.stamp_ns, newest.seq):
+                self.hulls[msg.agent_id] = msg
         elif isinstance(msg, TubeState):
             self.tubes.append(msg)
         elif isinstance(msg, ObstacleMsg):
@@ -173,6 +179,8 @@ class RunAnalyzer:
                 acc.record_apt(a, t0, h, points, announced=a in announced.get(t0, ()))
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+        for i, h in sorted(self.hulls.items()):
+            acc.record_hull(i, h.blocked, h.is_final, np.asarray(h.subgoal))
         t_end = (
             float(self.finished.detail["t"])
             if self.finished is not None
