@@ -67,9 +67,9 @@ def test_the_look_ahead_never_ignores_a_wall_that_moves() -> None:
 
 
 def test_walls_change_speed_no_faster_than_wall_accel() -> None:
-    """The obstacle pushes, crosses and stops: every centreline point's speed changes by at
-    most wall_accel per second, and never exceeds v_shift."""
-    cfg = ElasticConfig()
+    """With wall_accel set (off by default), the obstacle pushes and stops: every centreline
+    point's speed changes by at most wall_accel per second, and never exceeds v_shift."""
+    cfg = ElasticConfig(wall_accel=1.0)
     stops = Obstacle(0, "circle", (0.35, 0.35), 2.0, path=np.array([[10.0, 3.5], [10.0, 0.3]]),
                      speed=0.45)  # fmt: skip
     el = ElasticTube(Tube.straight((0.0, 0.0), (20.0, 0.0), 1.0, BAND, 0.4), cfg)

@@ -283,16 +283,18 @@ class ElasticTube:
 
     def _move(self, target: np.ndarray, dt: float) -> np.ndarray:
         """Rate-limited move of the offsets towards the target: a push straight there, otherwise
-        the restoring spring; at most v_shift, and the wall's speed changing by at most
-        wall_accel per second, so that an agent at a wall can always follow it."""
+        the restoring spring; at most v_shift, and (with wall_accel set) the wall's speed
+        changing by at most wall_accel per second, so that an agent at a wall can follow it."""
         cfg = self.cfg
         o = self.offset
         pushing = (target * o >= 0.0) & (np.abs(target) > np.abs(o))
         relaxed = target + (o - target) * math.exp(-cfg.restore_rate * dt)
         cap = cfg.v_shift * dt
-        ease = cfg.wall_accel * dt
-        lo = np.maximum((self.velocity - ease) * dt, -cap)
-        hi = np.minimum((self.velocity + ease) * dt, cap)
+        lo, hi = np.full_like(o, -cap), np.full_like(o, cap)
+        if cfg.wall_accel is not None:
+            ease = cfg.wall_accel * dt
+            lo = np.maximum((self.velocity - ease) * dt, -cap)
+            hi = np.minimum((self.velocity + ease) * dt, cap)
         step = np.where(pushing, target - o, relaxed - o)
         step = np.clip(step, lo, np.maximum(lo, hi))
         new = np.clip(o + step, -cfg.max_offset, cfg.max_offset)
@@ -415,7 +417,9 @@ class ElasticTube:
             hit = shapely.intersects(keep, quads)
             if not np.any(hit):
                 continue
-            area = shapely.area(shapely.intersection(keep, quads[hit]))
+            # a quadrangle of a strongly bent tube can twist (its two sides cross): made valid,
+            # it is the same ground, and the intersection is defined
+            area = shapely.area(shapely.intersection(keep, shapely.make_valid(quads[hit])))
             for i in segs[hit][area > _AREA_TOL]:
                 out.append((float(cum[i]), float(cum[i + 1])))
         return out

@@ -30,10 +30,11 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # over this many tube updates ahead (the wall's motion towards its target), so that an agent
     # at a moving wall starts following it a hull and a plan before the wall reaches it.
     wall_lookahead_steps: int = 2
-    # Not in the paper: where the walls move, a hull that moves with them over that look-ahead
-    # (tube_service.hull.drifting_hull), checked against the tube predicted then; false: every
-    # hull holds still, in the part of the tube common to now and the look-ahead.
-    drift: bool = True
+    # Not in the paper, off by default: where the walls move, a hull that moves with them over
+    # that look-ahead (tube_service.hull.drifting_hull), checked against the tube predicted then.
+    # On, generated moving-obstacle scenarios keep agents closer to the tube and away from
+    # obstacles, but paper-dynamic-12 under APT latency leaves the tube (docs/REPRODUCTION.md).
+    drift: bool = False
 
     def __post_init__(self) -> None:
         if self.r_fov <= 0 or self.section_spacing <= 0 or self.subgoal_lookahead <= 0:
@@ -65,10 +66,10 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     max_slope: float = 0.5  # lateral shift per m of tube: keeps the bend wider than R_tube
     predict_horizon: float = 1.0  # s: obstacles are also cleared at their predicted position
     snap_tolerance: float = 1e-3  # m: a relaxing waypoint closer than this to nominal snaps back
-    # Not in the paper: a wall changes its speed by at most this (m/s^2), half the agents' a_max,
-    # so that an agent at a wall that starts, stops or turns can follow it (with v_shift below
-    # v_max); a push this cannot keep up with leaves the stretch blocked, and agents hold.
-    wall_accel: float = 1.0
+    # Not in the paper, off by default (None): a wall changes its speed by at most this
+    # (m/s^2), so that an agent at a wall that starts, stops or turns can follow it; measured
+    # with drifting hulls (docs/REPRODUCTION.md), 1.0 = half the agents' a_max.
+    wall_accel: float | None = None
 
     def __post_init__(self) -> None:
         if self.deform_threshold <= 0 or self.gamma <= 0 or self.zeta <= 0:
@@ -81,8 +82,8 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             raise ValueError("compliance, clearance_margin and predict_horizon must be >= 0")
         if self.max_offset <= 0 or self.max_slope <= 0 or self.snap_tolerance <= 0:
             raise ValueError("max_offset, max_slope and snap_tolerance must be > 0")
-        if not self.wall_accel > 0:
-            raise ValueError("wall_accel must be > 0")
+        if self.wall_accel is not None and not self.wall_accel > 0:
+            raise ValueError("wall_accel must be > 0 (or left out: no bound)")
 
 
 class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import re
+import signal
 import statistics
 import time
 from collections import Counter
@@ -61,6 +62,25 @@ def fly(job: Job) -> dict[str, Any]:
         wall_s=_since(started),
     )
     return row
+
+
+def _map_or_stop(pool: ProcessPoolExecutor, work: list[Job]) -> list[dict[str, Any]]:
+    """pool.map(fly, work); on SIGTERM or Ctrl-C the workers are ended with it, never left
+    flying their scenarios on their own."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        return list(pool.map(fly, work))
+    except KeyboardInterrupt:
+        for worker in multiprocessing.active_children():
+            worker.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise SystemExit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def classes_of(m: Any) -> list[str]:
@@ -167,7 +187,7 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     started = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=a.workers, mp_context=ctx) as pool:
-        rows = list(pool.map(fly, jobs(a.count, a.seed, families, tuple(a.sets))))
+        rows = _map_or_stop(pool, jobs(a.count, a.seed, families, tuple(a.sets)))
     write_failures(rows, Path(a.failures or f"runs/battery-{a.seed}"))
     result = {
         "seed": a.seed,
