@@ -51,8 +51,7 @@ def test_agents_back_out_of_a_stretch_an_obstacle_blocks_behind_them() -> None:
     # that far from the obstacle (before the fix: 0.125 m, flying on as the stretch grew back)
     assert m.min_obstacle_distance_m is not None
     assert m.min_obstacle_distance_m >= 0.5 * m.r_safe_m
-    # the walls reshape around the crossing obstacle and the agents stay in (before the hulls
-    # drifted with the walls and the look-ahead kept its shrink in bends: 15 agent-steps out)
+    # the walls reshape around the crossing obstacle and the agents stay in
     assert m.collisions == 0 and m.tube_violations == 0, m.min_boundary_clearance_m
     if m.arrived < m.agents:  # safety above is asserted; arrival is the open deadlock
         pytest.xfail(
