@@ -379,11 +379,15 @@ class ElasticTube:
         self.ahead_fallbacks += 1
         return self.tube
 
+    def _sweep_times(self, t: float) -> np.ndarray:
+        """The times an obstacle's path over the prediction horizon is sampled at."""
+        return np.linspace(t, t + self.cfg.predict_horizon, _SWEEP_SAMPLES)
+
     def _swept(self, ob: Obstacle, t: float) -> shapely.Geometry:
         """The ground the obstacle covers from t to t + predict_horizon (its footprint at a few
         times along the way, each pair joined by their convex hull)."""
         horizon = self.cfg.predict_horizon
-        times = np.linspace(t, t + horizon, _SWEEP_SAMPLES)
+        times = self._sweep_times(t)
         at = [ob.position_at(float(tk)) for tk in times]
         if horizon <= 0.0 or all(np.array_equal(p, at[0]) for p in at):
             return ob.footprint(t)  # still over the horizon (or yet to start beyond it)
@@ -405,7 +409,7 @@ class ElasticTube:
                 continue
             c = ob.position_at(t)
             d = np.hypot(*(tube.centreline - c).T)
-            times = np.linspace(t, t + self.cfg.predict_horizon, _SWEEP_SAMPLES)
+            times = self._sweep_times(t)
             sweep = max(float(np.linalg.norm(ob.position_at(float(tk)) - c)) for tk in times)
             near = np.flatnonzero(d <= reach_base + ob.bounding_radius() + sweep)
             if near.size == 0:
