@@ -102,6 +102,45 @@ def test_an_agent_that_reaches_its_slot_while_told_to_wait_parks_and_is_released
     assert 0 not in exits.step({0: _at(9.0, 0.05), **ahead})  # told once
 
 
+def _parked(exits: ExitAssigner, holds: dict[int, int], parked: set[int]) -> None:
+    """A state a flight reached: who holds which slot, who has parked."""
+    exits.holds, exits.parked = dict(holds), set(parked)
+    exits._waits = dict.fromkeys(holds)
+
+
+def test_a_parked_agent_moves_up_into_the_hole_beside_it() -> None:
+    """gen-bottleneck-155 (30 agents, 0.7 m neck): agent 16 parked in a near-row slot while a
+    deep-row slot beside it was still free; that slot's holder, boxed in behind it, stopped
+    0.92 m short, and the twelve agents behind waited for the row for good. The parked agent,
+    nearer the hole than its holder, takes it; the holder gets the slot it left."""
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    _parked(exits, {0: 0, 2: 2, 3: 4, 4: 1}, {0, 2, 3})  # slot 1 = (9.5, 0), slot 4 = (9.0, 0)
+    pos = {0: _at(9.5, -0.55), 2: _at(9.5, 0.55), 3: _at(9.0, 0.02), 4: _at(8.6, 0.3)}
+    new = exits.step(pos)
+    assert exits.holds[3] == 1 and 3 in exits.parked
+    assert tuple(new[3].exit_slot[:2]) == (9.5, 0.0) and new[3].wait_s is None
+    assert exits._row[exits.holds[4]] == 1 and new[4].exit_slot[0] == 9.0
+    assert len(set(exits.holds.values())) == len(exits.holds)  # one slot each
+    # The deep row full, nobody moves up again.
+    assert 3 not in exits.step({**pos, 3: _at(9.5, 0.0)})
+
+
+def test_nobody_moves_up_past_a_nearer_holder_or_a_row() -> None:
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    # The deep row's holders are all nearer their slots than parked agent 3 is.
+    _parked(exits, {3: 4, 5: 0, 6: 1, 7: 2}, {3})
+    pos = {3: _at(9.0, 0.0), 5: _at(9.2, -0.5), 6: _at(9.3, 0.0), 7: _at(9.2, 0.5)}
+    assert 3 not in exits.step(pos) and exits.holds[3] == 4
+    # Three rows: an agent parked two rows back does not cross the parked row between.
+    tube = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, (0.5, 1.5), 0.4)
+    slots = [(9.5, 0.0), (9.0, 0.0), (8.5, 0.0)]
+    tasks = {i: AgentTask(0.0, np.array([x, y, 1.0])) for i, (x, y) in enumerate(slots)}
+    exits = ExitAssigner(tube, tasks, claim_distance=2.0, park_distance=0.3)
+    _parked(exits, {1: 1, 2: 2}, {2})  # the deep slot is free, the middle one nearly taken
+    new = exits.step({1: _at(8.65, 0.3), 2: _at(8.5, 0.0)})
+    assert exits.holds[2] == 2 and 2 not in new
+
+
 def test_fixed_exits_never_change_and_hulls_name_the_slot() -> None:
     tasks = _rows()
     for mode, moved in (("fixed", False), ("by_arrival", True)):

@@ -216,3 +216,23 @@ def test_inner_corner_hull_holds_the_way_ahead_and_the_stopping_point() -> None:
     poly = _check_hull(tube, hull, p)
     assert poly.buffer(1e-9).covers(shapely.Point(stop))
     assert poly.area > 1.0  # the chord-parallel cut alone left a sliver of about 0.13 m^2
+
+
+def test_a_hull_round_a_bend_with_a_dented_outer_wall_holds_the_subgoal() -> None:
+    """tests/scenarios/gen-bottleneck-197.toml, agent 8 at the start of the neck's left arc: the
+    outer wall has a 1.6 cm dent where the line meets the arc. A supporting line of the whole
+    outer wall is a chord of the arc and cut the hull down to a sliver 0.63 m short of the
+    sub-goal; the agent stopped at its edge for good (the QP was optimal there)."""
+    from pathlib import Path
+
+    from swarm_runtime.config.scenario import resolve
+    from tube_service.layout import build_layout
+
+    scenario = resolve(Path(__file__).parent / "scenarios" / "gen-bottleneck-197.toml")
+    layout = build_layout(scenario)
+    tube, task = layout.tube, layout.tasks[8]
+    p = np.array([2.11, 6.54, 0.99])
+    hull = build_hull(tube, p, task, 7.14, scenario.tube.hull, 41.8)
+    poly = _check_hull(tube, hull, p, scenario.tube.hull)
+    assert not hull.is_final
+    assert poly.buffer(1e-9).covers(shapely.Point(hull.subgoal[:2]))

@@ -80,11 +80,8 @@ class ExitAssigner:
                 if self._waits.get(a) is not None:
                     self._waits[a] = None
                     changed[a] = self.task(j)
-        movers = [
-            a
-            for a, p in pos.items()
-            if a not in self.parked and self.tube.project(p[:2]) >= self.s_claim
-        ]
+        self._promote(pos, changed)
+        movers = [a for a, p in pos.items() if a not in self.parked and self._claims(p)]
         taken = {self.holds[a] for a in self.parked}
         free = [j for j in range(len(self.slots)) if j not in taken]
         if not movers or not free:
@@ -107,3 +104,41 @@ class ExitAssigner:
                     self.holds[a], self._waits[a] = j, wait
                     changed[a] = self.task(j, wait)
         return changed
+
+    def _promote(self, pos: Mapping[int, np.ndarray], changed: dict[int, AgentTask]) -> None:
+        """Parked agents move up into a free slot of the next deeper row when they are nearer to
+        it than its holder is: a hole is filled from behind, never waited for.
+
+        An agent can park in a row whose deeper row is not full (it reached its slot before the
+        ranking moved it back a row), and then stands beside the way to the slot left free: that
+        slot's holder, boxed in behind it, never arrives, and the rows behind wait for it for
+        good. The parked agent keeps its claim (it moves to the new slot as parked) and its old
+        slot goes back into the pool. Only the next row: rows of parked agents leave no gap to
+        pass. Moves are only ever to a deeper row, so they end.
+        """
+        held = {j: a for a, j in self.holds.items()}
+        for j in map(int, np.argsort(self._row, kind="stable")):
+            holder = held.get(j)
+            if holder in self.parked or (holder in pos and not self._claims(pos[holder])):
+                continue  # a holder out of the claim would keep its old task: no new slot
+            best, best_d = None, np.inf
+            if holder in pos:
+                best_d = float(np.linalg.norm(pos[holder] - self.slots[j]))
+            for a in sorted(self.parked):
+                if a in pos and self._row[self.holds[a]] == self._row[j] + 1:
+                    d = float(np.linalg.norm(pos[a] - self.slots[j]))
+                    if d < best_d:
+                        best, best_d = a, d
+            if best is None:
+                continue
+            del held[self.holds[best]]
+            held[j] = best
+            self.holds[best], self._waits[best] = j, None
+            changed[best] = self.task(j)
+            if holder is not None:
+                del self.holds[holder]
+                self._waits.pop(holder, None)
+
+    def _claims(self, p: np.ndarray) -> bool:
+        """Near enough to the exit rows to be given a slot."""
+        return self.tube.project(p[:2]) >= self.s_claim

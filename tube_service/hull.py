@@ -176,14 +176,15 @@ def _candidate(
     u_anchor: float,
     disk_centre: np.ndarray,
     r_fov: float,
-    prefer: np.ndarray | None = None,
+    prefer: Sequence[np.ndarray] = (),
 ) -> np.ndarray | None:
     """Convex hull vertices (counter-clockwise, open) of the sections at u clipped to the disk,
     cut on the inner side of bends.
 
     Only the sections contiguous with the anchor's one are used, so a tube that leaves and
     re-enters the field of view does not add a far, disconnected piece. `prefer` (the agent's
-    stopping point) picks, among the cuts that keep the agent, one that also keeps it.
+    stopping point, then its sub-goal) picks, among the cuts that keep the agent, one that also
+    keeps them, in that order.
     """
     right, left = tube.chain_section(u)
     r_c, l_c, keep = _clip_to_disk(right, left, disk_centre, r_fov)
@@ -223,7 +224,7 @@ def _best_cut(
     chain: np.ndarray,
     side: float,
     anchor: np.ndarray,
-    prefer: np.ndarray | None,
+    prefer: Sequence[np.ndarray],
 ) -> np.ndarray | None:
     """The ring clipped by the best supporting line of a bridged boundary chain.
 
@@ -232,10 +233,12 @@ def _best_cut(
     cannot follow any plan, and a rebuild at the next position gives a different sliver. Lines
     along each of the chain's edges (pushed to its innermost vertex, so still valid) include the
     two walls meeting at the corner. Among those keeping the agent, prefer one keeping its
-    stopping point, then the largest area.
+    stopping point, then one keeping its sub-goal, then the largest area: the largest sliver
+    round an inner corner can leave the sub-goal beyond its edge, and an agent whose hull holds
+    its position but not its sub-goal stops at the edge for good (the QP is optimal there).
     """
     dirs = [chain[-1] - chain[0], *np.diff(chain, axis=0)]
-    best: tuple[tuple[bool, float], np.ndarray] | None = None
+    best: tuple[tuple[bool | float, ...], np.ndarray] | None = None
     seen: list[float] = []
     for d in dirs:
         length = math.hypot(d[0], d[1])
@@ -251,11 +254,53 @@ def _best_cut(
         clipped = _clip_halfplane(ring, n, c)
         if clipped.shape[0] < 3:
             continue
-        keeps = prefer is None or float(n @ prefer) <= c + 1e-12
-        score = (keeps, _area(clipped))
+        keeps = tuple(float(n @ q) <= c + 1e-12 for q in prefer)
+        score = (*keeps, _area(clipped))
         if best is None or score > best[0]:
             best = (score, clipped)
+    local = _local_cuts(ring, chain, side, anchor)
+    if local is not None:
+        keeps = tuple(_holds(local, q) for q in prefer)
+        score = (*keeps, _area(local))
+        if best is None or score > best[0]:
+            best = (score, local)
     return None if best is None else best[1]
+
+
+def _local_cuts(
+    ring: np.ndarray, chain: np.ndarray, side: float, anchor: np.ndarray, max_cuts: int = 8
+) -> np.ndarray | None:
+    """The ring cut along the wall's own direction at each boundary vertex it still holds,
+    the deepest first, until it holds none; None if a cut would leave the agent out.
+
+    A supporting line of the whole chain is a chord of it: on a wall that bulges outwards with a
+    dent of a centimetre (where the radius changes, or the elastic walls wobble) it cuts away
+    half the region. A line through the dent, along the wall there, cuts away the dent alone.
+    """
+    for _ in range(max_cuts):
+        slack = _slack(ring, chain)
+        k = int(np.argmax(slack))
+        if slack[k] <= 1e-7:
+            return ring
+        d = chain[min(k + 1, len(chain) - 1)] - chain[max(k - 1, 0)]
+        length = math.hypot(d[0], d[1])
+        if length < 1e-12:
+            return None
+        n = side * np.array([-d[1], d[0]]) / length
+        c = float(n @ chain[k])
+        if float(n @ anchor) > c + 1e-12:
+            return None
+        ring = _clip_halfplane(ring, n, c)
+        if ring.shape[0] < 3:
+            return None
+    return ring if float(np.max(_slack(ring, chain))) <= 1e-7 else None
+
+
+def _holds(ring: np.ndarray, q: np.ndarray) -> bool:
+    """Whether the convex ccw ring holds the point q (on its edge counts)."""
+    e = np.roll(ring, -1, axis=0) - ring
+    cross = e[:, 0] * (q[1] - ring[:, 1]) - e[:, 1] * (q[0] - ring[:, 0])
+    return bool(np.all(cross >= -1e-12))
 
 
 def _area(ring: np.ndarray) -> float:
@@ -266,11 +311,16 @@ def _area(ring: np.ndarray) -> float:
 def _bridged(ring: np.ndarray, chain: np.ndarray) -> bool:
     """Some boundary vertex lies strictly inside the hull: the hull bridges over a concave part
     of that boundary (the inner side of a bend) and so leaves the tube."""
+    return bool(np.any(_slack(ring, chain) > 1e-7))
+
+
+def _slack(ring: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """How deep inside the convex ccw ring each chain point lies (negative: outside)."""
     e = np.roll(ring, -1, axis=0) - ring
     length = np.maximum(np.linalg.norm(e, axis=1), 1e-12)  # a repeated vertex: zero normal
     n = np.column_stack([e[:, 1], -e[:, 0]]) / length[:, None]
     slack = np.einsum("ij,ij->i", n, ring)[:, None] - n @ chain.T  # (edges, chain points)
-    return bool(np.any(np.min(slack, axis=0) > 1e-7))
+    return np.min(slack, axis=0)
 
 
 def _support_cut(
@@ -421,10 +471,9 @@ def build_hull(
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
 
     centre = p_xy if np.linalg.norm(p_xy - anchor) < 0.5 * cfg.r_fov else anchor
-    prefer = None if stop is None or not inside else np.asarray(stop, dtype=float)[:2]
-    verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg, prefer)
-    keep = [anchor] if prefer is None else [anchor, prefer]
-    verts = simplify(verts, cfg.max_vertices, [*keep, goal[:2]])
+    stop_xy = [] if stop is None or not inside else [np.asarray(stop, dtype=float)[:2]]
+    verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg, [*stop_xy, goal[:2]])
+    verts = simplify(verts, cfg.max_vertices, [anchor, *stop_xy, goal[:2]])
     A, b = halfspaces(verts)
     return HullConstraint(
         A=A,
@@ -449,7 +498,7 @@ def _fit(
     s_end: float,
     centre: np.ndarray,
     cfg: HullConfig,
-    prefer: np.ndarray | None = None,
+    prefer: Sequence[np.ndarray] = (),
 ) -> np.ndarray:
     """The largest candidate (bisection on the extent) that lies inside the effective tube.
 
