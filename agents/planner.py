@@ -412,7 +412,8 @@ class Planner:
         g, hull_note, dirty = self._tube_bounds(inp.hull, t, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
-        active, rejected, coll_dirty = self._collision_rows(inp.neighbours, t, x0, own, P0, l, band)
+        neighbours = [*inp.neighbours, *self._obstacle_apts(inp.hull)]
+        active, rejected, coll_dirty = self._collision_rows(neighbours, t, x0, own, P0, l, band)
         f = self.F_z @ np.concatenate([x0, g, u_prev])
         if dirty or coll_dirty:
             self.A_hard.data[:] = self.lay.values[self.perm_hard]
@@ -460,9 +461,8 @@ class Planner:
         kept = self._plan_state()
         l = r.l.copy()
         l[self._coll] = self.l0[self._coll]  # the collision rows, as before they were written
-        self._collision_rows(
-            r.inp.neighbours, r.t, r.x0, r.own, r.P0, l, r.band, noncoop_from_now=True
-        )
+        neighbours = [*r.inp.neighbours, *self._obstacle_apts(r.inp.hull)]
+        self._collision_rows(neighbours, r.t, r.x0, r.own, r.P0, l, r.band, noncoop_from_now=True)
         self.A_hard.data[:] = self.lay.values[self.perm_hard]
         self._A_dense.ravel()[self._dense_flat] = self.A_hard.data
         alt = self._solve_ladder(
@@ -683,6 +683,22 @@ class Planner:
             note = note or "hull: invalid sub-goal, holding"
         return A, b, z_lo, z_hi, g, note
 
+    def _obstacle_apts(self, hull: HullConstraint) -> list[APT]:
+        """The hull's moving obstacles as non-cooperative neighbours with negative ids (-1 - id):
+        points at their path's times, a margin that makes the row keep their disc plus r'/2
+        (at least r', the row's own), horizontal normals (_collision_rows: they stand on the
+        ground, taller than the band)."""
+        paths = getattr(hull, "obstacles", ())
+        if not self.cfg.obstacle_rows or not paths:
+            return []
+        out = []
+        for o in paths:
+            c = np.asarray(o.centres, dtype=float).reshape(-1, 2)
+            points = np.column_stack([c, np.zeros(len(c))])
+            margin = max(0.0, float(o.radius) + 0.5 * self.r_safe - self.r_safe)
+            out.append(APT(-1 - int(o.obstacle_id), o.t0 - o.h, o.h, points, False, margin))
+        return out
+
     def _given_up(self, apts: Sequence[APT], t: float) -> np.ndarray:
         """(N, K): what each neighbour's plan gave up of its half of our separation, at our
         step times t + h .. t + Kh; kept on top of our half if shortfall_margin is on."""
@@ -724,8 +740,12 @@ class Planner:
         if not valid or lay.N == 0:
             return (), rejected, False
         pts = evaluate_apts(valid, t + self._kh)  # (N, K+1, 3): at t, t+h, ..., t+Kh
-        in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
         ids = np.array([a.agent_id for a in valid])
+        obstacle = ids < 0
+        if np.any(obstacle):  # at our own altitude, step by step: horizontal separation
+            pts[obstacle, 0, 2] = self._own_now(t, x0)[2]
+            pts[obstacle, 1:, 2] = own[None, :, 2]
+        in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
         margin = np.array([float(a.margin) for a in valid])
         given = self._given_up(valid, t)  # (N, K)
         coop = np.array([bool(a.cooperative) for a in valid])
@@ -771,6 +791,10 @@ class Planner:
             directions[nc] = self._own_now(t, x0)[None, None, :] - others[sel][nc]
             if self._planar(band):
                 directions[..., 2] = 0.0
+        if np.any(obstacle[sel]):
+            # An obstacle stands on the ground and reaches above the band: no passing over it.
+            directions = (own[None] - others[sel]) if directions is None else directions.copy()
+            directions[obstacle[sel], :, 2] = 0.0
         C, rhs = halfspaces(
             own,
             others[sel],
@@ -967,7 +991,7 @@ class Planner:
             gap = (low - r[rows]) / self._coll_scale[: low.size] - self.backoff
         gap = np.clip(np.where(np.isfinite(low), gap, 0.0), 0.0, 0.5 * self.r_safe)
         gap = gap.reshape(ids.size, self.K)
-        return {int(j): g for j, g in zip(ids, gap, strict=True) if g.max() > 0}
+        return {int(j): g for j, g in zip(ids, gap, strict=True) if j >= 0 and g.max() > 0}
 
     @staticmethod
     def _live_rows(bounds: _Bounds | None) -> int:

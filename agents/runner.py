@@ -147,7 +147,8 @@ class AgentRunner:
             diag=Diag(
                 stamp_ns=t_ns, seq=seq, agent_id=self.agent_id, assembly_ms=d.assembly_ms,
                 solve_ms=d.solve_ms, total_ms=d.total_ms, status=d.status[:200],
-                iterations=d.iterations, rung=d.rung, active=list(d.active),
+                iterations=d.iterations, rung=d.rung,
+                active=[a for a in d.active if a[0] >= 0],  # obstacles: negative ids
                 live_rows=d.live_rows, rejected_apts=d.rejected_apts,
                 neighbour_ages_ms={j: a for j, a in ages.items() if j != self.agent_id},
                 gone_neighbours=sorted(j for j in gone if j in neighbours),

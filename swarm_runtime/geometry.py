@@ -13,6 +13,19 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class ObstaclePath:
+    """Where a moving obstacle will be: `centres[k]` (x-y) at run time t0 + k h, k = 0..n-1, and
+    the radius of a disc that holds its footprint. The tube service sends each agent the
+    obstacles near it with its hull; the planner keeps its whole separation from them."""
+
+    obstacle_id: int
+    radius: float
+    t0: float
+    h: float
+    centres: np.ndarray  # (n, 2)
+
+
+@dataclass(frozen=True)
 class HullConstraint:
     """An agent's local convex region of the tube: {p : A p_xy <= b, z_min <= p_z <= z_max}.
 
@@ -41,6 +54,7 @@ class HullConstraint:
     vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2), for display
     drift: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) m/s
     drift_for: float = 0.0  # s after `stamp` over which the region drifts, then holds
+    obstacles: tuple[ObstaclePath, ...] = ()  # the moving obstacles near the agent
 
     def shift_at(self, t: float) -> np.ndarray:
         """(2,) how far the region has drifted at run time t (zero before its stamp)."""

@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 import numpy as np
 
-from swarm_runtime.geometry import HullConstraint
+from swarm_runtime.geometry import HullConstraint, ObstaclePath
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +143,16 @@ class AptMsg(Message, frozen=True):
         _shape(all(len(s) == n for s in self.shortfalls.values()), "shortfalls != points")
 
 
+class ObstacleNear(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """An obstacle's path in a HullMsg (geometry.ObstaclePath): centres at t0 + k h."""
+
+    obstacle_id: Id
+    radius: NonNeg
+    t0_ns: Count
+    h: Annotated[float, msgspec.Meta(gt=0.0, le=_FMAX)]
+    centres: Annotated[list[Vec2], msgspec.Meta(max_length=256)]
+
+
 class HullMsg(Message, frozen=True):
     """Local convex hull {A p_xy <= b, z band} plus sub-goal, as `HullConstraint` on the wire."""
 
@@ -164,6 +174,9 @@ class HullMsg(Message, frozen=True):
     # drift_for s after the stamp; zero from a service that does not say.
     drift: Vec2 = (0.0, 0.0)
     drift_for: NonNeg = 0.0
+    # The moving obstacles near the agent and where they will be; none from a service that
+    # does not say.
+    obstacles: Annotated[list[ObstacleNear], msgspec.Meta(max_length=64)] = []
 
     def __post_init__(self) -> None:
         _shape(len(self.normals) == len(self.offsets), "normals and offsets differ in length")
@@ -433,6 +446,16 @@ def hull_to_msg(
         exit_slot=None if exit_slot is None else vec(exit_slot),  # type: ignore[arg-type]
         drift=vec(np.asarray(h.drift, dtype=float).reshape(2)),  # type: ignore[arg-type]
         drift_for=float(h.drift_for),
+        obstacles=[
+            ObstacleNear(
+                obstacle_id=int(o.obstacle_id),
+                radius=float(o.radius),
+                t0_ns=round(o.t0 * 1e9),
+                h=float(o.h),
+                centres=np.asarray(o.centres, dtype=float).reshape(-1, 2).tolist(),
+            )
+            for o in h.obstacles
+        ],
     )
 
 
@@ -452,6 +475,16 @@ def hull_from_msg(m: HullMsg) -> HullConstraint:
         vertices=np.asarray(m.vertices, dtype=float).reshape(-1, 2),
         drift=np.asarray(m.drift, dtype=float),
         drift_for=m.drift_for,
+        obstacles=tuple(
+            ObstaclePath(
+                o.obstacle_id,
+                o.radius,
+                o.t0_ns * 1e-9,
+                o.h,
+                np.asarray(o.centres, dtype=float).reshape(-1, 2),
+            )
+            for o in m.obstacles
+        ),
     )
 
 

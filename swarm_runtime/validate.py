@@ -39,6 +39,7 @@ from swarm_runtime.messages import (
     HullMsg,
     Message,
     ObstacleMsg,
+    ObstacleNear,
     Rejections,
     TubeState,
 )
@@ -240,6 +241,20 @@ def check_hull(m: HullMsg, ctx: Context) -> str | None:
         _position(m.subgoal, ctx),
         None if m.exit_slot is None else _position(m.exit_slot, ctx),
         *(_plane(v, ctx) for v in m.vertices),
+        *(_near_obstacle(o, m, ctx) for o in m.obstacles),
+    )
+
+
+def _near_obstacle(o: ObstacleNear, m: HullMsg, ctx: Context) -> str | None:
+    """An obstacle path in a hull: the run's obstacle, at the planner's step, from about the
+    hull's time, where the run's obstacles can be."""
+    if o.obstacle_id not in ctx.obstacles:
+        return f"hull: obstacle {o.obstacle_id} is not the run's"
+    if not math.isclose(o.h, ctx.h, rel_tol=1e-9) or abs(o.t0_ns - m.stamp_ns) > ctx.step_ns:
+        return f"hull: obstacle {o.obstacle_id} path at h {o.h!r} from {o.t0_ns} ns"
+    return _first(
+        _length("obstacle radius", o.radius),
+        *(_plane(c, ctx, pad=ctx.obstacle_pad) for c in o.centres),
     )
 
 

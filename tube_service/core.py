@@ -12,14 +12,15 @@ hull.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
 
 from swarm_runtime.config.tube import TubeConfig
-from swarm_runtime.geometry import HullConstraint
+from swarm_runtime.geometry import HullConstraint, ObstaclePath
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
 from tube_service.exits import ExitAssigner
@@ -136,18 +137,53 @@ class TubeServiceCore:
             return None
         return p[:2] + v * (dt + 0.5 * speed / self.cfg.hull.brake_decel)
 
-    def _keep_out(self, t: float, obstacles: Sequence[Obstacle]) -> list[shapely.Geometry]:
-        """Per obstacle reaching into the altitude band: the convex hull of its footprints now
-        and over predict_horizon, grown by r'/2 (hull.clear_of cuts hulls clear of them)."""
+    def _keep_out(self, t: float, obstacles: Sequence[Obstacle]) -> dict[int, shapely.Geometry]:
+        """Per obstacle reaching into the altitude band (by id): the convex hull of its
+        footprints now and over predict_horizon, grown by r'/2 (hull.clear_of cuts hulls clear
+        of them)."""
         horizon = self.cfg.elastic.predict_horizon
         grow = 0.5 * self.elastic.nominal.r_safe
-        out = []
+        out = {}
         for ob in obstacles:
             if ob.height <= self.elastic.nominal.z_min:
                 continue
             prints = [ob.footprint(t + tau) for tau in np.linspace(0.0, horizon, 3)]
-            out.append(shapely.convex_hull(shapely.union_all(prints)).buffer(grow, quad_segs=8))
+            region = shapely.convex_hull(shapely.union_all(prints)).buffer(grow, quad_segs=8)
+            out[ob.obstacle_id] = region
         return out
+
+    def _paths(self, t: float, dt: float, obstacles: Sequence[Obstacle]) -> dict[int, ObstaclePath]:
+        """Where each obstacle will be (by id), at the planner's step, over `obstacle_paths` s
+        from t."""
+        h = self.planning_step or dt
+        horizon = self.cfg.hull.obstacle_paths
+        if horizon <= 0 or not h > 0:
+            return {}
+        times = t + h * np.arange(math.ceil(horizon / h) + 1)
+        return {
+            ob.obstacle_id: ObstaclePath(
+                ob.obstacle_id,
+                ob.bounding_radius(),
+                t,
+                h,
+                np.array([ob.position_at(float(tau)) for tau in times]),
+            )
+            for ob in obstacles
+        }
+
+    @staticmethod
+    def _caught(
+        keep_out: Mapping[int, shapely.Geometry],
+        paths: Mapping[int, ObstaclePath],
+        p_xy: np.ndarray,
+    ) -> tuple[ObstaclePath, ...]:
+        """The paths of the obstacles whose keep-out region holds the agent: a hull cannot be
+        cut clear of a region the agent is in (hull.clear_of), so the planner is told where the
+        obstacle goes and keeps clear of it step by step (planner.obstacle_rows)."""
+        if not paths or not np.all(np.isfinite(p_xy)):
+            return ()
+        agent = shapely.Point(p_xy)
+        return tuple(paths[i] for i, g in keep_out.items() if i in paths and g.intersects(agent))
 
     def _last_xy(self, aid: int, positions: Mapping[int, np.ndarray]) -> np.ndarray:
         p = positions.get(aid)
@@ -189,12 +225,15 @@ class TubeServiceCore:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, res.blocked)
         keep_out, cap = self._keep_out(t, obstacles), self.cfg.hull.max_vertices
-        hulls = {
-            aid: clear_of(m.hull, self._last_xy(aid, agent_positions), keep_out, cap)
-            if keep_out
-            else m.hull
-            for aid, m in self.managers.items()
-            if m.hull is not None
-        }
+        regions = list(keep_out.values())
+        paths = self._paths(t, dt, obstacles) if keep_out else {}
+        hulls = {}
+        for aid, m in self.managers.items():
+            if m.hull is None:
+                continue
+            p_xy = self._last_xy(aid, agent_positions)
+            hull = clear_of(m.hull, p_xy, regions, cap) if regions else m.hull
+            caught = self._caught(keep_out, paths, p_xy)
+            hulls[aid] = replace(hull, obstacles=caught) if caught else hull
         exits = {aid: m.task.exit_slot for aid, m in self.managers.items()}
         return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, exits, triggers)

@@ -236,6 +236,7 @@ def _best_cut(
     stopping point, then one keeping its sub-goal, then the largest area: the largest sliver
     round an inner corner can leave the sub-goal beyond its edge, and an agent whose hull holds
     its position but not its sub-goal stops at the edge for good (the QP is optimal there).
+    Only when no supporting line keeps both are the local cuts (_local_cuts) tried as well.
     """
     dirs = [chain[-1] - chain[0], *np.diff(chain, axis=0)]
     best: tuple[tuple[bool | float, ...], np.ndarray] | None = None
@@ -258,6 +259,8 @@ def _best_cut(
         score = (*keeps, _area(clipped))
         if best is None or score > best[0]:
             best = (score, clipped)
+    if best is not None and all(best[0][: len(prefer)]):
+        return best[1]  # a supporting line keeps everything asked for
     local = _local_cuts(ring, chain, side, anchor)
     if local is not None:
         keeps = tuple(_holds(local, q) for q in prefer)

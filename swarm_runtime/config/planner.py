@@ -104,6 +104,13 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # much more at the same times on its next step (if the APT is fresh), so a pair's plans
     # still add up to r'_min when one of them could not keep its half. False: the paper.
     shortfall_margin: bool = True
+    # The moving obstacles the hull names (HullMsg.obstacles: those whose keep-out region holds
+    # the agent, and where each will be) are non-cooperative neighbours: the agent keeps their
+    # disc plus r'_min / 2 at every step of its plan, with horizontal normals, priced as a stale
+    # neighbour on the slack rung. A hull keeps an agent out of where an obstacle will be only
+    # while the agent is outside that region; one the obstacle runs onto had no constraint from
+    # it at all. False: the paper (obstacles only through the tube).
+    obstacle_rows: bool = True
     # An agent's first step after a (re)start publishes a braking plan (a hover, from rest)
     # instead of solving: it has no neighbour's APT yet, and a plan made without them may close
     # in on a neighbour it has not heard from (docs/REPRODUCTION.md). False: the paper's start,
@@ -175,6 +182,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             state_filter_gain=1.0,
             shortfall_margin=False,
             announce_first_step=False,
+            obstacle_rows=False,
         )
 
     @property

@@ -35,8 +35,15 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # On, generated moving-obstacle scenarios keep agents closer to the tube and away from
     # obstacles, but paper-dynamic-12 under APT latency leaves the tube (docs/REPRODUCTION.md).
     drift: bool = False
+    # Not in the paper: a hull cannot be cut clear of an obstacle's keep-out region (footprint
+    # over elastic.predict_horizon, plus r'/2) that holds the agent; such a hull carries the
+    # obstacle's path over this many seconds (the plan's horizon and more), and the planner
+    # keeps clear of it at every step of the plan (planner.obstacle_rows). 0: none sent.
+    obstacle_paths: float = 4.0
 
     def __post_init__(self) -> None:
+        if self.obstacle_paths < 0 or self.obstacle_paths > 60:
+            raise ValueError("obstacle_paths must be in [0, 60] s")
         if self.r_fov <= 0 or self.section_spacing <= 0 or self.subgoal_lookahead <= 0:
             raise ValueError("r_fov, section_spacing and subgoal_lookahead must be > 0")
         if self.max_vertices < 3:
