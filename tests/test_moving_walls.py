@@ -186,3 +186,23 @@ def test_a_hull_is_cut_clear_of_where_an_obstacle_will_be() -> None:
     assert np.all(cut.A @ cut.vertices.T <= cut.b[:, None] + 1e-9)
     far = shapely.Point(10.0, 10.0).buffer(0.5)  # nowhere near: the hull is untouched
     assert clear_of(hull, agent, [far], max_vertices=8) is hull
+
+
+def test_a_twisted_quadrangle_does_not_crash_the_blocked_stretch() -> None:
+    """tests/scenarios/gen-crossing-122.toml with the wall-acceleration bound: the tube deforms
+    until one of its quadrangles twists (self-intersects), and GEOS raised a TopologyException
+    inside the blocked-stretch test, which ended the flight (the battery's one crash)."""
+    from pathlib import Path
+
+    from swarm_runtime.config.scenario import resolve
+    from swarm_runtime.world import obstacles_from_scenario
+    from tube_service.layout import build_layout
+
+    path = Path(__file__).parent / "scenarios" / "gen-crossing-122.toml"
+    s = resolve(path, ["tube.elastic.wall_accel=1.0"])
+    el = ElasticTube(build_layout(s).tube, s.tube.elastic)
+    obstacles = obstacles_from_scenario(s)
+    h = s.planner.h
+    for k in range(round(s.run.duration / h)):
+        el.step(k * h, h, obstacles)
+    assert el.tube.polygon(True).is_valid
