@@ -1,11 +1,13 @@
 """The generated battery: `python -m tools.bench battery [--json] [--count 200] [--seed S]
-[--families curved,...] [--workers 2] [--failures DIR]`
+[--families curved,...] [--workers 2] [--failures DIR] [--launch N]`
 
 Flies `count` generated scenarios (tools.generate; the families in turn) in one process each
 under the sim clock, and prints the pass rate, the failures by class (agent collision, obstacle
 collision, tube violation, planned separation, not arrived with its cause), the worst figures
 over all runs, and the failing scenarios, which it writes as TOML files to `--failures` (default
-runs/battery-S/) so that each can be flown again with `swarm simulate FILE`.
+runs/battery-S/) so that each can be flown again with `swarm simulate FILE`. `--launch N` flies
+the first N again with `swarm launch --clock sim`, one process per agent, and says where the
+verdicts differ.
 
 Scenario k of battery seed S is family k mod F at generator seed S * 1,000,000 + k: batteries of
 different seeds share no scenario, and the same battery is the same scenarios on every machine.
@@ -62,6 +64,44 @@ def fly(job: Job) -> dict[str, Any]:
         wall_s=_since(started),
     )
     return row
+
+
+def launched_verdict(family: str, seed: int, sets: tuple[str, ...], folder: Path) -> list[str]:
+    """The failure classes of the same generated scenario flown by `swarm launch --clock sim`
+    (every agent, the tube service and the world their own processes), for comparison with the
+    one-process flight's."""
+    import json
+    import subprocess
+    import sys
+
+    import msgspec
+
+    from swarm_runtime.metrics import Metrics
+    from tools.generate import generate_toml
+
+    path = folder / f"gen-{family}-{seed}.toml"
+    path.write_text(generate_toml(family, seed))
+    args = [sys.executable, "-m", "tools.cli", "launch", str(path), "--clock", "sim"]
+    args += ["--json", "--no-record", *(f"--set={x}" for x in sets)]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=1800, check=False)
+    try:
+        summary = json.loads(done.stdout)
+    except ValueError:
+        return [f"error: launch exit {done.returncode}: {done.stderr.strip()[-200:]}"]
+    fields = set(Metrics.__struct_fields__)
+    return classes_of(msgspec.convert({k: v for k, v in summary.items() if k in fields}, Metrics))
+
+
+def compare_launches(rows: list[dict[str, Any]], n: int, folder: Path) -> dict[str, Any]:
+    """Fly the first n scenarios again under `swarm launch --clock sim`: the same verdict?"""
+    folder.mkdir(parents=True, exist_ok=True)
+    differ = []
+    picked = [r for r in rows if "agents" in r][:n]
+    for r in picked:
+        got = launched_verdict(r["family"], r["seed"], tuple(r.get("sets", ())), folder)
+        if got != r["classes"]:
+            differ.append({"name": r.get("name"), "simulate": r["classes"], "launch": got})
+    return {"flown": len(picked), "same_verdict": len(picked) - len(differ), "differ": differ}
 
 
 def _map_or_stop(pool: ProcessPoolExecutor, work: list[Job]) -> list[dict[str, Any]]:
@@ -174,6 +214,10 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--failures", default=None, help="folder for failing scenarios")
     p.add_argument(
+        "--launch", type=int, default=0, metavar="N", help="also fly the first N scenarios with "
+        "`swarm launch --clock sim` (one process per agent) and compare the verdicts",
+    )  # fmt: skip
+    p.add_argument(
         "--set", dest="sets", action="append", default=[], help="override a field of every "
         "scenario (repeatable), e.g. --set tube.hull.drift=false",
     )  # fmt: skip
@@ -188,12 +232,17 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=a.workers, mp_context=ctx) as pool:
         rows = _map_or_stop(pool, jobs(a.count, a.seed, families, tuple(a.sets)))
-    write_failures(rows, Path(a.failures or f"runs/battery-{a.seed}"))
+    folder = Path(a.failures or f"runs/battery-{a.seed}")
+    write_failures(rows, folder)
     result = {
         "seed": a.seed,
         "families": families,
         **summarise(rows, time.perf_counter() - started),
     }
+    if a.launch > 0:
+        for r in rows:
+            r["sets"] = tuple(a.sets)
+        result["launch_comparison"] = compare_launches(rows, a.launch, folder / "launched")
     if not as_json:
         _print(result)
     return result
@@ -225,3 +274,10 @@ def _print(result: dict[str, Any]) -> None:
     for f in result["failing"]:
         console.print(f"  {escape(f['name'] or f['family'])}: {escape(', '.join(f['classes']))}"
                       f"  {escape(str(f.get('file')))}")  # fmt: skip
+    if "launch_comparison" in result:
+        c = result["launch_comparison"]
+        console.print(f"swarm launch --clock sim: the same verdict on {c['same_verdict']} of "
+                      f"{c['flown']}")  # fmt: skip
+        for d in c["differ"]:
+            console.print(f"  {escape(str(d['name']))}: simulate {escape(str(d['simulate']))}, "
+                          f"launch {escape(str(d['launch']))}")  # fmt: skip
