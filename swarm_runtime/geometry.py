@@ -50,6 +50,7 @@ class HullConstraint:
     outside: bool = False
     blocked: bool = False
     is_final: bool = False  # the sub-goal is the agent's exit slot
+    waiting: bool = False  # held short of its exit row until the rows beyond have parked
     stamp: float = 0.0  # run time (s) at which the hull was built
     vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2), for display
     drift: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) m/s

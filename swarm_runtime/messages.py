@@ -166,6 +166,7 @@ class HullMsg(Message, frozen=True):
     outside: bool = False
     blocked: bool = False
     is_final: bool = False
+    waiting: bool = False  # held short of its exit row until the rows beyond have parked
     vertices: Vec2List = []
     # The agent's exit slot as the tube service assigns it (tube_service.exits): the world
     # detects arrival there. None from a service that does not say.
@@ -442,6 +443,7 @@ def hull_to_msg(
         outside=bool(h.outside),
         blocked=bool(h.blocked),
         is_final=bool(h.is_final),
+        waiting=bool(h.waiting),
         vertices=np.asarray(h.vertices, dtype=float).reshape(-1, 2).tolist(),
         exit_slot=None if exit_slot is None else vec(exit_slot),  # type: ignore[arg-type]
         drift=vec(np.asarray(h.drift, dtype=float).reshape(2)),  # type: ignore[arg-type]
@@ -471,6 +473,7 @@ def hull_from_msg(m: HullMsg) -> HullConstraint:
         outside=m.outside,
         blocked=m.blocked,
         is_final=m.is_final,
+        waiting=m.waiting,
         stamp=m.stamp_ns * 1e-9,
         vertices=np.asarray(m.vertices, dtype=float).reshape(-1, 2),
         drift=np.asarray(m.drift, dtype=float),

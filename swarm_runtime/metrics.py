@@ -176,7 +176,7 @@ class MetricsAccumulator:
     last_truth: dict[int, np.ndarray] = field(default_factory=dict)
     last_planned: dict[int, float] = field(default_factory=dict)  # agent -> time of its last plan
     # agent -> what its newest hull said: (blocked ahead, sub-goal is its slot, sub-goal (3,))
-    last_hull: dict[int, tuple[bool, bool, np.ndarray]] = field(default_factory=dict)
+    last_hull: dict[int, tuple[bool, bool, np.ndarray, bool]] = field(default_factory=dict)
     t_end: float = 0.0  # set by finish
 
     def record_truth(
@@ -235,9 +235,12 @@ class MetricsAccumulator:
         if announced:
             self.announced.setdefault(t0_ns, set()).add(agent_id)
 
-    def record_hull(self, i: int, blocked: bool, is_final: bool, subgoal: np.ndarray) -> None:
+    def record_hull(
+        self, i: int, blocked: bool, is_final: bool, subgoal: np.ndarray, waiting: bool = False
+    ) -> None:
         """Agent i's newest hull (in time order): why it holds, if it does, at the end."""
-        self.last_hull[i] = (bool(blocked), bool(is_final), np.asarray(subgoal, dtype=float))
+        goal = np.asarray(subgoal, dtype=float)
+        self.last_hull[i] = (bool(blocked), bool(is_final), goal, bool(waiting))
 
     def record_solve(self, total_ms: float, qp_ms: float, rung: int, live_rows: int) -> None:
         if rung == 0:  # a first step's announcement: no QP was solved (PlannerConfig)
@@ -321,13 +324,16 @@ class MetricsAccumulator:
 
     def _hull_cause(self, i: int, x: np.ndarray) -> str:
         """What the agent's newest hull says it was doing: holding before a blocked stretch,
-        short of its slot, or short of a sub-goal it does not reach ('' without a hull)."""
+        short of its slot, waiting for the rows beyond its exit row, or short of a sub-goal it
+        does not reach ('' without a hull)."""
         hull = self.last_hull.get(i)
         if hull is None:
             return ""
-        blocked, is_final, goal = hull
+        blocked, is_final, goal, waiting = hull
         if blocked:
             return "; holding before a stretch an obstacle blocks"
+        if waiting:
+            return "; waiting short of its exit row for the rows beyond"
         away = float(np.linalg.norm(goal[:2] - x[:2]))
         if is_final:
             return f"; {away:.2f} m short of its slot"

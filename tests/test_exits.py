@@ -186,6 +186,8 @@ def test_a_waiting_agent_holds_short_of_its_row() -> None:
     for k in range(60):
         hull, _ = mgr.update(0.2 * k, _at(min(0.2 * k, 8.5), 0.0), TUBE, False)
         assert TUBE.project(hull.subgoal[:2]) <= 8.5 + 1e-9 and not hull.is_final
+        assert hull.waiting == (TUBE.project(hull.subgoal[:2]) >= 8.5 - 1e-9)  # the hull says so
+    assert hull.waiting
     mgr.retask(AgentTask(0.0, slot))  # released
     hull, trigger = mgr.update(12.0, _at(8.5, 0.0), TUBE, False)
     assert trigger == "task" and hull.is_final and np.array_equal(hull.subgoal, slot)

@@ -68,6 +68,9 @@ def test_holding_agents_are_named_with_the_reason() -> None:
     acc.record_hull(0, blocked=False, is_final=False, subgoal=np.array([0.59, 0.0, 1.0]))
     m = acc.finish({3: 8.0}, t_end=1.8)
     assert m.holding_why["0"].endswith("; its sub-goal 0.59 m away, its slot beyond")
+    acc.record_hull(0, False, False, np.array([0.59, 0.0, 1.0]), waiting=True)
+    m = acc.finish({3: 8.0}, t_end=1.8)
+    assert m.holding_why["0"].endswith("; waiting short of its exit row for the rows beyond")
 
 
 def test_announcements_are_neither_solves_nor_plans() -> None:

@@ -180,7 +180,7 @@ class RunAnalyzer:
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
         for i, h in sorted(self.hulls.items()):
-            acc.record_hull(i, h.blocked, h.is_final, np.asarray(h.subgoal))
+            acc.record_hull(i, h.blocked, h.is_final, np.asarray(h.subgoal), h.waiting)
         t_end = (
             float(self.finished.detail["t"])
             if self.finished is not None

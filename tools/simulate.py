@@ -161,7 +161,9 @@ class SwarmSimulation:
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
             self._send(keys.hull(i), hull, [agent_process(i), "world"], "tube")
-            self.metrics.record_hull(i, hull.blocked, hull.is_final, np.asarray(hull.subgoal))
+            self.metrics.record_hull(
+                i, hull.blocked, hull.is_final, np.asarray(hull.subgoal), hull.waiting
+            )
         gone = self.gone_at(t_ns)
         outputs = {
             i: out

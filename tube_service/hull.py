@@ -488,6 +488,8 @@ def build_hull(
         outside=not inside,
         blocked=is_blocked,
         is_final=is_final,
+        # held short of its exit row, the rows beyond not yet parked (tube_service.exits)
+        waiting=task.wait_s is not None and s_goal >= min(task.wait_s, s_exit) - 1e-9,
         stamp=float(t),
         vertices=verts,
     )
