@@ -236,3 +236,29 @@ def test_a_hull_round_a_bend_with_a_dented_outer_wall_holds_the_subgoal() -> Non
     poly = _check_hull(tube, hull, p, scenario.tube.hull)
     assert not hull.is_final
     assert poly.buffer(1e-9).covers(shapely.Point(hull.subgoal[:2]))
+
+
+def test_an_agent_stalled_at_its_hulls_edge_gets_a_sub_goal_it_can_reach() -> None:
+    """Before an inner corner the sub-goal 2 m ahead is round the corner, outside the hull; an
+    agent that stays where it is for STALL_TIME (the QP optimal at the hull's edge nearest the
+    sub-goal) gets one pulled back along the tube until its hull holds it."""
+    from tube_service.hull import STALL_TIME
+
+    tube = Tube.polyline(
+        np.array([[0.0, 0.65], [3.15, 0.65], [3.15, 3.15], [0.2, 3.15]]), 0.65, (0.9, 1.2), 0.4
+    )
+    p = np.array([2.8, 1.9, 1.05])
+    mgr = HullManager(0, AgentTask(-0.3, np.array([0.45, 3.15, 1.05])), CFG)
+    hull, trig = mgr.update(0.0, p, tube, False)
+    assert trig == "init" and not hull.contains(hull.subgoal[:2])
+    at = p + np.array([0.02, 0.0, 0.0])  # it stays (within STALL_DISTANCE)
+    t, triggers = 0.0, {}
+    while t < STALL_TIME + CFG.t_max and "stalled" not in triggers.values():
+        t = round(t + 0.2, 6)
+        hull, triggers[t] = mgr.update(t, at, tube, False)
+    stalled_at = [k for k, v in triggers.items() if v == "stalled"]
+    assert stalled_at and stalled_at[0] >= STALL_TIME - 1e-9  # not before it stayed that long
+    assert "time" in triggers.values()  # ordinary rebuilds before it
+    assert hull.contains(hull.subgoal[:2])
+    assert tube.project(hull.subgoal[:2]) > tube.project(at[:2])  # still ahead of it
+    _check_hull(tube, hull, at)

@@ -48,6 +48,16 @@ class AgentTask:
         object.__setattr__(self, "exit_slot", slot)
 
 
+# A boundary chain that the hull bridges by at most this is dented, not bent (the inner wall
+# of a bend bridges by tenths of a metre): only there may local cuts replace a supporting line.
+DENT_DEPTH = 0.05
+
+# An agent that stayed within STALL_DISTANCE of one place for STALL_TIME with its sub-goal
+# outside its hull is stalled (HullManager._stalled). Long enough that an agent held up for a
+# while by its neighbours is left alone: pulling its sub-goal back then changed fault flights.
+STALL_DISTANCE = 0.05
+STALL_TIME = 3.0
+
 # --- sub-goal ---------------------------------------------------------------------------------
 
 
@@ -236,7 +246,8 @@ def _best_cut(
     stopping point, then one keeping its sub-goal, then the largest area: the largest sliver
     round an inner corner can leave the sub-goal beyond its edge, and an agent whose hull holds
     its position but not its sub-goal stops at the edge for good (the QP is optimal there).
-    Only when no supporting line keeps both are the local cuts (_local_cuts) tried as well.
+    Only when no supporting line keeps both, and the wall bridges by no more than DENT_DEPTH
+    (a dent, not the inner wall of a bend), are the local cuts (_local_cuts) tried as well.
     """
     dirs = [chain[-1] - chain[0], *np.diff(chain, axis=0)]
     best: tuple[tuple[bool | float, ...], np.ndarray] | None = None
@@ -261,6 +272,8 @@ def _best_cut(
             best = (score, clipped)
     if best is not None and all(best[0][: len(prefer)]):
         return best[1]  # a supporting line keeps everything asked for
+    if float(np.max(_slack(ring, chain))) > DENT_DEPTH:
+        return None if best is None else best[1]  # a bend, not a dent
     local = _local_cuts(ring, chain, side, anchor)
     if local is not None:
         keeps = tuple(_holds(local, q) for q in prefer)
@@ -439,6 +452,7 @@ def build_hull(
     t: float,
     blocked: Sequence[tuple[float, float]] = (),
     stop: np.ndarray | None = None,
+    pull_back: bool = False,
 ) -> HullConstraint:
     """The agent's local convex region of the effective tube and its sub-goal.
 
@@ -452,6 +466,8 @@ def build_hull(
     blocks is behind it; braking there holds it in the obstacle's way). `stop` (x-y of where
     the agent would come to rest braking now) is kept in the hull where a choice allows it: a
     hull that holds the position but not the braking path leaves the planner no feasible plan.
+    `pull_back` (an agent stalled at its hull's edge, HullManager): a sub-goal the hull does not
+    hold is moved back along the tube towards the agent until it does.
     """
     p = np.asarray(p, dtype=float)
     p_xy = p[:2]
@@ -478,6 +494,12 @@ def build_hull(
     verts = _fit(tube, anchor, u_a, s_a, s_end, centre, cfg, [*stop_xy, goal[:2]])
     verts = simplify(verts, cfg.max_vertices, [anchor, *stop_xy, goal[:2]])
     A, b = halfspaces(verts)
+    if pull_back and not is_final and np.any(A @ goal[:2] > b + 1e-9):
+        for s in np.linspace(s_goal, s_a, 9)[1:]:
+            g = subgoal_point(tube, float(s), task, cfg)
+            if np.all(A @ g[:2] <= b + 1e-9):
+                goal = g
+                break
     return HullConstraint(
         A=A,
         b=b,
@@ -646,6 +668,7 @@ class HullManager:
         self.goal_station: float | None = None
         self.builds = 0
         self._retasked = False
+        self._still: tuple[float, np.ndarray] | None = None  # since when, and where, it is still
 
     def retask(self, task: AgentTask) -> None:
         """A new exit slot (tube_service.exits): the next update rebuilds the hull for it."""
@@ -679,11 +702,14 @@ class HullManager:
         motion: WallMotion | None = None,
     ) -> tuple[HullConstraint, str | None]:
         """The current hull and the trigger that rebuilt it this call ("init", "task",
-        "obstacle", "time"), or None if the previous hull still holds. `stop`: see build_hull.
+        "obstacle", "time", "stalled"), or None if the previous hull still holds. `stop`: see
+        build_hull.
         `motion`: how the tube of now moves, for a hull that drifts with the walls
         (drifting_hull); `tube` is the part that stays admissible, for one that holds still."""
         p = np.asarray(p, dtype=float)
         s_p = tube.project(p[:2])
+        if self._still is None or np.linalg.norm(p[:2] - self._still[1][:2]) >= STALL_DISTANCE:
+            self._still = (t, p.copy())
         trigger: str | None = None
         if self.hull is None or self.goal_station is None:
             self._advance(tube, s_p)
@@ -694,14 +720,24 @@ class HullManager:
         elif obstacles_changed_near:
             trigger = "obstacle"
         elif t - self.hull.stamp >= self.cfg.t_max - 1e-9:
-            trigger = "time"
+            trigger = "stalled" if self._stalled(t) else "time"
         self._retasked = False
         if trigger is not None:
             assert self.goal_station is not None
-            self.hull = self._build(t, p, tube, blocked, stop, motion)
+            pull_back = trigger == "stalled"
+            self.hull = self._build(t, p, tube, blocked, stop, motion, pull_back)
             self.builds += 1
         assert self.hull is not None
         return self.hull, trigger
+
+    def _stalled(self, t: float) -> bool:
+        """Still for STALL_TIME with a sub-goal outside the hull: the QP is optimal where the
+        agent is, at the hull's edge nearest the sub-goal, and a rebuild from the same place
+        gives the same hull, for good."""
+        hull, still = self.hull, self._still
+        if hull is None or still is None or hull.is_final or hull.blocked or hull.waiting:
+            return False
+        return t - still[0] >= STALL_TIME - 1e-9 and not hull.contains(hull.subgoal[:2], 1e-9)
 
     def _build(
         self,
@@ -711,10 +747,11 @@ class HullManager:
         blocked: Sequence[tuple[float, float]],
         stop: np.ndarray | None,
         motion: WallMotion | None,
+        pull_back: bool = False,
     ) -> HullConstraint:
         assert self.goal_station is not None
         s_goal = tube.s_at_station(self.goal_station)
-        still = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop)
+        still = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop, pull_back)
         if motion is None:
             return still
         s_now = motion.now.s_at_station(self.goal_station)
