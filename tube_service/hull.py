@@ -54,7 +54,7 @@ DENT_DEPTH = 0.05
 
 # An agent that stayed within STALL_DISTANCE of one place for STALL_TIME with its sub-goal
 # outside its hull is stalled (HullManager._stalled). Long enough that an agent held up for a
-# while by its neighbours is left alone: pulling its sub-goal back then changed fault flights.
+# moment by its neighbours keeps its sub-goal.
 STALL_DISTANCE = 0.05
 STALL_TIME = 3.0
 
