@@ -303,6 +303,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
     t0 = time.monotonic()
     step = 0
     latency = LatencyMeter()
+    held = HullWait()
     landed: dict[str, tuple[int, float]] = {}  # cmd key -> (seq, run time it arrived)
     arrivals: dict[str, tuple[int, float]] = {}  # this step's: cmd key -> (seq, monotonic)
 
@@ -318,7 +319,11 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
         shell.publish(snap, t_ns)
         published_at = time.monotonic()
         if snap.t >= s.run.duration - 1e-9 or len(snap.arrived) == s.swarm.agents:
-            late = {"late_commands": sum(world.late_commands.values())}
+            late = {
+                "late_commands": sum(world.late_commands.values()),
+                "clock_held_s": round(held.waited_s, 3),
+                "hull_lag_max_ms": round(held.lag_max_s * 1e3, 1),
+            }
             if world.late_by:
                 late["late_p99_ms"] = float(np.percentile(world.late_by, 99) * 1e3)
             node.event(t_ns, "latency", **latency.summary(), **late)
@@ -330,7 +335,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
             take(node.pump(timeout=max(0.0, next_at - time.monotonic())))
             if time.monotonic() >= next_at:
                 break
-        _wait_for_hulls(node, alive, snap.t, s.planner.h, s.swarm.agents, take)
+        _wait_for_hulls(node, alive, snap.t, s.planner.h, s.swarm.agents, take, held)
         # The step's run time [t, t + dt] passed between publishing t and now: a command landed
         # at its share of it (a world behind the wall clock stretches its steps, not its time).
         span = max(time.monotonic() - published_at, 1e-9)
@@ -347,6 +352,15 @@ HULL_LAG_STEPS = 1.0  # the world's clock runs at most this many planning steps 
 HULL_WAIT_MAX_S = 2.0  # and waits for them at most this long (wall) per step
 
 
+@dataclass
+class HullWait:
+    """How long the clock was held for the hulls (wall s), and how far behind the clock the
+    newest hulls were once it moved on (run s): reported with the run's latency."""
+
+    waited_s: float = 0.0
+    lag_max_s: float = 0.0
+
+
 def _wait_for_hulls(
     node: Node,
     alive: LivelinessWatch,
@@ -354,13 +368,15 @@ def _wait_for_hulls(
     h: float,
     agents: int,
     take: Callable[[list[tuple[str, Message]]], None],
+    held: HullWait | None = None,
 ) -> None:
     """Hold the clock while the tube service's newest hulls are more than HULL_LAG_STEPS behind
     it (a service short of CPU): the obstacles, and the walls they push, move no further than
     the hulls have followed, and the whole run slows down instead. Not for a tube service that
     is gone (liveliness), and at most HULL_WAIT_MAX_S per step."""
     keys = node.keys
-    deadline = time.monotonic() + HULL_WAIT_MAX_S
+    start = time.monotonic()
+    deadline = start + HULL_WAIT_MAX_S
 
     def hull_time() -> float:
         hulls = (node.inbox.latest(keys.hull(i), now=math.inf) for i in range(agents))
@@ -371,6 +387,9 @@ def _wait_for_hulls(
         if keys.alive("tube") not in alive.alive or hull_time() < 0:
             return
         take(node.pump(timeout=0.005))  # what arrives meanwhile is not lost on the caller
+    if held is not None and hull_time() >= 0:
+        held.waited_s += time.monotonic() - start
+        held.lag_max_s = max(held.lag_max_s, t - hull_time())
 
 
 @dataclass

@@ -10,6 +10,8 @@ from typing import Any
 
 import pytest
 
+from swarm_runtime.config.scenario import resolve
+from swarm_runtime.world_node import HULL_LAG_STEPS
 from tests.launching import busy_processes, launched
 
 # Quiet arrival under the wall clock on the 2-core machines of the class, at most (docs/
@@ -45,7 +47,8 @@ def _safe_and_arrived(s: dict[str, Any], agents: int, tube_slack: float = 0.0) -
 def test_the_whole_swarm_on_one_core_slows_down_and_stays_in_the_tube(tmp_path: Path) -> None:
     """Every process of the run on core 0: the state-to-command path takes about four times
     as long as on two quiet cores; the agents plan that far ahead, the run's clock slows to
-    what the tube service keeps up with, and every agent arrives.
+    what the tube service keeps up with (never a planning step ahead of the hulls), and every
+    agent arrives.
 
     Not yet the target: on this core the agents squeezed at the bottleneck still end up a few
     centimetres outside the tube now and then (up to 3.4 cm in the runs measured, beside walls
@@ -55,7 +58,11 @@ def test_the_whole_swarm_on_one_core_slows_down_and_stays_in_the_tube(tmp_path: 
     _safe_and_arrived(s, 12, tube_slack=0.06)
     assert s["state_to_cmd"]["p50_ms"] > 40.0, s["state_to_cmd"]  # it was loaded
     assert s["budget"]["max_lead_ms"] >= 50.0, s["budget"]  # and the agents led for it
-    assert s["realtime_factor"] < 0.9, s  # and the run slowed down
+    # The run's clock never ran more than a planning step ahead of the hulls: it waited for
+    # them instead (how long depends on the machine: 0.86-0.92 of real time on AMD EPYC).
+    lag_limit_ms = 1e3 * HULL_LAG_STEPS * resolve("paper-dynamic-12").planner.h + 1.0
+    assert s["state_to_cmd"]["hull_lag_max_ms"] <= lag_limit_ms, s["state_to_cmd"]
+    assert s["realtime_factor"] < 1.0, s
 
 
 def test_two_busy_processes_beside_the_swarm_change_nothing_that_matters(tmp_path: Path) -> None:

@@ -149,6 +149,8 @@ def real_time_line(analyzer: RunAnalyzer) -> str:
     )
     if "late_p99_ms" in lat:
         line += f" (p99 {float(lat['late_p99_ms']):.0f} ms late)"
+    if float(lat.get("clock_held_s", 0.0)) > 0.0:
+        line += f"; clock held {float(lat['clock_held_s']):.1f} s for the hulls"
     if budget is not None:
         line += f"; lead up to {budget['max_lead_ms']:.0f} ms"
         if budget["min_speed_share"] < 1.0:
