@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
+from swarm_runtime.ports import free_udp_port
 from swarm_runtime.priority import range_problem, set_normal, set_realtime
 from swarm_runtime.security import (
     TlsFiles,
@@ -48,13 +48,6 @@ VEHICLE_MODES = ("world", "mavlink-sim", "mavlink")
 # The PX4 multi-vehicle SITL convention (agents.vehicles.mavlink_bridge.DEFAULT_URL_TEMPLATE):
 # agent i talks to the vehicle listening on UDP 14540 + i.
 DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:{port}"
-
-
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A loopback UDP port the kernel just handed out (free a moment ago) for one vehicle."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,8 @@ from agents.vehicles.mavlink_bridge import (
     vehicle_system_id,
     vehicle_url,
 )
-from tools.mavlink_vehicle import free_udp_port, spawn_vehicle
+from swarm_runtime.ports import free_udp_port
+from tools.mavlink_vehicle import spawn_vehicle
 
 # Timeouts measured on the wall clock (bounded loosely enough for a busy machine): one worker.
 pytestmark = [pytest.mark.xdist_group("timed")]

@@ -37,9 +37,9 @@ from agents.vehicles.run_clock import RunClock
 from swarm_runtime.bus import Bus, BusConfig
 from swarm_runtime.config.scenario import resolve, to_toml
 from swarm_runtime.messages import AgentState, AptMsg, Diag, Event, decode
+from swarm_runtime.ports import free_udp_port
 from swarm_runtime.world_node import ExternalVehicles
 from tools.logs import open_log
-from tools.mavlink_vehicle import free_udp_port
 from tools.mavlink_vehicle.vehicle import px4_custom_mode
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]  # wall-clock flights

@@ -20,7 +20,8 @@ from agents.vehicles.frames import (
     type_mask,
 )
 from agents.vehicles.mavlink_bridge import mavlink2, open_mavlink2
-from tools.mavlink_vehicle import free_udp_port, spawn_vehicle
+from swarm_runtime.ports import free_udp_port
+from tools.mavlink_vehicle import spawn_vehicle
 from tools.mavlink_vehicle.protocol import MavlinkVehicle
 from tools.mavlink_vehicle.vehicle import (
     Autopilot,
