@@ -65,7 +65,7 @@ class _KeyTrack:
 
 
 @dataclass(frozen=True)
-class LinkStats:
+class KeyStats:
     """Loss and latency of one key (one sender -> the recorder)."""
 
     key: str
@@ -86,7 +86,7 @@ class LogAnalysis:
     clock: str
     latency_kind: str  # what the latency figures mean under this clock
     offset_ns: int | None  # the estimated log_time - run time offset (wall clock)
-    links: list[LinkStats]
+    links: list[KeyStats]
     kinds: dict[str, dict[str, float | int | None]]  # per key kind: totals and latency
     apt_loss: dict[int, dict[str, int]]  # per sending agent: recorded, expected, missing
     truncated: bool
@@ -107,8 +107,8 @@ class LogAnalysis:
         return out
 
 
-def _as_dict(s: LinkStats) -> dict[str, Any]:
-    return {name: getattr(s, name) for name in LinkStats.__dataclass_fields__}
+def _as_dict(s: KeyStats) -> dict[str, Any]:
+    return {name: getattr(s, name) for name in KeyStats.__dataclass_fields__}
 
 
 def _above(delays_ns: list[int], offset: int | None) -> np.ndarray:
@@ -156,7 +156,7 @@ class LinkTracker:
                 span[0] = min(span[0], log_time_ns)
                 span[1] = max(span[1], log_time_ns)
 
-    def result(self) -> tuple[str, int | None, list[LinkStats], dict[str, dict[str, Any]]]:
+    def result(self) -> tuple[str, int | None, list[KeyStats], dict[str, dict[str, Any]]]:
         offset = None
         if self.clock == "wall":
             lows = [min(t.delays_ns) for t in self.tracks.values() if t.delays_ns]
@@ -169,10 +169,10 @@ class LinkTracker:
             return "log_time - stamp above the smallest such offset of the log"
         return "receive-time spread of one tick per key kind (sim clock: no one-way latency)"
 
-    def _link(self, key: str, t: _KeyTrack, offset: int | None) -> LinkStats:
+    def _link(self, key: str, t: _KeyTrack, offset: int | None) -> KeyStats:
         first, last = (min(t.seqs), max(t.seqs)) if t.seqs else (0, 0)
         delays = _above(t.delays_ns, offset)
-        return LinkStats(
+        return KeyStats(
             key=key,
             kind=t.kind,
             count=t.count,
@@ -185,9 +185,9 @@ class LinkTracker:
             latency_max_ms=_ms(delays, 100),
         )
 
-    def _kinds(self, links: list[LinkStats], offset: int | None) -> dict[str, dict[str, Any]]:
+    def _kinds(self, links: list[KeyStats], offset: int | None) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
-        by_kind: dict[str, list[LinkStats]] = defaultdict(list)
+        by_kind: dict[str, list[KeyStats]] = defaultdict(list)
         for s in links:
             by_kind[s.kind].append(s)
         for kind, group in sorted(by_kind.items()):
@@ -208,7 +208,7 @@ class LinkTracker:
         return out
 
 
-def _apt_loss(links: Iterable[LinkStats], keys: Keys) -> dict[int, dict[str, int]]:
+def _apt_loss(links: Iterable[KeyStats], keys: Keys) -> dict[int, dict[str, int]]:
     out = {}
     for s in links:
         if s.kind == "apt":
