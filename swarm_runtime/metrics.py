@@ -16,11 +16,46 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import msgspec
 import numpy as np
 
 from swarm_runtime.geometry import interpolate
+from swarm_runtime.obstacles import Obstacle
+
+
+class _Region(Protocol):
+    """What the truth clearance needs of a tube (tube_service.tube.Tube is one)."""
+
+    z_min: float
+    z_max: float
+
+    def clearance(self, p_xy: np.ndarray) -> float: ...
+
+
+def truth_clearance(tube: _Region, p: np.ndarray) -> float:
+    """Signed clearance of a true centre to the effective tube, altitude band included."""
+    return min(tube.clearance(p[:2]), p[2] - tube.z_min, tube.z_max - p[2])
+
+
+def obstacle_distances(
+    obstacles: Sequence[Obstacle], truth: Mapping[int, np.ndarray], t: float
+) -> dict[int, float] | None:
+    """Each agent centre's distance to its nearest obstacle body (3-D: above it counts as
+    clear; negative inside the footprint below its height); None without obstacles."""
+    if not obstacles:
+        return None
+    out = {}
+    for i, x in truth.items():
+        best = float("inf")
+        for o in obstacles:
+            d_xy = o.distance(x[:2], t)
+            above = x[2] - o.height
+            best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
+        out[i] = best
+    return out
+
 
 SILENT_S = 1.0  # this long without a plan at the end of the run: the agent counts as silent
 MOVING_MPS = 0.05  # slower than this at the end: stopped
@@ -52,7 +87,7 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     tube_violations: int  # agent-steps with the true centre outside the effective tube
     min_obstacle_distance_m: float | None
     # agent-steps whose true centre is within r_min / 2 of an obstacle's body (3-D, as
-    # tools.simulate.obstacle_distances measures it); 0 where a log does not say
+    # obstacle_distances measures it); 0 where a log does not say
     obstacle_collisions: int = 0
     # pairs of plans closer than r'_min, paired as d_min_planned is (announcements left out)
     planned_separation_violations: int = 0

@@ -29,9 +29,8 @@ from swarm_runtime.messages import (
     TubeState,
     apt_points,
 )
-from swarm_runtime.metrics import Metrics, MetricsAccumulator
+from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
 from swarm_runtime.validate import Guard, count
-from tools.simulate import obstacle_distances, truth_clearance
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
 

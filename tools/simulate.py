@@ -28,45 +28,13 @@ from swarm_runtime.delivery import Receiver, process_state
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.keys import Keys, agent_process
 from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
-from swarm_runtime.metrics import Metrics, MetricsAccumulator
-from swarm_runtime.obstacles import Obstacle
+from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
 from swarm_runtime.threads import one_blas_thread
 from swarm_runtime.world import WorldSnapshot, obstacle_msg, state_msg, world_from_scenario
 from tube_service.core import TubeServiceCore
 from tube_service.layout import build_layout, explicit_scenario
 from tube_service.runner import TubeOutput, TubeRunner
 from tube_service.tube import Tube
-
-
-def truth_clearance(tube: Tube, p: np.ndarray) -> float:
-    """Signed clearance of a true centre to the effective tube, altitude band included."""
-    return min(tube.clearance(p[:2]), p[2] - tube.z_min, tube.z_max - p[2])
-
-
-def obstacle_distances(
-    obstacles: list[Obstacle], truth: dict[int, np.ndarray], t: float
-) -> dict[int, float] | None:
-    """Each agent centre's distance to its nearest obstacle body (3-D: above it counts as
-    clear; negative inside the footprint below its height); None without obstacles."""
-    if not obstacles:
-        return None
-    out = {}
-    for i, x in truth.items():
-        best = float("inf")
-        for o in obstacles:
-            d_xy = o.distance(x[:2], t)
-            above = x[2] - o.height
-            best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
-        out[i] = best
-    return out
-
-
-def obstacle_distance(
-    obstacles: list[Obstacle], truth: dict[int, np.ndarray], t: float
-) -> float | None:
-    """Smallest distance from any agent centre to any obstacle body (3-D: above it counts)."""
-    each = obstacle_distances(obstacles, truth, t)
-    return None if each is None else min(each.values(), default=float("inf"))
 
 
 @dataclass
