@@ -83,7 +83,10 @@ def launched_verdict(family: str, seed: int, sets: tuple[str, ...], folder: Path
     path.write_text(generate_toml(family, seed))
     args = [sys.executable, "-m", "tools.cli", "launch", str(path), "--clock", "sim"]
     args += ["--json", "--no-record", *(f"--set={x}" for x in sets)]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=1800, check=False)
+    try:
+        done = subprocess.run(args, capture_output=True, text=True, timeout=1800, check=False)
+    except subprocess.TimeoutExpired:
+        return ["error: launch did not end within 30 min"]
     try:
         summary = json.loads(done.stdout)
     except ValueError:
@@ -92,13 +95,15 @@ def launched_verdict(family: str, seed: int, sets: tuple[str, ...], folder: Path
     return classes_of(msgspec.convert({k: v for k, v in summary.items() if k in fields}, Metrics))
 
 
-def compare_launches(rows: list[dict[str, Any]], n: int, folder: Path) -> dict[str, Any]:
+def compare_launches(
+    rows: list[dict[str, Any]], n: int, folder: Path, sets: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """Fly the first n scenarios again under `swarm launch --clock sim`: the same verdict?"""
     folder.mkdir(parents=True, exist_ok=True)
     differ = []
     picked = [r for r in rows if "agents" in r][:n]
     for r in picked:
-        got = launched_verdict(r["family"], r["seed"], tuple(r.get("sets", ())), folder)
+        got = launched_verdict(r["family"], r["seed"], sets, folder)
         if got != r["classes"]:
             differ.append({"name": r.get("name"), "simulate": r["classes"], "launch": got})
     return {"flown": len(picked), "same_verdict": len(picked) - len(differ), "differ": differ}
@@ -240,9 +245,8 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
         **summarise(rows, time.perf_counter() - started),
     }
     if a.launch > 0:
-        for r in rows:
-            r["sets"] = tuple(a.sets)
-        result["launch_comparison"] = compare_launches(rows, a.launch, folder / "launched")
+        launched = folder / "launched"
+        result["launch_comparison"] = compare_launches(rows, a.launch, launched, tuple(a.sets))
     if not as_json:
         _print(result)
     return result
