@@ -172,18 +172,14 @@ class TubeServiceCore:
         }
 
     @staticmethod
-    def _caught(
-        keep_out: Mapping[int, shapely.Geometry],
-        paths: Mapping[int, ObstaclePath],
-        p_xy: np.ndarray,
-    ) -> tuple[ObstaclePath, ...]:
-        """The paths of the obstacles whose keep-out region holds the agent: a hull cannot be
-        cut clear of a region the agent is in (hull.clear_of), so the planner is told where the
-        obstacle goes and keeps clear of it step by step (planner.obstacle_rows)."""
-        if not paths or not np.all(np.isfinite(p_xy)):
+    def _caught(keep_out: Mapping[int, shapely.Geometry], p_xy: np.ndarray) -> tuple[int, ...]:
+        """The obstacles whose keep-out region holds the agent: a hull cannot be cut clear of a
+        region the agent is in (hull.clear_of), so the planner is told where the obstacle goes
+        and keeps clear of it step by step (planner.obstacle_rows)."""
+        if not keep_out or not np.all(np.isfinite(p_xy)):
             return ()
         agent = shapely.Point(p_xy)
-        return tuple(paths[i] for i, g in keep_out.items() if i in paths and g.intersects(agent))
+        return tuple(i for i, g in keep_out.items() if g.intersects(agent))
 
     def _last_xy(self, aid: int, positions: Mapping[int, np.ndarray]) -> np.ndarray:
         p = positions.get(aid)
@@ -226,14 +222,22 @@ class TubeServiceCore:
                 self._built_on[aid] = (res.tube, res.blocked)
         keep_out, cap = self._keep_out(t, obstacles), self.cfg.hull.max_vertices
         regions = list(keep_out.values())
-        paths = self._paths(t, dt, obstacles) if keep_out else {}
+        at = {
+            a: self._last_xy(a, agent_positions)
+            for a, m in self.managers.items()
+            if m.hull is not None
+        }
+        caught = {a: self._caught(keep_out, p_xy) for a, p_xy in at.items()}
+        # sampled only for the obstacles that catch someone this step
+        paths = self._paths(
+            t, dt, [o for o in obstacles if any(o.obstacle_id in c for c in caught.values())]
+        )
         hulls = {}
-        for aid, m in self.managers.items():
-            if m.hull is None:
-                continue
-            p_xy = self._last_xy(aid, agent_positions)
-            hull = clear_of(m.hull, p_xy, regions, cap) if regions else m.hull
-            caught = self._caught(keep_out, paths, p_xy)
-            hulls[aid] = replace(hull, obstacles=caught) if caught else hull
+        for aid, p_xy in at.items():
+            hull = self.managers[aid].hull
+            assert hull is not None
+            hull = clear_of(hull, p_xy, regions, cap) if regions else hull
+            mine = tuple(paths[i] for i in caught[aid] if i in paths)
+            hulls[aid] = replace(hull, obstacles=mine) if mine else hull
         exits = {aid: m.task.exit_slot for aid, m in self.managers.items()}
         return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, exits, triggers)
