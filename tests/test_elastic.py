@@ -188,3 +188,46 @@ def test_look_ahead_tube_is_what_stays_admissible() -> None:
     assert shrank > 0 and el.ahead_fallbacks < shrank
     assert miss_ahead < 0.6 * miss_now  # about half: without look-ahead it would be all
     assert el.ahead(0.0) is el.tube
+
+
+def _crossing_at_agents(occupants: np.ndarray | None):
+    """The tube of test_obstacle_crossing_the_tube with agents standing at the wall it moves
+    towards; each update's tube and the agents' clearance in it."""
+    nominal = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, BAND, 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 6.0]]), velocity=(0.0, -0.3))
+    el = ElasticTube(nominal, ElasticConfig())
+    clearances, log = [], []
+    for k in range(round(20.0 / H)):
+        res = el.step(k * H, H, [ob], occupants)
+        assert _intrusion_covered(res.tube, ob, k * H, res.blocked)
+        if occupants is not None:
+            clearances.append(res.tube.clearances(occupants))
+        log.append(res)
+    return el, log, np.array(clearances)
+
+
+def test_walls_do_not_pass_over_agents_that_cannot_make_room() -> None:
+    # a row of agents 0.1 m inside the wall the crossing obstacle pushes the tube towards
+    row = np.column_stack([np.linspace(10.0, 14.0, 9), np.full(9, -0.7)])
+    _, free_log, _ = _crossing_at_agents(None)
+    assert min(r.tube.clearances(row).min() for r in free_log) < -0.3  # it would pass over them
+    _, log, clear = _crossing_at_agents(row)
+    assert clear.min() >= -1e-9  # inside at every update
+    assert max(np.abs(r.tube.centreline[:, 1]).max() for r in log) > 0.1  # still bending
+    assert any(r.blocked for r in log)  # the obstacle it no longer dodges there is reported
+
+
+def test_walls_follow_agents_that_make_room() -> None:
+    nominal = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, BAND, 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 1.9]]))  # standing still
+    free = ElasticTube(nominal, ElasticConfig())
+    held = ElasticTube(nominal, ElasticConfig())
+    agent = np.array([[12.0, -0.7]])
+    for k in range(round(10.0 / H)):
+        free.step(k * H, H, [ob])
+        res = held.step(k * H, H, [ob], agent)
+        assert res.tube.clearances(agent).min() >= -1e-9
+        # the agent keeps 0.1 m inside, as its look-ahead hulls make it
+        c = float(res.tube.clearances(agent)[0])
+        agent = agent + np.array([0.0, max(0.0, 0.1 - c)])
+    assert np.allclose(held.offset, free.offset, atol=1e-6)  # same tube, a little later

@@ -8,7 +8,7 @@ import shapely
 
 from swarm_runtime.config.tube import ElasticConfig, TubeConfig
 from swarm_runtime.obstacles import Obstacle
-from tube_service.core import TubeServiceCore
+from tube_service.core import TubeServiceCore, queue_starts
 from tube_service.hull import AgentTask
 from tube_service.tube import Tube, paper_dynamic_tube
 
@@ -122,3 +122,47 @@ def test_a_blocked_stretch_growing_back_over_an_agent_stops_it_and_backs_it_out(
             assert reach <= min(b[0] for b in ahead) + 0.02, (k, up.blocked, reach)
         assert hull.contains(p)
     assert seen["ahead"] > 0 and seen["over"] > 0
+
+
+def test_agents_queue_in_rows_with_room_before_a_blocked_stretch() -> None:
+    # effective width 2 x 0.8 m: three abreast at 0.6 m, rows 0.6 m apart back from the stretch
+    tube = Tube.straight((0.0, 0.0), (30.0, 0.0), 1.0, (0.5, 2.5), 0.4)
+    blocked = ((20.0, 21.0), (25.0, 26.0))
+    far = {aid: 5.0 + 0.1 * aid for aid in range(9)}  # nine agents far back, aid 8 nearest
+    starts = queue_starts(tube, {**far, 30: 20.5, 31: 23.0}, blocked, 0.6, 0.5)
+    rows = {aid: starts[aid][0][0] for aid in far}
+    assert [rows[a] for a in (8, 7, 6)] == [20.0, 20.0, 20.0]
+    assert [rows[a] for a in (5, 4, 3)] == pytest.approx([19.4] * 3)
+    assert [rows[a] for a in (2, 1, 0)] == pytest.approx([18.8] * 3)
+    assert all(starts[a][1] == (25.0, 26.0) for a in far)  # the stretches beyond are unchanged
+    assert 30 not in starts  # inside a stretch: it leaves by the nearer edge as before
+    assert starts[31] == ((20.0, 21.0), (25.0, 26.0))  # the first in the next queue: as it was
+    # one already past its row holds where it is, with block_standoff to brake in
+    close = queue_starts(tube, {0: 19.9, 1: 19.8, 2: 19.7, 3: 19.6}, blocked, 0.6, 0.5)
+    assert close[3][0][0] == pytest.approx(20.0)  # 19.6 + 0.5, no further than the stretch
+    close = queue_starts(tube, {0: 19.9, 1: 19.8, 2: 19.7, 3: 19.2}, blocked, 0.6, 0.5)
+    assert close[3][0][0] == pytest.approx(19.7)
+    assert queue_starts(tube, far, blocked, 0.0, 0.5) == {}  # spacing 0: packed, as the paper
+
+
+def _wall_coming(yield_to_agents: bool, y: float = 0.7) -> list[bool]:
+    """An agent standing at the wall an obstacle pushes the tube towards: per update, whether
+    its hull holds it."""
+    tube = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, (0.5, 2.5), 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 6.0]]), velocity=(0.0, -0.3))
+    tasks = {0: AgentTask(0.0, np.array([24.0, y, 1.5]))}
+    cfg = TubeConfig(elastic=ElasticConfig(yield_to_agents=yield_to_agents))
+    core = TubeServiceCore(tube, tasks, cfg)
+    p = np.array([12.0, y, 1.5])
+    held = []
+    for k in range(round(20.0 / H)):
+        up = core.step(k * H, H, {0: p}, [ob])
+        held.append(up.hulls[0].contains(p[:2]) and not up.hulls[0].outside)
+    return held
+
+
+def test_an_agent_the_wall_waits_for_keeps_a_hull_that_holds_it() -> None:
+    # walls that do not yield: the look-ahead tube leaves the agent outside its hull
+    assert not all(_wall_coming(False))
+    # walls that yield: the hull is built as far ahead as still holds the agent
+    assert all(_wall_coming(True))

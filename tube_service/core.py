@@ -39,6 +39,46 @@ class TubeUpdate:
     triggers: dict[int, str]  # agents whose hull was rebuilt this step, and why
 
 
+_PARTIAL_LOOKAHEAD = (0.5, 0.25)  # fractions of the look-ahead tried for an agent outside it
+
+
+def queue_starts(
+    tube: Tube,
+    stations: Mapping[int, float],
+    blocked: Sequence[tuple[float, float]],
+    spacing: float,
+    standoff: float,
+) -> dict[int, tuple[tuple[float, float], ...]]:
+    """Per agent queued before a blocked stretch: the blocked intervals with that stretch begun
+    further back, by the rows of the queue ahead of it.
+
+    The agents behind a stretch (`stations`: arc length on `tube`) are ranked by how near they
+    are to it and filled into rows `spacing` apart from its start backwards, as many abreast as
+    fit across the effective tube at that `spacing`; an agent's stretch begins at its row. Its
+    hull then ends there and its sub-goal holds `standoff` (block_standoff) before, so the queue
+    forms with room to give. One already past its row holds where it is: its stretch begins
+    `standoff` ahead of it, the room it brakes in.
+    """
+    out: dict[int, tuple[tuple[float, float], ...]] = {}
+    if spacing <= 0:
+        return out
+    ivs = sorted(blocked)
+    for k, (a, b) in enumerate(ivs):
+        prev_end = ivs[k - 1][1] if k else -math.inf
+        queue = sorted((s, aid) for aid, s in stations.items() if prev_end <= s < a)
+        row_start, left = a, None
+        for s_agent, aid in reversed(queue):
+            if left is None or left == 0:
+                if left == 0:
+                    row_start -= spacing
+                width = 2.0 * float(tube.effective_radius_at(max(row_start, 0.0)))
+                left = int(width // spacing) + 1
+            left -= 1
+            start = max(row_start, min(s_agent + standoff, a))
+            out[aid] = (*ivs[:k], (start, b), *ivs[k + 1 :])
+    return out
+
+
 class TubeServiceCore:
     """Elastic tube plus one HullManager per agent."""
 
@@ -181,6 +221,46 @@ class TubeServiceCore:
         agent = shapely.Point(p_xy)
         return tuple(i for i, g in keep_out.items() if g.intersects(agent))
 
+    def _hull_tube(self, p_xy: np.ndarray, ahead_s: float, ahead: Tube) -> Tube:
+        """The tube an agent's hull is built in: the look-ahead tube, or, for an agent inside
+        the tube now but outside the look-ahead (a wall moving its way), the look-ahead over the
+        longest fraction of that time that still holds it. The walls yield to the agents
+        (ElasticTube._yielding), so such an agent is behind the wall's schedule, not in its way;
+        a hull that holds it keeps its hard QP, and one that leans the wall's way still moves
+        it aside."""
+        if not self.cfg.elastic.yield_to_agents or ahead.contains(p_xy):
+            return ahead
+        now = self.elastic.tube
+        if not now.contains(p_xy):
+            return ahead  # outside the tube: recover into where the walls are going
+        for frac in _PARTIAL_LOOKAHEAD:
+            tube = self.elastic.ahead(frac * ahead_s)
+            if tube.contains(p_xy):
+                return tube
+        return now
+
+    def _queued(
+        self,
+        tube: Tube,
+        positions: Mapping[int, np.ndarray],
+        stops: Mapping[int, np.ndarray | None],
+        blocked: tuple[tuple[float, float], ...],
+    ) -> dict[int, tuple[tuple[float, float], ...]]:
+        """queue_starts for the agents, each at the further of where it is and where it would
+        come to rest braking now (a row it cannot stop before is no row for it)."""
+        if not blocked:
+            return {}
+        stations = {}
+        for aid, p in positions.items():
+            if not np.all(np.isfinite(p[:2])):
+                continue
+            s_now = tube.project(p[:2])
+            stop = stops.get(aid)
+            s_stop = tube.project(stop) if stop is not None and np.all(np.isfinite(stop)) else s_now
+            stations[aid] = max(s_now, s_stop)
+        spacing = self.cfg.hull.queue_spacing * self.elastic.nominal.r_safe
+        return queue_starts(tube, stations, blocked, spacing, self.cfg.hull.block_standoff)
+
     def _last_xy(self, aid: int, positions: Mapping[int, np.ndarray]) -> np.ndarray:
         p = positions.get(aid)
         if p is not None:
@@ -201,7 +281,8 @@ class TubeServiceCore:
         `late` (s): how much later than its period this update came (a service short of CPU
         under the wall clock); the hulls look that much further ahead, since the next update
         may be as late and the walls move meanwhile."""
-        res = self.elastic.step(t, dt, obstacles)
+        occupants = [np.asarray(p, dtype=float)[:2] for p in agent_positions.values()]
+        res = self.elastic.step(t, dt, obstacles, np.array(occupants).reshape(-1, 2))
         ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt) + max(late, 0.0)
         hull_tube = self.elastic.ahead(ahead_s)
         motion = self.elastic.motion(ahead_s) if self.cfg.hull.drift else None
@@ -210,16 +291,20 @@ class TubeServiceCore:
             known = {a: p for a, p in agent_positions.items() if a in self.managers}
             for aid, task in self.exits.step(known).items():
                 self.managers[aid].retask(task)
-        for aid, p in agent_positions.items():
-            p = np.asarray(p, dtype=float)
+        positions = {aid: np.asarray(p, dtype=float) for aid, p in agent_positions.items()}
+        stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
+        queued = self._queued(hull_tube, positions, stops, res.blocked)
+        for aid, p in positions.items():
             mgr = self._manager(aid)
-            moved = self._tube_moved_near(aid, p[:2], res.tube, res.blocked)
+            blocked = queued.get(aid, res.blocked)
+            moved = self._tube_moved_near(aid, p[:2], res.tube, blocked)
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
-            stop = self._stop_point(aid, t, dt, p)
-            _, trigger = mgr.update(t, p, hull_tube, moved or intruder, res.blocked, stop, motion)
+            stop = stops[aid]
+            tube = self._hull_tube(p[:2], ahead_s, hull_tube)
+            _, trigger = mgr.update(t, p, tube, moved or intruder, blocked, stop, motion)
             if trigger is not None:
                 triggers[aid] = trigger
-                self._built_on[aid] = (res.tube, res.blocked)
+                self._built_on[aid] = (res.tube, blocked)
         keep_out, cap = self._keep_out(t, obstacles), self.cfg.hull.max_vertices
         regions = list(keep_out.values())
         at = {

@@ -56,6 +56,9 @@ from tube_service.tube import Tube, TubeGeometryError
 _AHEAD_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for the look-ahead tube
 _SWEEP_SAMPLES = 3  # footprints joined to cover an obstacle's path over the prediction horizon
 _AREA_TOL = 1e-8  # m^2: an overlap smaller than this is touching, not intrusion
+_YIELD_ROUNDS = 3  # holds tried before a wall that would pass over an agent stays where it is
+_YIELD_RAMP = 1.0  # m of arc length over which a held stretch joins the moving tube
+_YIELD_OUTSIDE = 0.5  # m: an agent further outside the tube than this holds no wall
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +168,8 @@ class ElasticTube:
         self.tube = nom
         self.updates = 0
         self.ahead_fallbacks = 0  # look-ahead tubes refused (not inside the current one, or fold)
-        self._ahead: tuple[float, int, Tube] | None = None  # (lookahead, update, look-ahead tube)
+        self._ahead: dict[float, Tube] = {}  # look-ahead tubes of this update, by look-ahead
+        self._ahead_update = -1
         self._motion: tuple[float, int, WallMotion | None] | None = None  # cached as _ahead
         self.fold_rejections = 0  # updates refused because the bent tube would fold
         self._side: dict[int, float] = {}  # push side remembered per obstacle
@@ -319,15 +323,17 @@ class ElasticTube:
         """
         if lookahead <= 0.0:
             return self.tube
-        cached = self._ahead
-        if cached is not None and cached[:2] == (lookahead, self.updates):
-            return cached[2]
+        if self._ahead_update != self.updates:
+            self._ahead, self._ahead_update = {}, self.updates
+        cached = self._ahead.get(lookahead)
+        if cached is not None:
+            return cached
         later = self._later(lookahead)
         move = np.abs(later - self.offset)
         out = self.tube
         if np.any(move > 1e-9):
             out = self._common_part(later, move)
-        self._ahead = (lookahead, self.updates, out)
+        self._ahead[lookahead] = out
         return out
 
     def _later(self, lookahead: float) -> np.ndarray:
@@ -428,8 +434,55 @@ class ElasticTube:
                 out.append((float(cum[i]), float(cum[i + 1])))
         return out
 
-    def step(self, t: float, dt: float, obstacles: Sequence[Obstacle]) -> ElasticResult:
-        """Advance the deformation by one update of length dt at run time t."""
+    def _shifted(self, offsets: np.ndarray) -> Tube:
+        """The tube at these offsets (TubeGeometryError if it folds)."""
+        shape = self._base + offsets[:, None] * self._norm
+        return self.nominal.with_centreline(shape, self.tube.version + 1)
+
+    def _yielding(self, new: np.ndarray, occupants: np.ndarray) -> tuple[np.ndarray, Tube]:
+        """The offsets `new` and their tube, held back where a wall would pass over an agent.
+
+        A wall moves over an agent only as far as the agent has moved out of its way: an agent
+        measured at least `yield_margin` inside stays that far inside, one nearer the wall or
+        outside it gets no nearer or further out (one more than _YIELD_OUTSIDE out is in no
+        wall's way: parked past the tube's end, say). The agents follow a moving wall through
+        their look-ahead hulls (`ahead`), which still show where the walls are going; a wall
+        that passed over an agent that could not make room (a packed group held short of a
+        blocked stretch) would leave it outside. Where an agent would be passed over, the tube's
+        move is held within `hold` of its station (the wall nearest an agent can belong to a
+        section that far along a bent tube) and eases back in over _YIELD_RAMP.
+        """
+        tube = self._shifted(new)
+        now = self.tube.clearances(occupants) if occupants.size else np.zeros(0)
+        occupants, now = occupants[now > -_YIELD_OUTSIDE], now[now > -_YIELD_OUTSIDE]
+        if occupants.size == 0:
+            return new, tube
+        keep = np.minimum(now, self.cfg.yield_margin)
+        hold = 2.0 * float(np.max(self.nominal.radii))
+        step = new - self.offset
+        for _ in range(_YIELD_ROUNDS):
+            over = tube.clearances(occupants) < keep - 1e-9
+            if not over.any():
+                return self.offset + step, tube
+            ease = np.ones_like(step)
+            for p in occupants[over]:
+                far = np.abs(self._s - self.nominal.project(p)) - hold
+                ease = np.minimum(ease, np.clip(far / _YIELD_RAMP, 0.0, 1.0))
+            step = step * ease
+            tube = self._shifted(self.offset + step)
+        if np.any(tube.clearances(occupants) < keep - 1e-9):
+            return self.offset.copy(), self.tube
+        return self.offset + step, tube
+
+    def step(
+        self,
+        t: float,
+        dt: float,
+        obstacles: Sequence[Obstacle],
+        occupants: np.ndarray | None = None,
+    ) -> ElasticResult:
+        """Advance the deformation by one update of length dt at run time t. `occupants` (k, 2):
+        where the agents are; the walls yield to them (`_yielding`)."""
         if dt <= 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         dem_pos, dem_neg = self._targets(t, obstacles)
@@ -439,17 +492,23 @@ class ElasticTube:
         self.updates += 1
         new = self._move(target, dt)
         changed = not np.array_equal(new, self.offset)
-        max_shift = float(np.max(np.abs(new - self.offset))) if changed else 0.0
         if changed:
             try:
-                shape = self._base + new[:, None] * self._norm
-                self.tube = self.nominal.with_centreline(shape, self.tube.version + 1)
-                self.velocity = (new - self.offset) / dt
-                self.offset = new
+                if occupants is None or not self.cfg.yield_to_agents:
+                    tube = self._shifted(new)
+                else:
+                    pts = np.asarray(occupants, dtype=float).reshape(-1, 2)
+                    new, tube = self._yielding(new, pts[np.all(np.isfinite(pts), axis=1)])
+                changed = not np.array_equal(new, self.offset)
             except TubeGeometryError:
                 self.fold_rejections += 1
-                changed, max_shift = False, 0.0
-        if not changed:
+                changed = False
+        max_shift = float(np.max(np.abs(new - self.offset))) if changed else 0.0
+        if changed:
+            self.tube = tube
+            self.velocity = (new - self.offset) / dt
+            self.offset = new
+        else:
             self.velocity = np.zeros_like(self.velocity)
         blocked = _merge(self._blocked(self.tube, t, obstacles))
         return ElasticResult(self.tube, changed, max_shift, blocked)

@@ -276,6 +276,12 @@ class Tube:
         d = float(shapely.distance(self._boundary, pt))
         return d if self.polygon(True).covers(pt) else -d
 
+    def clearances(self, points_xy: np.ndarray) -> np.ndarray:
+        """`clearance` of each row of points_xy (k, 2)."""
+        pts = shapely.points(np.asarray(points_xy, dtype=float).reshape(-1, 2))
+        d = shapely.distance(self._boundary, pts)
+        return np.where(shapely.covers(self.polygon(True), pts), d, -d)
+
     def contains(self, p_xy: np.ndarray) -> bool:
         """True if p lies in the effective tube (boundary included)."""
         return bool(self.polygon(True).covers(shapely.Point(np.asarray(p_xy, dtype=float)[:2])))

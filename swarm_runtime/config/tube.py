@@ -21,6 +21,10 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     look_behind: float = 1.0  # hull extent behind the agent along the tube (m)
     goal_inset: float = 0.05  # keep the sub-goal this far inside the effective boundary (m)
     block_standoff: float = 0.5  # hold this far before a blocked section (m of arc length)
+    # Not in the paper: agents held short of a blocked stretch queue in rows this many r'_min
+    # apart (tube_service.core.queue_starts), not packed at r'_min against the stretch: a packed
+    # queue has no room to give when a neighbour's plan or the stretch itself moves. 0: packed.
+    queue_spacing: float = 1.5
     bisection_steps: int = 6  # look-ahead shrink iterations when the hull leaves the tube
     rebuild_shift: float = 0.02  # obstacle trigger: the tube near the agent moved this much (m)
     # Not in the paper: a hull is chosen to hold where the agent would stop braking at this
@@ -52,6 +56,8 @@ class HullConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
             raise ValueError("t_max and subgoal_tolerance must be > 0")
         if self.look_behind < 0 or self.goal_inset < 0 or self.block_standoff < 0:
             raise ValueError("look_behind, goal_inset and block_standoff must be >= 0")
+        if self.queue_spacing != 0 and not 1.0 <= self.queue_spacing <= 10.0:
+            raise ValueError("queue_spacing must be 0 (packed) or in [1, 10] (times r'_min)")
         if self.rebuild_shift <= 0 or self.brake_decel <= 0:
             raise ValueError("rebuild_shift and brake_decel must be > 0")
         if self.bisection_steps < 0 or self.wall_lookahead_steps < 0:
@@ -77,6 +83,12 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # (m/s^2), so that an agent at a wall that starts, stops or turns can follow it; measured
     # with drifting hulls (docs/REPRODUCTION.md), 1.0 = half the agents' a_max.
     wall_accel: float | None = None
+    # Not in the paper: a wall moves over an agent only as far as the agent makes room
+    # (tube_service.elastic.ElasticTube._yielding), keeping this far (m) from where the agent is
+    # measured: its true centre is some localisation noise (planner.sigma) away. False: walls
+    # move whoever is there, as the paper's.
+    yield_to_agents: bool = True
+    yield_margin: float = 0.05
 
     def __post_init__(self) -> None:
         if self.deform_threshold <= 0 or self.gamma <= 0 or self.zeta <= 0:
@@ -89,6 +101,8 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             raise ValueError("compliance, clearance_margin and predict_horizon must be >= 0")
         if self.max_offset <= 0 or self.max_slope <= 0 or self.snap_tolerance <= 0:
             raise ValueError("max_offset, max_slope and snap_tolerance must be > 0")
+        if not 0.0 <= self.yield_margin <= 1.0:
+            raise ValueError("yield_margin must be in [0, 1] m")
         if self.wall_accel is not None and not self.wall_accel > 0:
             raise ValueError("wall_accel must be > 0 (or left out: no bound)")
 
