@@ -42,17 +42,22 @@ def _measure(duration: float, h: float, n_agents: int) -> dict[str, float]:
     s, tasks = _agents(nominal, n_agents)
     hull_ns: list[int] = []
     elastic_ns: list[int] = []
+    at = np.array(
+        [
+            nominal.point_at(s[i]) + task.lane * nominal.normal_at(s[i])
+            for i, task in enumerate(tasks)
+        ]
+    )
     for k in range(round(duration / h)):
         t = k * h
         a = time.perf_counter_ns()
-        res = elastic.step(t, h, obstacles)
+        res = elastic.step(t, h, obstacles, at)  # the walls yield to where the agents were
         elastic_ns.append(time.perf_counter_ns() - a)
         tube = res.tube
         s = np.minimum(s + 0.35 * h, tube.length - 0.1)
         for i, task in enumerate(tasks):
-            p = np.array(
-                [*(tube.point_at(s[i]) + task.lane * tube.normal_at(s[i])), task.exit_slot[2]]
-            )
+            at[i] = tube.point_at(s[i]) + task.lane * tube.normal_at(s[i])
+            p = np.array([*at[i], task.exit_slot[2]])
             goal = min(s[i] + cfg.hull.subgoal_lookahead, tube.length)
             a = time.perf_counter_ns()
             build_hull(tube, p, task, goal, cfg.hull, t, res.blocked)
