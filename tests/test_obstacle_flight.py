@@ -43,7 +43,7 @@ def test_an_obstacle_on_an_agents_start_fails_the_verdict() -> None:
 @pytest.mark.slow
 def test_agents_back_out_of_a_stretch_an_obstacle_blocks_behind_them() -> None:
     # with the moving-wall options on (off by default: docs/REPRODUCTION.md); by default the
-    # same flight is 2 agent-steps out of the tube, 7 cm
+    # same flight keeps every agent in the tube too (the walls yield to the agents)
     s = resolve(SCENARIOS / "s-tube-crossing-obstacle.toml", MOVING_WALLS)
     m = simulate(s).metrics
     assert m.obstacle_collisions == 0, m.min_obstacle_distance_m
