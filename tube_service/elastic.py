@@ -460,19 +460,19 @@ class ElasticTube:
         keep = np.minimum(now, self.cfg.yield_margin)
         hold = 2.0 * float(np.max(self.nominal.radii))
         step = new - self.offset
-        for _ in range(_YIELD_ROUNDS):
+        for held in range(_YIELD_ROUNDS + 1):
             over = tube.clearances(occupants) < keep - 1e-9
             if not over.any():
                 return self.offset + step, tube
+            if held == _YIELD_ROUNDS:
+                break
             ease = np.ones_like(step)
             for p in occupants[over]:
                 far = np.abs(self._s - self.nominal.project(p)) - hold
                 ease = np.minimum(ease, np.clip(far / _YIELD_RAMP, 0.0, 1.0))
             step = step * ease
             tube = self._shifted(self.offset + step)
-        if np.any(tube.clearances(occupants) < keep - 1e-9):
-            return self.offset.copy(), self.tube
-        return self.offset + step, tube
+        return self.offset.copy(), self.tube
 
     def step(
         self,

@@ -272,9 +272,7 @@ class Tube:
 
     def clearance(self, p_xy: np.ndarray) -> float:
         """Signed distance from p to the effective boundary: positive inside, negative outside."""
-        pt = shapely.Point(np.asarray(p_xy, dtype=float)[:2])
-        d = float(shapely.distance(self._boundary, pt))
-        return d if self.polygon(True).covers(pt) else -d
+        return float(self.clearances(np.asarray(p_xy, dtype=float)[:2])[0])
 
     def clearances(self, points_xy: np.ndarray) -> np.ndarray:
         """`clearance` of each row of points_xy (k, 2)."""
