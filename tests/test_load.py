@@ -56,8 +56,8 @@ def test_the_whole_swarm_on_one_core_slows_down_and_stays_in_the_tube(tmp_path: 
     under load"), so the tube is held to 6 cm here, not to zero."""
     s = _fly(tmp_path, "paper-dynamic-12", cpus={0})
     _safe_and_arrived(s, 12, tube_slack=0.06)
-    # it was loaded: about twice the quiet p50 at least (13 ms on two quiet AMD vCPUs, 8 ms on
-    # Intel: docs/BENCHMARKS.md, "Real time under load"); one core measured 36-53 ms
+    # it was loaded: about twice the quiet p50 at least (13.2 ms on two quiet AMD vCPUs:
+    # docs/BENCHMARKS.md, "Real time under load"); one core measured 36-53 ms
     assert s["state_to_cmd"]["p50_ms"] > 25.0, s["state_to_cmd"]
     assert s["budget"]["max_lead_ms"] >= 50.0, s["budget"]  # and the agents led for it
     # The run's clock never ran more than a planning step ahead of the hulls: it waited for
