@@ -141,6 +141,56 @@ def test_nobody_moves_up_past_a_nearer_holder_or_a_row() -> None:
     assert exits.holds[2] == 2 and 2 not in new
 
 
+def _low(x: float, y: float) -> np.ndarray:
+    return np.array([x, y, 0.7])  # hw-dynamic-3 flies at 0.6-0.8 m
+
+
+def _hw_dynamic_3() -> tuple[ExitAssigner, dict[int, np.ndarray]]:
+    """hw-dynamic-3's exit as a wall-clock flight beside two busy processes left it (0 of 3
+    arrived in 90 s): agent 0 overshot its deep-row slot's row on the wrong side and stands
+    0.22 m from agent 2's slot, in the tube's corner; agent 2, parked 0.22 m short of that
+    slot, can come no nearer (it keeps 0.4 m from agent 0) and stands in agent 0's way down
+    to its own slot; agent 1 waits short of the row behind them."""
+    layout = build_layout(scenarios.resolve("hw-dynamic-3"))
+    exits = ExitAssigner(layout.tube, layout.tasks, claim_distance=3.0, park_distance=0.3)
+    slot = {tuple(np.round(exits.slots[j][:2], 2)): j for j in range(len(exits.slots))}
+    _parked(exits, {0: slot[(3.35, 1.65)], 2: slot[(3.35, 2.15)], 1: slot[(2.85, 1.65)]}, {2})
+    exits._waits[1] = float(exits._s[slot[(2.85, 1.65)]]) - exits.wait_standoff
+    return exits, {0: _low(3.54, 2.26), 1: _low(2.34, 1.73), 2: _low(3.16, 2.03)}
+
+
+def test_two_agents_in_each_others_way_swap_slots() -> None:
+    exits, pos = _hw_dynamic_3()
+    deep_low, deep_high = exits.holds[0], exits.holds[2]
+    new = exits.step(pos)
+    # Agent 0 takes the slot it stands on and has parked there; agent 2 takes the one it is
+    # nearer to, and its way there is clear.
+    assert exits.holds[0] == deep_high and 0 in exits.parked and new[0].wait_s is None
+    assert exits.holds[2] == deep_low and 2 not in exits.parked and new[2].wait_s is None
+    assert not exits._in_way(pos[0], pos[2], deep_low)
+    assert exits.holds[1] not in (deep_low, deep_high)  # the row behind still waits
+    assert len(set(exits.holds.values())) == 3
+    # Nothing swaps them back, while they stand there or as agent 2 moves off.
+    assert {0, 2}.isdisjoint(exits.step(pos))
+    assert {0, 2}.isdisjoint(exits.step({**pos, 2: _low(3.22, 1.85)}))
+    assert exits.holds[0] == deep_high and exits.holds[2] == deep_low
+
+
+def test_agents_swap_only_when_one_stands_in_the_others_way() -> None:
+    # Agent 2 parked up and back (0.26 m from its slot): agent 0's way down to its own slot
+    # passes 0.4 m off, so agent 0 gets there and agent 2 follows into its slot; no change.
+    exits, pos = _hw_dynamic_3()
+    before = dict(exits.holds)
+    assert exits.step({**pos, 2: _low(3.1, 2.22)}) == {} and exits.holds == before
+    # Agent 0 back from the slot it stood on (0.35 m): agent 2 can reach its slot; nothing.
+    exits, pos = _hw_dynamic_3()
+    assert exits.step({**pos, 0: _low(3.6, 2.35)}) == {} and exits.holds == before
+    # Agent 2 further from agent 0's slot than agent 0 is: no swap either.
+    exits, pos = _hw_dynamic_3()
+    exits.holds[2], exits.holds[0] = exits.holds[0], exits.holds[2]
+    assert 0 not in exits.step(pos)
+
+
 def test_fixed_exits_never_change_and_hulls_name_the_slot() -> None:
     tasks = _rows()
     for mode, moved in (("fixed", False), ("by_arrival", True)):

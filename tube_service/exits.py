@@ -57,6 +57,8 @@ class ExitAssigner:
         self.s_claim = float(s.min()) - claim_distance if len(s) else float("inf")
         self.park_distance = park_distance
         self.wait_standoff = wait_standoff
+        # How far apart the agents keep (the tube's r'): the width of a way another stands in.
+        self.separation = tube.r_safe
         self._waits: dict[int, float | None] = {}
         self.holds: dict[int, int] = {}  # agent id -> slot index
         self.parked: set[int] = set()  # agents that reached their slot: it is theirs for good
@@ -81,6 +83,7 @@ class ExitAssigner:
                     self._waits[a] = None
                     changed[a] = self.task(j)
         self._promote(pos, changed)
+        self._unbox(pos, changed)
         movers = [a for a, p in pos.items() if a not in self.parked and self._claims(p)]
         taken = {self.holds[a] for a in self.parked}
         free = [j for j in range(len(self.slots)) if j not in taken]
@@ -138,6 +141,68 @@ class ExitAssigner:
             if holder is not None:
                 del self.holds[holder]
                 self._waits.pop(holder, None)
+
+    def _unbox(self, pos: Mapping[int, np.ndarray], changed: dict[int, AgentTask]) -> None:
+        """An agent standing on another's slot, kept from its own by that other, swaps with it.
+
+        Two agents can each end up where the other needs to be (one overshot its row on the
+        wrong side, or two that parked beside each other circled round): b stands within
+        `park_distance` of a's slot, so a, keeping `separation` from b, can never come within
+        the world's arrival tolerance of it; and a stands in b's way to its own slot, so b
+        never gets there; each waits for the other for good. Then b takes a's slot (it has
+        parked there) and a takes b's, which it is nearer to, when a's way to it is clear of
+        b: the swap leaves one of them free to move, and nothing in it swaps them back. An
+        agent that has arrived may be moved on: the world counts an arrival once.
+        """
+        held = {j: a for a, j in self.holds.items()}
+        for b in sorted(self.holds):
+            k = self.holds[b]
+            if (
+                b not in pos
+                or not self._claims(pos[b])
+                or self._distance(pos[b], k) <= self.park_distance
+            ):
+                continue
+            for j in self._slots_under(pos[b], exclude=k):
+                a = held.get(j)
+                if a is None or a not in pos or not self._claims(pos[a]):
+                    continue
+                nearer = self._distance(pos[a], k) < self._distance(pos[b], k)
+                if not nearer or not self._in_way(pos[a], pos[b], k):
+                    continue
+                if self._in_way(pos[b], pos[a], k):
+                    continue  # swapped, a would be kept from b's slot by b: no better
+                self._swap(b, a, held, changed)
+                break
+
+    def _swap(self, b: int, a: int, held: dict[int, int], changed: dict[int, AgentTask]) -> None:
+        """b takes a's slot, parked there; a takes b's and is a mover again."""
+        j, k = self.holds[a], self.holds[b]
+        self.holds[b], self.holds[a] = j, k
+        held[j], held[k] = b, a
+        self.parked.add(b)
+        self.parked.discard(a)
+        self._waits[b] = self._waits[a] = None
+        changed[b], changed[a] = self.task(j), self.task(k)
+
+    def _distance(self, p: np.ndarray, j: int) -> float:
+        return float(np.linalg.norm(p - self.slots[j]))
+
+    def _slots_under(self, p: np.ndarray, exclude: int) -> list[int]:
+        """The slots within `park_distance` of p, nearest first."""
+        d = np.linalg.norm(self.slots - p, axis=1)
+        return [
+            int(j)
+            for j in np.argsort(d, kind="stable")
+            if j != exclude and d[j] <= self.park_distance
+        ]
+
+    def _in_way(self, other: np.ndarray, p: np.ndarray, j: int) -> bool:
+        """`other` stands within `separation` of the straight way from p to slot j."""
+        a, b, q = p[:2], self.slots[j][:2], other[:2]
+        ab = b - a
+        u = float(np.clip(np.dot(q - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+        return bool(np.linalg.norm(q - (a + u * ab)) < self.separation)
 
     def _claims(self, p: np.ndarray) -> bool:
         """Near enough to the exit rows to be given a slot."""
