@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import swarm_runtime
+from swarm_runtime.bus import Shutdown
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     KIND_TYPES,
@@ -42,6 +43,10 @@ from swarm_runtime.validate import Guard
 
 NAME = "recorder"
 DISK_FULL = "disk_full"  # the event the recorder publishes when its file system is full
+# When stopped: how long the bus must have been quiet before the log is closed, and the most
+# the recorder waits for that (well inside the launcher's grace before it kills).
+QUIET_S = 0.3
+DRAIN_MAX_S = 2.0
 
 
 class DiskFull(Exception):
@@ -208,6 +213,12 @@ def record(node: Node, sub: object, recording: Recording) -> None:
                 node.check_launcher()
                 _flush(writer)
                 time.sleep(0.002)
+    except Shutdown:
+        # Stopped: the launcher stops the recorder after every other process has ended, but
+        # their last messages may still be on the way through the router (a log made on a busy
+        # machine missed a world's last two events): take them until the bus is quiet.
+        _drain_until_quiet(sub, recording)
+        raise
     finally:
         # Stopped (SIGTERM) or failed: write what is still waiting, then the summary.
         try:
@@ -220,6 +231,19 @@ def record(node: Node, sub: object, recording: Recording) -> None:
             if exc.errno == errno.ENOSPC:
                 raise DiskFull(str(exc)) from exc
             raise
+
+
+def _drain_until_quiet(sub: object, recording: Recording) -> None:
+    """Record samples until none came for QUIET_S, for at most DRAIN_MAX_S."""
+    start = last = time.monotonic()
+    while (now := time.monotonic()) - last < QUIET_S and now - start < DRAIN_MAX_S:
+        batch = sub.drain()  # type: ignore[attr-defined]
+        for key, data in batch:
+            recording.add(key, data, time.time_ns())
+        if batch:
+            last = time.monotonic()
+        else:
+            time.sleep(0.005)
 
 
 def _flush(writer: LogWriter) -> None:

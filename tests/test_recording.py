@@ -27,6 +27,10 @@ from mcap.writer import Writer
 from rich.console import Console
 
 import swarm_runtime
+from swarm_runtime.bus import Shutdown
+from swarm_runtime.keys import Keys
+from swarm_runtime.messages import Event, decode, encode
+from swarm_runtime.recorder import DRAIN_MAX_S, Recording, record
 from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE, LogWriter
 from tools.logs import LogError, LogMessage, info_table, open_log
 
@@ -446,3 +450,54 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_log(tmp_path: Path) ->
     assert info.message_count == len(msgs) and info.truncated
     assert info.metadata["run"] == {"seed": "1"}
     assert info.software_version == swarm_runtime.__version__
+
+
+# -- a recorder stopped while the last messages are still on their way -------------------------
+
+
+class _LateBus:
+    """A subscriber whose samples come in on a schedule (s after the first drain); the stop
+    (SIGTERM, as `Shutdown`) comes at `stop_at`, before the last samples have arrived."""
+
+    def __init__(self, schedule: list[tuple[float, str, bytes]], stop_at: float) -> None:
+        self.schedule, self.stop_at, self.t0 = list(schedule), stop_at, None
+        self.stopped = False
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        now = time.monotonic()
+        self.t0 = now if self.t0 is None else self.t0
+        if not self.stopped and now - self.t0 >= self.stop_at:
+            self.stopped = True
+            raise Shutdown(128 + signal.SIGTERM)
+        due = [(k, d) for t, k, d in self.schedule if now - self.t0 >= t]
+        self.schedule = [s for s in self.schedule if now - self.t0 < s[0]]
+        return due
+
+
+def test_a_stopped_recorder_keeps_what_is_still_arriving(tmp_path: Path) -> None:
+    """The launcher stops the recorder last, once every other process has ended; their last
+    messages can still be in the router then (a world's last two `arrived` events were
+    missing from a log on a busy machine). Stopped, the recorder records until the bus is quiet."""
+    keys = Keys("late")
+    events = [
+        encode(
+            Event(stamp_ns=i + 1, seq=i + 1, source="world", kind="arrived", detail={"agent": i})
+        )
+        for i in range(4)
+    ]
+    schedule = [(0.0, keys.event(), events[0]), (0.05, keys.event(), events[1]),
+                (0.15, keys.event(), events[2]), (0.3, keys.event(), events[3])]  # fmt: skip
+    bus = _LateBus(schedule, stop_at=0.1)
+    path = tmp_path / "late.mcap"
+    recording = Recording(LogWriter(path, {"run": {"seed": "1"}}), keys)
+    node = type("_Node", (), {"check_launcher": lambda self: None})()
+    with pytest.raises(Shutdown):
+        record(node, bus, recording)  # type: ignore[arg-type]
+    seqs = [decode(Event, m.data).seq for m in open_log(path).messages([keys.event()])]
+    assert seqs == [1, 2, 3, 4]
+    # and it does not wait for ever: a bus that goes on talking is cut off after DRAIN_MAX_S
+    chatty = [(0.01 * i, keys.event(), events[0]) for i in range(1000)]
+    start = time.monotonic()
+    with pytest.raises(Shutdown):
+        record(node, _LateBus(chatty, 0.0), Recording(LogWriter(tmp_path / "c.mcap", {}), keys))  # type: ignore[arg-type]
+    assert time.monotonic() - start < DRAIN_MAX_S + 1.0
