@@ -418,9 +418,8 @@ class Launcher:
         """SIGTERM every child (the recorder last, so it sees everything), then SIGKILL."""
         order = sorted(self.children, key=lambda n: n == "recorder")
         for name in order:
-            if name == "recorder":
+            if name == "recorder":  # it takes what is still on its way until the bus is quiet
                 self._wait_exit([c for n, c in self.children.items() if n != "recorder"])
-                time.sleep(0.2)  # let the last messages reach the recorder
             self._terminate(self.children[name])
         self._wait_exit(list(self.children.values()))
         for proc in self.children.values():

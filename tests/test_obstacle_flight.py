@@ -44,7 +44,8 @@ def test_an_obstacle_on_an_agents_start_fails_the_verdict() -> None:
 def test_agents_back_out_of_a_stretch_an_obstacle_blocks_behind_them() -> None:
     # with the moving-wall options on (off by default: docs/REPRODUCTION.md); by default the
     # same flight keeps every agent in the tube too (the walls yield to the agents)
-    s = resolve(SCENARIOS / "s-tube-crossing-obstacle.toml", MOVING_WALLS)
+    # 50 s: half as long again as the flight takes where every agent arrives (32.8-33.2 s)
+    s = resolve(SCENARIOS / "s-tube-crossing-obstacle.toml", [*MOVING_WALLS, "run.duration=50"])
     m = simulate(s).metrics
     assert m.obstacle_collisions == 0, m.min_obstacle_distance_m
     # the blocked stretch is the footprint plus r'_min / 2: an agent that never enters it keeps
