@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -195,6 +196,7 @@ def run(as_json: bool, argv: list[str]) -> dict:
         "wall_tcp": None,
         "wall_rt": None,
         "tls_overhead_ms": None,
+        "tls_overhead_speed_corrected_ms": None,
         "tls_pairs": [],
         "load": [],
     }
@@ -224,6 +226,7 @@ def _wall_rows(results: dict, a: argparse.Namespace, folder: Path, rt_problem: s
     first = results["tls_pairs"][0]
     results["wall"], results["wall_tcp"] = first["tls"], first["tcp"]
     results["tls_overhead_ms"] = median_overhead(results["tls_pairs"])
+    results["tls_overhead_speed_corrected_ms"] = speed_corrected_overhead(results["tls_pairs"])
     if rt_problem:
         results["wall_rt_skipped"] = rt_problem
     else:
@@ -238,6 +241,35 @@ def median_overhead(pairs: list[dict]) -> dict | None:
         values = [p["overhead_ms"][q] for p in pairs if p["overhead_ms"] and q in p["overhead_ms"]]
         if values:
             out[q] = round(float(statistics.median(values)), 3)
+    return out or None
+
+
+def speed_corrected_overhead(pairs: list[dict]) -> dict | None:
+    """TLS minus TCP state-to-command latency (ms) with the machine's speed in each run held
+    fixed: the least-squares fit of each quantile over every run of the pairs on the run's own
+    mean solve time, a constant and 1 for TLS; its TLS term, and the spread of what is left.
+
+    The speed of these machines changes from run to run (the planner's mean solve time of the
+    same flight: 5.3-9.1 ms in one sitting) and state-to-command follows it (correlation 0.91),
+    so a difference of two runs is mostly a difference of machine speed. Needs four runs."""
+    runs = [(p[side], side == "tls") for p in pairs for side in ("tls", "tcp") if p.get(side)]
+    out: dict = {}
+    for q in ("p50_ms", "p99_ms"):
+        rows = [
+            (r["solve_mean_ms"], float(tls), r["state_to_cmd"][q])
+            for r, tls in runs
+            if isinstance(r.get("solve_mean_ms"), int | float)
+            and isinstance((r.get("state_to_cmd") or {}).get(q), int | float)
+        ]
+        kinds = {tls for _, tls, _ in rows}
+        if len(rows) < 4 or kinds != {0.0, 1.0}:
+            continue
+        data = np.array(rows)
+        design = np.c_[data[:, 0], np.ones(len(data)), data[:, 1]]
+        coef, *_ = np.linalg.lstsq(design, data[:, 2], rcond=None)
+        left = data[:, 2] - design @ coef
+        out[q] = round(float(coef[2]), 3)
+        out[f"{q}_residual_sd"] = round(float(left.std(ddof=min(3, len(data) - 1))), 3)
     return out or None
 
 
@@ -270,6 +302,8 @@ def _print(results: dict) -> None:
         Console().print(f"pair {i}: TLS - TCP state->command {pair['overhead_ms']}")
     if overhead := results.get("tls_overhead_ms"):
         Console().print(f"TLS overhead on state->command (TLS - TCP, median of pairs): {overhead}")
+    if corrected := results.get("tls_overhead_speed_corrected_ms"):
+        Console().print(f"the same, the machine's speed in each run held fixed: {corrected}")
     if skipped := results.get("wall_rt_skipped"):
         Console().print(f"no real-time wall-clock run: {skipped}")
     if results.get("load"):
