@@ -281,8 +281,9 @@ class TubeServiceCore:
         `late` (s): how much later than its period this update came (a service short of CPU
         under the wall clock); the hulls look that much further ahead, since the next update
         may be as late and the walls move meanwhile."""
-        occupants = [np.asarray(p, dtype=float)[:2] for p in agent_positions.values()]
-        res = self.elastic.step(t, dt, obstacles, np.array(occupants).reshape(-1, 2))
+        positions = {aid: np.asarray(p, dtype=float) for aid, p in agent_positions.items()}
+        occupants = np.array([p[:2] for p in positions.values()]).reshape(-1, 2)
+        res = self.elastic.step(t, dt, obstacles, occupants)
         ahead_s = self.cfg.hull.wall_lookahead_steps * (self.planning_step or dt) + max(late, 0.0)
         hull_tube = self.elastic.ahead(ahead_s)
         motion = self.elastic.motion(ahead_s) if self.cfg.hull.drift else None
@@ -291,7 +292,6 @@ class TubeServiceCore:
             known = {a: p for a, p in agent_positions.items() if a in self.managers}
             for aid, task in self.exits.step(known).items():
                 self.managers[aid].retask(task)
-        positions = {aid: np.asarray(p, dtype=float) for aid, p in agent_positions.items()}
         stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
         queued = self._queued(hull_tube, positions, stops, res.blocked)
         for aid, p in positions.items():
