@@ -43,7 +43,8 @@ CASES = {
     "paper-dynamic-12-faulted": ("paper-dynamic-12", FAULTED, None),
     # generated scenarios nobody tuned for: a neck in a bend, and two crossing obstacles
     "gen-bottleneck-15-two-blas-threads": (str(GENERATED / "gen-bottleneck-15.toml"), [], 2),
-    "gen-crossing-13": (str(GENERATED / "gen-crossing-13.toml"), [], None),
+    # 18 s: both obstacles through the swarm (the second enters at 2.6 s), the exits not yet
+    "gen-crossing-13": (str(GENERATED / "gen-crossing-13.toml"), ["run.duration=18"], None),
 }
 # Figures of the flight itself: the rest of Metrics times the solver on the wall clock.
 FLIGHT = ("arrived", "t_finish_s", "t_end_s", "solves", "d_min_m", "d_min_planned_m",

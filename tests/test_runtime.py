@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -63,22 +64,61 @@ def test_two_sim_clock_launches_are_identical(tmp_path: Path) -> None:
         assert a[key] == b[key], key
 
 
+@dataclass
+class WallFlight:
+    """One wall-clock square-swap-4 launch, watched while it flies; shared by the tests below."""
+
+    code: int
+    summary: dict
+    log: Path
+    rt_problem: str  # why --rt-priority could not be asked for here ("" when it was)
+    policies: dict[str, set[int]]  # process -> the scheduling policies of its threads
+    levels: dict[str, int]  # process -> its main thread's priority
+    launcher_main: int
+    launcher_all: set[int]
+
+
+@pytest.fixture(scope="module")
+def wall_flight(tmp_path_factory: pytest.TempPathFactory) -> WallFlight:
+    """With --rt-priority 10 where this machine allows it (one flight serves the staggered
+    slots and the priorities: the wall-clock tier runs alone, every flight of it counts)."""
+    tmp_path = tmp_path_factory.mktemp("wall")
+    log = tmp_path / "w.mcap"
+    problem = realtime_problem(10)
+    args = ["square-swap-4", "--clock", "wall", "--out", str(log)]
+    args += [] if problem else ["--rt-priority", "10"]
+    with launched(tmp_path, f"wall-{os.getpid()}", *args) as launch:
+        pids = launch.info["pids"]
+        path = ["world", *(f"agent-{i}" for i in range(4))]
+        deadline = time.monotonic() + 30.0
+        while not problem and time.monotonic() < deadline:  # each sets its policy once started
+            if all(os.sched_getscheduler(pids[n]) == os.SCHED_RR for n in path):
+                break
+            time.sleep(0.1)
+        policies = {n: set(thread_policies(pid).values()) for n, pid in pids.items()}
+        levels = {n: os.sched_getparam(pids[n]).sched_priority for n in path}
+        launcher = launch.info["launcher_pid"]
+        launcher_main = os.sched_getscheduler(launcher)
+        launcher_all = set(thread_policies(launcher).values())
+        code, summary = launch.finish(120)
+    return WallFlight(code, summary, log, problem, policies, levels, launcher_main, launcher_all)
+
+
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None:
+def test_wall_clock_agents_plan_in_their_staggered_slots(wall_flight: WallFlight) -> None:
     """Under the wall clock the launcher staggers agent i by i h / N on the run clock: every
     plan of agent i is made from a measurement in its slot (the first 50 Hz frame at or after
     k h + i h / N), whenever its process started, so the swarm's solves spread over the step;
     the mission succeeds, latency is measured and no deadline is missed."""
-    log = tmp_path / "w.mcap"
-    code, summary, _ = run_launch(tmp_path, "square-swap-4", "--clock", "wall", "--out", str(log))
-    assert code == 0, summary
+    summary = wall_flight.summary
+    assert wall_flight.code == 0, summary
     assert summary["arrived"] == 4 and summary["collisions"] == 0
     assert summary["state_to_cmd"]["n"] > 100
     assert summary["deadlines_missed"] == 0
     h_ns, frame_ns = 200_000_000, 20_000_000
     offsets: dict[int, set[int]] = {}
-    for m in open_log(log).messages(["*/diag"]):
+    for m in open_log(wall_flight.log).messages(["*/diag"]):
         d = decode(Diag, m.data)
         slot = d.agent_id * h_ns // 4
         offsets.setdefault(d.agent_id, set()).add((d.stamp_ns - slot) % h_ns)
@@ -89,33 +129,20 @@ def test_wall_clock_agents_plan_in_their_staggered_slots(tmp_path: Path) -> None
 
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_rt_priority_runs_the_state_to_command_path_under_sched_rr(tmp_path: Path) -> None:
+def test_rt_priority_runs_the_state_to_command_path_under_sched_rr(wall_flight: WallFlight) -> None:
     """With --rt-priority the agents (at 10), the world and the launcher's router threads (at
     11, above the agents) run under SCHED_RR; the tube service and the launcher's own thread
     stay normal (their work is off the path); the mission flies as without it."""
-    if problem := realtime_problem(10):
-        pytest.skip(problem)
-    args = ("square-swap-4", "--clock", "wall", "--no-record", "--rt-priority", "10")
-    with launched(tmp_path, "rt-test", *args) as launch:
-        path = ["world", *(f"agent-{i}" for i in range(4))]
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline:  # each sets its policy once it has started Python
-            if all(os.sched_getscheduler(launch.info["pids"][n]) == os.SCHED_RR for n in path):
-                break
-            time.sleep(0.1)
-        seen = {n: set(thread_policies(pid).values()) for n, pid in launch.info["pids"].items()}
-        levels = {n: os.sched_getparam(launch.info["pids"][n]).sched_priority for n in path}
-        launcher = launch.info["launcher_pid"]
-        launcher_main, launcher_all = os.sched_getscheduler(launcher), thread_policies(launcher)
-        code, summary = launch.finish(120)
-    for name in path:
-        assert seen[name] == {os.SCHED_RR}, (name, seen[name])
-    assert levels == {"world": 11, **{f"agent-{i}": 10 for i in range(4)}}
-    assert seen["tube"] == {os.SCHED_OTHER}
-    assert launcher_main == os.SCHED_OTHER
-    assert os.SCHED_RR in launcher_all.values()  # the router's threads
-    assert code == 0, summary
-    assert summary["arrived"] == 4 and summary["collisions"] == 0
+    if wall_flight.rt_problem:
+        pytest.skip(wall_flight.rt_problem)
+    for name in ["world", *(f"agent-{i}" for i in range(4))]:
+        assert wall_flight.policies[name] == {os.SCHED_RR}, (name, wall_flight.policies[name])
+    assert wall_flight.levels == {"world": 11, **{f"agent-{i}": 10 for i in range(4)}}
+    assert wall_flight.policies["tube"] == {os.SCHED_OTHER}
+    assert wall_flight.launcher_main == os.SCHED_OTHER
+    assert os.SCHED_RR in wall_flight.launcher_all  # the router's threads
+    assert wall_flight.code == 0, wall_flight.summary
+    assert wall_flight.summary["arrived"] == 4 and wall_flight.summary["collisions"] == 0
 
 
 @pytest.mark.slow

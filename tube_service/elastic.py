@@ -129,7 +129,8 @@ def _crossings(
     rel = verts[None, :, :] - origin[:, None, :]  # (m, k, 2)
     w = np.einsum("mkj,mj->mk", rel, tang)
     eta = np.einsum("mkj,mj->mk", rel, norm)
-    w1, eta1 = np.roll(w, -1, axis=1), np.roll(eta, -1, axis=1)
+    w1 = np.concatenate((w[:, 1:], w[:, :1]), axis=1)  # each vertex's successor (np.roll)
+    eta1 = np.concatenate((eta[:, 1:], eta[:, :1]), axis=1)
     cross = (w * w1 <= 0.0) & (w != w1)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = np.where(cross, w / (w - w1), 0.0)

@@ -312,16 +312,22 @@ def _local_cuts(
     return ring if float(np.max(_slack(ring, chain))) <= 1e-7 else None
 
 
+def _next(a: np.ndarray) -> np.ndarray:
+    """Each vertex's successor round the ring: np.roll(a, -1, axis=0), at a fraction of its cost
+    (the hull builder calls it tens of thousands of times a run)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
 def _holds(ring: np.ndarray, q: np.ndarray) -> bool:
     """Whether the convex ccw ring holds the point q (on its edge counts)."""
-    e = np.roll(ring, -1, axis=0) - ring
+    e = _next(ring) - ring
     cross = e[:, 0] * (q[1] - ring[:, 1]) - e[:, 1] * (q[0] - ring[:, 0])
     return bool(np.all(cross >= -1e-12))
 
 
 def _area(ring: np.ndarray) -> float:
     x, y = ring[:, 0], ring[:, 1]
-    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+    return 0.5 * abs(float(x @ _next(y) - y @ _next(x)))
 
 
 def _bridged(ring: np.ndarray, chain: np.ndarray) -> bool:
@@ -332,7 +338,7 @@ def _bridged(ring: np.ndarray, chain: np.ndarray) -> bool:
 
 def _slack(ring: np.ndarray, chain: np.ndarray) -> np.ndarray:
     """How deep inside the convex ccw ring each chain point lies (negative: outside)."""
-    e = np.roll(ring, -1, axis=0) - ring
+    e = _next(ring) - ring
     length = np.maximum(np.linalg.norm(e, axis=1), 1e-12)  # a repeated vertex: zero normal
     n = np.column_stack([e[:, 1], -e[:, 0]]) / length[:, None]
     slack = np.einsum("ij,ij->i", n, ring)[:, None] - n @ chain.T  # (edges, chain points)
@@ -425,7 +431,7 @@ def _left_of(a: tuple[float, float], b: tuple[float, float], p: tuple[float, flo
 
 def halfspaces(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outward unit normals A and offsets b of a ccw convex polygon: inside is A x <= b."""
-    e = np.roll(verts, -1, axis=0) - verts
+    e = _next(verts) - verts
     length = np.linalg.norm(e, axis=1)
     ok = length > _EDGE_EPS
     n = np.column_stack([e[ok, 1], -e[ok, 0]]) / length[ok, None]
