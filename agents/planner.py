@@ -567,10 +567,22 @@ class Planner:
         return x_pred if np.all(np.isfinite(x_pred)) else None
 
     def _planar(self, band: float | None) -> bool:
-        """Collision normals horizontal: always, never, or when the band is too low ("auto")."""
+        """Collision normals horizontal: always, never, or when the band is too low ("auto").
+
+        Too low for what the rows ask: two agents one above the other keep theta_z (r'_min +
+        2 collision_buffer) apart in z, and their centres may use the band less the altitude
+        rows' tightening (tube_margin, capped by altitude_margin_share, and the backoff) at
+        each end. A band taller than theta_z r'_min but not than that makes a vertical
+        separation that no pair of plans can keep: the pair is pushed against the floor and
+        the ceiling, the hard QP is infeasible and the slack plan leaves the band.
+        """
         mode = self.cfg.planar_normals
         if mode == "auto":
-            return band is not None and band < self.cfg.theta_z * self.r_safe
+            if band is None:
+                return False
+            tight = min(self.tube_margin, self.cfg.altitude_margin_share * band)
+            usable = band - 2.0 * (tight + self.backoff)
+            return usable < self.cfg.theta_z * (self.r_safe + 2.0 * self.cfg.collision_buffer)
         return bool(mode)
 
     def _own_now(self, t: float, x0: np.ndarray) -> np.ndarray:

@@ -651,3 +651,33 @@ def test_inside_the_tube_the_previous_plans_side_is_kept() -> None:
     _, planner, out, _ = _backed_off_beside_a_stopped_neighbour(relinearise=True, outside=False)
     assert planner.counters["relinearised"] == 0
     assert "non-cooperative" not in out.diag.status
+
+
+@pytest.mark.parametrize(
+    ("z_max", "sideways"),
+    [
+        (1.9, True),  # 0.9 m: taller than theta_z r'_min = 0.8 m, lower once tightened
+        (1.7, True),  # 0.7 m: lower than theta_z r'_min itself
+        (2.6, False),  # 1.6 m: a vertical separation fits, rows keep their z
+    ],
+)
+def test_a_band_too_low_for_a_vertical_separation_separates_sideways(
+    z_max: float, sideways: bool
+) -> None:
+    """planar_normals = "auto": an agent 0.3 m above a hovering neighbour moves away sideways
+    when its band, less the altitude rows' margins, cannot hold theta_z (r'_min + 2 buffer)
+    in z; a pair pushed apart vertically there only meets the floor and the ceiling."""
+    cfg = msgspec.structs.replace(PlannerConfig(), time_budget_ms=math.inf)
+    planner = Planner(0, cfg)
+    above = np.array([0.0, 0.0, 1.45])
+    hull = box_hull(-2, 2, -2, 2, above, z=(1.0, z_max))
+    neighbour = hold_apt(1, [0.05, 0.0, 1.15], cfg, t0=0.0)
+    x0 = np.concatenate([above, np.zeros(3)])
+    planner.step(PlanInput(0.0, x0, hull, [neighbour], np.zeros(3)))  # announces a hover
+    out = planner.step(PlanInput(cfg.h, x0, hull, [hold_apt(1, [0.05, 0, 1.15], cfg)], np.zeros(3)))
+    rise = float(out.positions[-1, 2] - above[2])
+    side = float(abs(out.positions[-1, 0] - above[0]))
+    if sideways:
+        assert abs(rise) < 1e-6 and side > 0.1, (rise, side)
+    else:
+        assert rise > 0.1, (rise, side)

@@ -64,7 +64,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # side by side (both turn alike: the halves stay complementary). 0 with "per_step".
     normal_twist: float = 0.2
     # Horizontal collision normals: True, False (the paper), or "auto": when the hull's altitude
-    # band is lower than theta_z r'_min, where no vertical separation fits.
+    # band, less the altitude rows' margins, is lower than theta_z (r'_min + 2 collision_buffer),
+    # where no vertical separation the rows ask for fits (Planner._planar).
     planar_normals: bool | Literal["auto"] = "auto"
     comm_range: float = 5.0  # neighbours farther than this are ignored (m)
     max_neighbours: int = 12  # collision rows allocated once for this many neighbours
