@@ -354,6 +354,9 @@ class Planner:
         weight[first] *= cfg.first_step_collision_price
         soft = SoftRows(rows_all, np.concatenate(lower), weight)
         self.slack: QPSolver = make_solver(cfg.solver, P, q, self.A_hard, l1, u1, settings, soft)
+        # The same soft problem for OSQP, made on first need (_solve_slack).
+        self._slack_problem = (P, settings, soft)
+        self._slack_backup: QPSolver | None = None
 
     @staticmethod
     def _feasible_placeholder(m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -378,6 +381,7 @@ class Planner:
             "errors": 0,
             "rejected_apts": 0,
             "relinearised": 0,  # slack-rung steps that kept Planner._relinearised's plan
+            "slack_backup": 0,  # slack solves DAQP failed and OSQP took over (_solve_slack)
         }
 
     # ---------------------------------------------------------------- the step
@@ -879,7 +883,7 @@ class Planner:
             remaining = self._remaining(t_start, budget)
             if remaining > 0:
                 t_solve = time.perf_counter()
-                result = self._solve_slack(f, bounds, warm, remaining)
+                result = self._solve_slack(f, bounds, warm, remaining, t_start)
                 solve_ms += (time.perf_counter() - t_solve) * 1e3
                 iters += result.iterations
                 statuses.append(f"slack: {result.status}")
@@ -917,11 +921,46 @@ class Planner:
         shifted = np.vstack([prev[shift:], np.repeat(prev[-1:], shift, axis=0)])
         return shifted.ravel()
 
-    def _solve_slack(self, f, bounds: _Bounds, warm: np.ndarray, remaining: float) -> QPResult:
-        """Rung 2: the same rows, tube and collision rows relaxed by penalised slack >= 0."""
-        self.slack.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data, A_dense=self._A_dense)
-        self.slack.warm_start(warm)
-        return self.slack.solve(remaining)
+    def _solve_slack(
+        self, f, bounds: _Bounds, warm: np.ndarray, remaining: float, t_start: float | None = None
+    ) -> QPResult:
+        """Rung 2: the same rows, tube and collision rows relaxed by penalised slack >= 0.
+
+        The slack problem is always feasible, yet an active-set solver can cycle on it: a
+        degenerate set of soft rows (a crowd's separations and the hull's faces meeting at one
+        point) took DAQP past its iteration limit from a warm and from a cold start alike, and
+        the step fell to the fallback, whose plan flew the agent out of the tube (a generated
+        start of 30 agents). OSQP's splitting method does not cycle: it solves that problem in
+        a few hundred iterations, so it takes over when DAQP fails, in the time that is left.
+        """
+        result = self._solve_soft(self.slack, f, bounds, warm, remaining)
+        if result.ok or self.cfg.solver == "osqp" or t_start is None:
+            return result
+        budget = self.cfg.time_budget_ms * 1e-3
+        left = self._remaining(t_start, budget)
+        if left <= 0:
+            return result
+        if self._slack_backup is None:
+            P, settings, soft = self._slack_problem
+            l1, u1 = self._feasible_placeholder(self.lay.m)
+            q = np.zeros(self.n)
+            self._slack_backup = make_solver("osqp", P, q, self.A_hard, l1, u1, settings, soft)
+        backup = self._solve_soft(self._slack_backup, f, bounds, warm, left)
+        self.counters["slack_backup"] += 1
+        return QPResult(
+            x=backup.x,
+            ok=backup.ok,
+            status=f"{result.status}; osqp {backup.status}",
+            iterations=result.iterations + backup.iterations,
+            solve_ms=result.solve_ms + backup.solve_ms,
+        )
+
+    def _solve_soft(
+        self, solver: QPSolver, f, bounds: _Bounds, warm: np.ndarray, remaining: float
+    ) -> QPResult:
+        solver.update(q=f, l=bounds.l, u=bounds.u, Ax=self.A_hard.data, A_dense=self._A_dense)
+        solver.warm_start(warm)
+        return solver.solve(remaining)
 
     def _row_values(self, U: np.ndarray, bounds: _Bounds | None) -> np.ndarray | None:
         """A U for the returned plan (None without rows or a finite plan): one product shared

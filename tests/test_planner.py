@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -14,8 +15,11 @@ from agents.apt import APT
 from agents.collision import fallback_normals, halfspaces, scaled_distance
 from agents.model import rollout
 from agents.planner import PlanInput, Planner, cost_matrices, cost_value, limit_facets
+from agents.qp import QPResult
 from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.config.scenario import resolve
 from swarm_runtime.geometry import HullConstraint
+from tools.simulate import simulate
 
 
 def paper_config(**overrides) -> PlannerConfig:
@@ -681,3 +685,35 @@ def test_a_band_too_low_for_a_vertical_separation_separates_sideways(
         assert abs(rise) < 1e-6 and side > 0.1, (rise, side)
     else:
         assert rise > 0.1, (rise, side)
+
+
+def test_a_slack_problem_daqp_cannot_solve_goes_to_osqp_not_to_the_fallback(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The slack QP is always feasible; when DAQP fails on it (cycling, iteration limit) the
+    step is still planned on the slack rung, by OSQP on the same problem, not by the fallback."""
+    cfg = msgspec.structs.replace(PlannerConfig(), time_budget_ms=math.inf)
+    planner = Planner(0, cfg)
+    failed = QPResult(x=None, ok=False, status="iteration limit", iterations=4001,
+                                  solve_ms=0.0)  # fmt: skip
+    monkeypatch.setattr(planner.slack, "solve", lambda time_limit_s=0.0: failed)
+    hull = box_hull(-2, 2, -0.5, 0.5, [1.5, 0.0, 1.0])
+    x0 = np.array([0.0, 0.9, 1.0, 0.0, 0.0, 0.0])  # outside its hull: straight to the slack rung
+    hull = HullConstraint(A=hull.A, b=hull.b, z_min=0.5, z_max=1.5, subgoal=hull.subgoal,
+                          outside=True)  # fmt: skip
+    planner.step(PlanInput(0.0, x0, hull, [], np.zeros(3)))  # the first step announces
+    out = planner.step(PlanInput(cfg.h, x0, hull, [], np.zeros(3)))
+    assert out.diag.rung == 2, out.diag.status
+    assert out.diag.status.startswith("hull outside") and "iteration limit; osqp" in out.diag.status
+    assert planner.counters["slack_backup"] == 1
+    assert out.velocities[0][1] < 0  # heading back in, as the slack plan does
+
+
+def test_a_generated_start_that_made_daqp_cycle_never_falls_back() -> None:
+    """tests/scenarios/gen-curved-84.toml (battery seed 0): 30 agents packed at the start; at
+    0.8 s one agent's slack QP took DAQP past its iteration limit warm and cold, and the
+    fallback plan then flew it 8 cm out of the tube."""
+    path = str(Path(__file__).parent / "scenarios" / "gen-curved-84.toml")
+    metrics = simulate(resolve(path, ["run.duration=1.2"])).metrics
+    assert metrics.fallbacks.get("3", 0) == 0, metrics.fallbacks
+    assert metrics.fallbacks.get("2", 0) > 0  # the slack rung was needed: the case is hard
