@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -265,42 +263,3 @@ def test_a_reordered_swarm_still_all_arrives() -> None:
     assert m.arrived == m.agents == 12 and m.collisions == 0 and m.tube_violations == 0
     layout = build_layout(s)
     assert len({tuple(t.exit_slot) for t in layout.tasks.values()}) == 12
-
-
-def test_a_slot_the_deformed_tube_leaves_moves_behind_the_rows_and_comes_back() -> None:
-    """The tube bent 0.4 m to the left over the exit (an obstacle stopped beside it): the
-    unparked slots on the right are outside it and go behind the rows, inside the tube and
-    clear of every other slot; their holders are given slots again; the parked keep theirs;
-    with the tube back, the slots return."""
-    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
-    parked = {1: _at(9.5, 0.0), 2: _at(9.5, 0.55)}
-    exits.step(parked)
-    pos = {**parked, 0: _at(8.9, -0.5), 3: _at(8.4, -0.5), 4: _at(8.4, 0.0), 5: _at(8.4, 0.5)}
-    exits.step(pos)
-    assert exits.parked == {1, 2}
-    home = exits.slots.copy()
-    bent = Tube.straight((0.0, 0.4), (10.0, 0.4), 1.0, (0.5, 1.5), 0.4)
-    assert np.all(bent.clearances(home[[0, 3], :2]) < 0)  # the two right-hand slots are out
-    new = exits.step(pos, bent)
-    moved = [j for j in range(6) if not np.array_equal(exits.slots[j], home[j])]
-    assert moved == [0, 3]
-    assert np.all(bent.clearances(exits.slots[:, :2]) > 0)  # every slot reachable now
-    assert np.all(exits.slots[moved, 0] < 9.0)  # behind the rows: nobody has to pass them
-    gaps = np.linalg.norm(exits.slots[:, None, :2] - exits.slots[None, :, :2], axis=2)
-    assert gaps[~np.eye(6, dtype=bool)].min() >= 0.5 - 1e-9
-    assert {exits.holds[a] for a in (1, 2)} == {1, 2}  # the parked keep their slots
-    assert sorted(exits.holds.values()) == list(range(6))  # everyone holds one, each its own
-    assert 0 in new and bent.clearance(new[0].exit_slot[:2]) > 0
-    exits.step(pos, TUBE)
-    assert np.array_equal(exits.slots, home)  # the tube gave the places back
-
-
-@pytest.mark.slow
-def test_a_stopped_obstacle_over_the_exit_rows_leaves_no_one_waiting() -> None:
-    """tests/scenarios/gen-stopping-102.toml (battery seed 0): an obstacle stops where the tube
-    bends over an exit slot; its holder stood 0.45 m short of it for good and three agents
-    waited for its row (23 of 27 arrived in 124 s)."""
-    s = scenarios.resolve(str(Path(__file__).parent / "scenarios" / "gen-stopping-102.toml"))
-    m = simulate(s).metrics
-    assert m.arrived == m.agents == 27, m.holding_why
-    assert m.collisions == 0 and m.tube_violations == 0 and m.obstacle_collisions == 0

@@ -30,13 +30,6 @@ from tube_service.layout import lateral_offset
 from tube_service.tube import Tube
 
 _ROW_TOLERANCE = 0.05  # m of arc length: slots closer than this along the tube share a row
-# A slot the tube's effective boundary has passed over is left: the planner keeps its centre
-# eps = 3 sigma = 0.09 m inside the boundary (planner.tube_margin), and the world counts arrival
-# within 0.15 m of the slot, so a slot a few centimetres inside is still reached, one outside
-# is not for long (the wall wobbles by centimetres as the elastic tube settles).
-LEFT_BELOW = 0.0
-_SPARE_ROWS = 3  # rows behind the last one searched for a slot's new place
-_LATERAL_STEP = 0.05  # m between the lateral places tried across a section
 
 
 class ExitAssigner:
@@ -51,7 +44,7 @@ class ExitAssigner:
         wait_standoff: float = 0.5,
     ) -> None:
         self.tube = tube
-        self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())]).reshape(-1, 3)
+        self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())])
         s = self._s = np.array([tube.project(p[:2]) for p in self.slots])
         self._lateral = np.array([lateral_offset(tube, p) for p in self.slots])
         # Row index per slot, 0 the deepest: slots sorted by arc length, grouped by tolerance.
@@ -61,22 +54,7 @@ class ExitAssigner:
             if prev is not None and s[prev] - s[j] > _ROW_TOLERANCE:
                 row += 1
             self._row[j], prev = row, j
-        self.claim_distance = claim_distance
         self.s_claim = float(s.min()) - claim_distance if len(s) else float("inf")
-        # Slots the layout put inside the tube (not those past its end) are moved when the
-        # deformed tube leaves them (`follow`); rows are row_gap apart, slots at least spacing.
-        clear = tube.clearances(self.slots[:, :2]) if len(s) else np.zeros(0)
-        self._inside = clear > LEFT_BELOW
-        # a new place is as far inside as the layout put its slots
-        self.inset = float(clear[self._inside].min()) if np.any(self._inside) else 0.0
-        pair = np.linalg.norm(self.slots[:, None, :2] - self.slots[None, :, :2], axis=2)
-        pair[np.eye(len(s), dtype=bool)] = np.inf
-        self.spacing = float(pair.min()) if len(s) > 1 else tube.r_safe
-        heads = np.array([s[self._row == r].mean() for r in np.unique(self._row)])
-        self.row_gap = float(np.min(-np.diff(heads))) if heads.size > 1 else self.spacing
-        self.relocated = 0  # slots moved behind the rows because the tube left them
-        self._home = (self.slots.copy(), self._s.copy(), self._lateral.copy(), self._row.copy())
-        self._followed: Tube | None = None
         self.park_distance = park_distance
         self.wait_standoff = wait_standoff
         # How far apart the agents keep (the tube's r'): the width of a way another stands in.
@@ -90,15 +68,10 @@ class ExitAssigner:
             lane=float(self._lateral[j]), exit_slot=self.slots[j].copy(), wait_s=wait_s
         )
 
-    def step(
-        self, positions: Mapping[int, np.ndarray], tube: Tube | None = None
-    ) -> dict[int, AgentTask]:
-        """The agents whose slot changed this step, with their new task. `tube`: the tube as it
-        is now (deformed around obstacles); slots it has left are moved (`follow`)."""
+    def step(self, positions: Mapping[int, np.ndarray]) -> dict[int, AgentTask]:
+        """The agents whose slot changed this step, with their new task."""
         pos = {a: np.asarray(p, dtype=float)[:3] for a, p in sorted(positions.items())}
         changed: dict[int, AgentTask] = {}
-        if tube is not None:
-            self.follow(tube)
         for a, j in self.holds.items():
             if a in self.parked or a not in pos:
                 continue
@@ -134,79 +107,6 @@ class ExitAssigner:
                     self.holds[a], self._waits[a] = j, wait
                     changed[a] = self.task(j, wait)
         return changed
-
-    def follow(self, tube: Tube) -> None:
-        """Move the slots nobody has parked in that the deformed tube has left, behind the rows.
-
-        An obstacle that stops beside the exit bends the wall over the slots there: a slot
-        outside the tube's effective boundary cannot be reached, its holder
-        stops short of it for good, and the rows behind wait for that row for ever (a generated
-        stopping obstacle: 23 of 27 arrived). Moved within its row it would crowd the
-        neighbours parked there; behind the last row there is room, and nobody has to pass a
-        slot there to reach another (agents fill the rows from the far end). The slot takes the
-        nearest place to its old lateral offset that is `inset` inside the tube now (as far as
-        the layout put its slots) and
-        `spacing` from every other slot, in the first of _SPARE_ROWS rows behind that has one;
-        its holder loses it and the step's ranking gives the slots out again. A moved slot
-        returns when the tube gives its place back (a crossing obstacle has passed) and nobody
-        has parked at it; it is moved again if the tube leaves its new place too."""
-        if tube is self._followed:
-            return  # the same tube: the same slots inside it
-        self._followed = tube
-        parked = {self.holds[a] for a in self.parked}
-        away = [
-            j
-            for j in range(len(self.slots))
-            if self._inside[j] and j not in parked
-            and tube.clearance(self.slots[j][:2]) < LEFT_BELOW
-        ]  # fmt: skip
-        for j in away:
-            place = self._spare_place(tube, j)
-            if place is None:
-                continue  # no room behind either: the slot stays (its holder waits)
-            self._place(j, place, int(self._row.max()) + 1)
-            self.s_claim = min(self.s_claim, float(self._s[j]) - self.claim_distance)
-            self.relocated += 1
-        home = self._home[0]
-        back = [
-            j
-            for j in range(len(self.slots))
-            if j not in parked and not np.array_equal(self.slots[j], home[j])
-            and tube.clearance(home[j][:2]) >= self.inset
-        ]  # fmt: skip
-        for j in back:  # the tube gave the place back (an obstacle passed): the slot returns
-            self._place(j, home[j].copy(), int(self._home[3][j]))
-
-    def _place(self, j: int, place: np.ndarray, row: int) -> None:
-        """Slot j is at `place` in `row` now; its holder loses it (the ranking gives it out)."""
-        self.slots[j] = place
-        self._s[j] = self.tube.project(place[:2])
-        self._lateral[j] = lateral_offset(self.tube, place)
-        self._row[j] = row
-        for a in [a for a, k in self.holds.items() if k == j]:
-            del self.holds[a]
-            self._waits.pop(a, None)
-
-    def _spare_place(self, tube: Tube, j: int) -> np.ndarray | None:
-        """Where slot j can go behind the rows (see `follow`), or None."""
-        last = float(self._s.min())
-        others = np.delete(self.slots, j, axis=0)[:, :2]
-        for row in range(1, _SPARE_ROWS + 1):
-            s = last - row * self.row_gap
-            if s < 0.0:
-                return None
-            centre, normal = self.tube.point_at(s), self.tube.normal_at(s)
-            half = float(np.max(self.tube.radii)) + 1.0  # the deformed tube may lie off centre
-            lateral = np.arange(-half, half + 1e-9, _LATERAL_STEP)
-            pts = centre[None, :] + lateral[:, None] * normal[None, :]
-            ok = tube.clearances(pts) >= self.inset
-            if others.size:
-                gap = np.linalg.norm(pts[:, None, :] - others[None, :, :], axis=2).min(axis=1)
-                ok &= gap >= self.spacing - 1e-6
-            if np.any(ok):
-                k = int(np.argmin(np.where(ok, np.abs(lateral - self._lateral[j]), np.inf)))
-                return np.array([*pts[k], self.slots[j][2]])
-        return None
 
     def _promote(self, pos: Mapping[int, np.ndarray], changed: dict[int, AgentTask]) -> None:
         """Parked agents move up into a free slot of the next deeper row when they are nearer to
