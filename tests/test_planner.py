@@ -709,6 +709,7 @@ def test_a_slack_problem_daqp_cannot_solve_goes_to_osqp_not_to_the_fallback(
     assert out.velocities[0][1] < 0  # heading back in, as the slack plan does
 
 
+@pytest.mark.slow  # 30 agents for 1.2 s: kept out of `make check`'s two minutes
 def test_a_generated_start_that_made_daqp_cycle_never_falls_back() -> None:
     """tests/scenarios/gen-curved-84.toml (battery seed 0): 30 agents packed at the start; at
     0.8 s one agent's slack QP took DAQP past its iteration limit warm and cold, and the
