@@ -922,7 +922,7 @@ class Planner:
         return shifted.ravel()
 
     def _solve_slack(
-        self, f, bounds: _Bounds, warm: np.ndarray, remaining: float, t_start: float | None = None
+        self, f, bounds: _Bounds, warm: np.ndarray, remaining: float, t_start: float
     ) -> QPResult:
         """Rung 2: the same rows, tube and collision rows relaxed by penalised slack >= 0.
 
@@ -934,7 +934,7 @@ class Planner:
         a few hundred iterations, so it takes over when DAQP fails, in the time that is left.
         """
         result = self._solve_soft(self.slack, f, bounds, warm, remaining)
-        if result.ok or self.cfg.solver == "osqp" or t_start is None:
+        if result.ok or self.cfg.solver == "osqp":
             return result
         budget = self.cfg.time_budget_ms * 1e-3
         left = self._remaining(t_start, budget)
