@@ -318,6 +318,9 @@ class Planner:
         self._no_ids = np.zeros(0, dtype=np.intp)
         self._noncoop_rows = False  # the last collision rows hold a non-cooperative neighbour
         self._coll_ids = self._no_ids
+        # Per imposed neighbour, the shortfall of its own it asked us to carry (_given_up).
+        self._no_given = np.zeros((0, self.K))
+        self._coll_given = self._no_given
         self._theta_v = np.array(cfg.theta_v)
         self._theta_u = np.array(cfg.theta_u)
 
@@ -744,6 +747,7 @@ class Planner:
         APT points to our current position (Planner._relinearised)."""
         cfg, lay = self.cfg, self.lay
         self._coll_ids = self._no_ids
+        self._coll_given = self._no_given
         self._noncoop_rows = False
         valid: list[APT] = []
         rejected = 0
@@ -839,6 +843,7 @@ class Planner:
         l[self._coll.start : self._coll.start + n_act * self.K] = low.ravel()
         self._coll_scale[: n_act * self.K] = np.repeat(scale[:, 0], self.K)
         self._coll_ids = ids[sel]
+        self._coll_given = given[sel]
         active_ids = tuple((int(ids[s]), int(k_risk[s]) + 1) for s in sel)
         return active_ids, rejected, True
 
@@ -1040,8 +1045,12 @@ class Planner:
         low = bounds.l[rows]
         with np.errstate(invalid="ignore"):
             gap = (low - r[rows]) / self._coll_scale[: low.size] - self.backoff
-        gap = np.clip(np.where(np.isfinite(low), gap, 0.0), 0.0, 0.5 * self.r_safe)
-        gap = gap.reshape(ids.size, self.K)
+        gap = np.where(np.isfinite(low), gap, 0.0).reshape(ids.size, self.K)
+        # Only what falls short of our own half: the neighbour's own shortfall that we were
+        # asked to carry on top and could not is its deficit, not ours. Counted in, a boxed
+        # pair echoed each deficit back to the other, which could carry it no better, and the
+        # requests grew step by step in a crowd (a generated bottleneck: 9 planned pairs short).
+        gap = np.clip(gap - self._coll_given, 0.0, 0.5 * self.r_safe)
         return {int(j): g for j, g in zip(ids, gap, strict=True) if j >= 0 and g.max() > 0}
 
     @staticmethod

@@ -4,16 +4,20 @@ update."""
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
 import shapely
 
+from swarm_runtime.config import scenario as scenarios
 from swarm_runtime.config.tube import ElasticConfig
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
+from tube_service.layout import build_layout
 from tube_service.tube import Tube, paper_dynamic_tube
 
+SCENARIOS = Path(__file__).parent / "scenarios"
 BAND = (0.5, 2.5)
 H = 0.2
 
@@ -231,3 +235,38 @@ def test_walls_follow_agents_that_make_room() -> None:
         c = float(res.tube.clearances(agent)[0])
         agent = agent + np.array([0.0, max(0.0, 0.1 - c)])
     assert np.allclose(held.offset, free.offset, atol=1e-6)  # same tube, a little later
+
+
+# The offsets a generated run (gen-stopping-67: 32 agents, an obstacle that stops 0.5 m inside a
+# straight tube) reached at t = 20 s: the deformation round the stopped obstacle, eased where the
+# walls yielded to queued agents, bent more sharply than its target (waypoints 34-69 of 96).
+_EASED_OFFSETS = [
+    0.0026, 0.015, 0.0489, 0.1136, 0.2081, 0.252, 0.2641, 0.2988, 0.3641, 0.4587, 0.5726,
+    0.6427, 0.6805, 0.6613, 0.6565, 0.6509, 0.6284, 0.6016, 0.5723, 0.5589, 0.5556, 0.5481,
+    0.5362, 0.5233, 0.5129, 0.4493, 0.4082, 0.4448, 0.4744, 0.4211, 0.3234, 0.2306, 0.1417,
+    0.065, 0.0216, 0.0042,
+]  # fmt: skip
+
+
+def test_a_deformation_whose_next_move_would_fold_goes_on_straight_to_its_target() -> None:
+    """The rate-limited move from that shape folds the tube at every update; refused each time,
+    the tube stood half-deformed for good, the stretch stayed blocked and 17 agents waited
+    before it until the run ended. The same distance straight towards the target does not fold:
+    the tube reaches its target and the stretch opens."""
+    nominal = build_layout(scenarios.resolve(SCENARIOS / "gen-stopping-67.toml")).tube
+    ob = Obstacle(0, "ellipse", (0.26, 0.25), 2.1, path=np.array([[-1.85, -12.705]]))
+    el = ElasticTube(nominal, cfg := ElasticConfig())
+    offsets = np.zeros(el.offset.size)
+    offsets[34 : 34 + len(_EASED_OFFSETS)] = _EASED_OFFSETS
+    el.offset, el.tube = offsets, el._shifted(offsets)
+    blocked_at_first = None
+    for k in range(60):
+        prev = el.tube.centreline
+        res = el.step(20.0 + k * H, H, [ob])
+        assert np.hypot(*(res.tube.centreline - prev).T).max() <= cfg.v_shift * H + 1e-12
+        blocked_at_first = res.blocked if blocked_at_first is None else blocked_at_first
+        assert _intrusion_covered(res.tube, ob, 20.0 + k * H, res.blocked)
+    assert blocked_at_first  # the half-deformed tube blocks the stretch
+    assert np.max(np.abs(el.offset - el.target)) < 1e-3
+    assert not res.blocked  # deformed round the obstacle, the tube is open again
+    assert el.fold_rejections == 0

@@ -608,6 +608,20 @@ def test_a_neighbours_shortfall_is_kept_on_top_of_our_half_if_fresh() -> None:
     np.testing.assert_allclose(rows["stale"], rows["stale-none"])
 
 
+def test_a_shortfall_counts_only_what_falls_short_of_our_own_half() -> None:
+    """Asked by a neighbour to carry its shortfall on top of our half, and boxed in so that we
+    carry neither, we report only our own half's shortfall: echoed back, the neighbour's own
+    deficit went to and fro in a boxed pair (which could carry it no better) and the requests
+    grew step by step in a crowd (a generated bottleneck: 9 pairs of plans short)."""
+    cfg = paper_config(shortfall_margin=True, first_step_collision_price=1.0)
+    asked = np.full(cfg.K, 0.1)
+    _, out = _squeezed(cfg, asked)
+    assert out.diag.rung == 2 and set(out.shortfalls) == {1}
+    own_half = np.clip(out.positions[:, 0] - (0.0 + 0.2) / 2 + 0.2, 0.0, cfg.r_safe / 2)
+    np.testing.assert_allclose(out.shortfalls[1], own_half, atol=2e-3)
+    assert out.shortfalls[1].max() < own_half.max() + 0.05  # not the 0.1 asked on top
+
+
 # ------------------------------------------------------------------ non-cooperative neighbours
 
 

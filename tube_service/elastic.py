@@ -440,6 +440,37 @@ class ElasticTube:
         shape = self._base + offsets[:, None] * self._norm
         return self.nominal.with_centreline(shape, self.tube.version + 1)
 
+    def _placed(self, new: np.ndarray, occupants: np.ndarray | None) -> tuple[np.ndarray, Tube]:
+        """The offsets `new` and their tube, the walls yielding to `occupants` if given
+        (TubeGeometryError if the tube would fold)."""
+        if occupants is None:
+            return new, self._shifted(new)
+        return self._yielding(new, occupants)
+
+    def _straight_step(
+        self, new: np.ndarray, target: np.ndarray, occupants: np.ndarray | None
+    ) -> tuple[np.ndarray, Tube]:
+        """When the rate-limited move `new` would fold the tube: the same distance straight
+        towards the target instead, or no move (`fold_rejections`).
+
+        The rate limit moves each waypoint on its own, and the walls' yielding holds some of
+        them back, so the offsets can bend more sharply than either the current shape or the
+        target: a stopped obstacle's deformation, eased around queued agents, came to a shape
+        whose every next move folded, and the tube stood half-deformed for good (the stretch
+        stayed blocked, the queue waited forever). A step along target - offset is a blend of
+        two shapes that do not fold; scaled so that no waypoint moves further than the largest
+        move of `new`, it keeps the speed limit."""
+        move = target - self.offset
+        reach = float(np.max(np.abs(move)))
+        if reach > 1e-12:
+            frac = min(1.0, float(np.max(np.abs(new - self.offset))) / reach)
+            try:
+                return self._placed(self.offset + frac * move, occupants)
+            except TubeGeometryError:
+                pass
+        self.fold_rejections += 1
+        return self.offset.copy(), self.tube
+
     def _yielding(self, new: np.ndarray, occupants: np.ndarray) -> tuple[np.ndarray, Tube]:
         """The offsets `new` and their tube, held back where a wall would pass over an agent.
 
@@ -494,16 +525,15 @@ class ElasticTube:
         new = self._move(target, dt)
         changed = not np.array_equal(new, self.offset)
         if changed:
+            pts = None
+            if occupants is not None and self.cfg.yield_to_agents:
+                pts = np.asarray(occupants, dtype=float).reshape(-1, 2)
+                pts = pts[np.all(np.isfinite(pts), axis=1)]
             try:
-                if occupants is None or not self.cfg.yield_to_agents:
-                    tube = self._shifted(new)
-                else:
-                    pts = np.asarray(occupants, dtype=float).reshape(-1, 2)
-                    new, tube = self._yielding(new, pts[np.all(np.isfinite(pts), axis=1)])
-                changed = not np.array_equal(new, self.offset)
+                new, tube = self._placed(new, pts)
             except TubeGeometryError:
-                self.fold_rejections += 1
-                changed = False
+                new, tube = self._straight_step(new, target, pts)
+            changed = not np.array_equal(new, self.offset)
         max_shift = float(np.max(np.abs(new - self.offset))) if changed else 0.0
         if changed:
             self.tube = tube
