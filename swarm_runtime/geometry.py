@@ -1,8 +1,10 @@
-"""Geometry shared by the tube service (which builds it) and the planner (which uses it), and
-the interpolation of planned trajectories (APTs) that the planner and the metrics share.
+"""Geometry that more than one layer needs: the local hulls the tube service builds and the
+planner uses, the tube's frames (tangents and normals at the waypoints) and effective radii that
+the tube core and the scene drawing share, and the interpolation of planned trajectories (APTs)
+that the planner and the metrics share.
 
-Kept as plain numpy-backed dataclasses so the pure cores can exchange them without a bus; the wire
-message of the runtime is converted to and from these at the process boundary.
+Kept as plain numpy-backed dataclasses and functions so the pure cores can exchange them without a
+bus; the wire message of the runtime is converted to and from these at the process boundary.
 """
 
 from __future__ import annotations
@@ -10,6 +12,62 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+MIN_SEGMENT = 1e-6  # m: consecutive waypoints closer than this are "coincident"
+
+
+class TubeGeometryError(ValueError):
+    """The tube cannot be built from the given geometry; the message names the problem."""
+
+
+def left_normal(v: np.ndarray) -> np.ndarray:
+    """Rotate 2-vectors (..., 2) by +90 degrees: the left normal of a tangent."""
+    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+def waypoint_frames(centreline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-waypoint unit tangents, unit left normals (n, 2) and arc lengths (n,) of a centreline
+    (n >= 2, 2). At an inner waypoint the tangent bisects the adjacent segments' directions, so the
+    normal bisects their normals (docs/METHOD.md, "Tube and effective radius").
+
+    Raises TubeGeometryError on coincident waypoints or an exact reversal of direction.
+    """
+    seg = np.diff(centreline, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    bad = np.flatnonzero(seg_len < MIN_SEGMENT)
+    if bad.size:
+        i = int(bad[0])
+        raise TubeGeometryError(
+            f"waypoints {i} and {i + 1} coincide at {centreline[i].tolist()}: "
+            "remove duplicates (the tangent is undefined)"
+        )
+    seg_t = seg / seg_len[:, None]
+    tang = np.empty_like(centreline)
+    tang[0], tang[-1] = seg_t[0], seg_t[-1]
+    mid = seg_t[:-1] + seg_t[1:]
+    mid_len = np.linalg.norm(mid, axis=1)
+    rev = np.flatnonzero(mid_len < 1e-9)
+    if rev.size:
+        i = int(rev[0]) + 1
+        raise TubeGeometryError(f"the centreline reverses direction at waypoint {i}")
+    tang[1:-1] = mid / mid_len[:, None]
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    return tang, left_normal(tang), cum
+
+
+def effective_radii(radii: np.ndarray, r_safe: float) -> np.ndarray:
+    """R_tube,i = max(R_i - r'_min/2, r'_min/2): the half-width admissible for agent centres."""
+    half = 0.5 * r_safe
+    return np.maximum(radii - half, half)
+
+
+def boundary_chains(
+    centreline: np.ndarray, normals: np.ndarray, half_widths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right boundary points (n, 2): the waypoints offset by +- half_widths along their
+    normals."""
+    off = half_widths[:, None] * normals
+    return centreline + off, centreline - off
 
 
 @dataclass(frozen=True)

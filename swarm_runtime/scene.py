@@ -30,6 +30,12 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from swarm_runtime.geometry import (
+    TubeGeometryError,
+    boundary_chains,
+    effective_radii,
+    waypoint_frames,
+)
 from swarm_runtime.messages import AgentState, AptMsg, HullMsg, Message, ObstacleMsg, TubeState
 
 SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
@@ -63,44 +69,24 @@ def agent_color(i: int) -> Color:
     return _PALETTE[i % len(_PALETTE)]
 
 
-# -- geometry (numpy; the same frames as tube_service.tube, which swarm_runtime cannot import) ---
+# -- geometry (the tube core's frames and effective radii, swarm_runtime.geometry) -----------
 
 
-def waypoint_normals(centreline: np.ndarray) -> np.ndarray:
-    """Unit left normals (n, 2) at the waypoints: at inner waypoints the bisector of the adjacent
-    segments' normals, as the tube core defines its cross-sections. Degenerate segments (which
-    a valid TubeState never has) borrow their neighbour's direction instead of dividing by 0."""
-    c = np.asarray(centreline, dtype=float).reshape(-1, 2)
-    if len(c) < 2:
-        return np.tile([0.0, 1.0], (len(c), 1))
-    seg = np.diff(c, axis=0)
-    seg /= np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
-    tang = np.empty_like(c)
-    tang[0], tang[-1] = seg[0], seg[-1]
-    tang[1:-1] = seg[:-1] + seg[1:]
-    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-12)
-    return np.stack([-tang[:, 1], tang[:, 0]], axis=1)
-
-
-def effective_radii(radii: np.ndarray, r_safe: float) -> np.ndarray:
-    """R_tube,i = max(R_i - r'_min/2, r'_min/2) (docs/METHOD.md, "Tube and effective radius")."""
-    half = 0.5 * r_safe
-    return np.maximum(np.asarray(radii, dtype=float) - half, half)
-
-
-def tube_walls(centreline: np.ndarray, half_widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(left, right) boundary polylines (n, 2): the centreline offset by +- half_widths."""
-    c = np.asarray(centreline, dtype=float).reshape(-1, 2)
-    off = waypoint_normals(c) * np.asarray(half_widths, dtype=float).reshape(-1, 1)
-    return c + off, c - off
-
-
-def boundaries(m: TubeState) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The wall (radius R) and the effective boundary (R_tube) of a tube state."""
+def boundaries(m: TubeState) -> dict[str, tuple[np.ndarray, np.ndarray]] | None:
+    """The wall (radius R) and the effective boundary (R_tube) of a tube state, as (left, right)
+    polylines (n, 2); None for a centreline that is no tube (fewer than two waypoints, coincident
+    ones or a reversal: the tube core refuses it, so it is not drawn either)."""
     c = np.asarray(m.centreline, dtype=float).reshape(-1, 2)
+    radii = np.asarray(m.radii, dtype=float)
+    if len(c) < 2:
+        return None
+    try:
+        _, normals, _ = waypoint_frames(c)
+    except TubeGeometryError:
+        return None
     return {
-        "wall": tube_walls(c, np.asarray(m.radii, dtype=float)),
-        "effective": tube_walls(c, effective_radii(np.asarray(m.radii), m.r_safe)),
+        "wall": boundary_chains(c, normals, radii),
+        "effective": boundary_chains(c, normals, effective_radii(radii, m.r_safe)),
     }
 
 
@@ -230,15 +216,17 @@ class SceneBuilder:
         return [_entity(t_ns, "tube", **tube), _entity(t_ns, "tube/nominal", **nom)]
 
     def _tube_primitives(self, tube: TubeState, nominal: TubeState) -> list[dict[str, list[Json]]]:
-        z = 0.5 * (tube.z_min + tube.z_max)
-        walls = boundaries(tube)
-        lines = [_line(LINE_STRIP, _points(side, z), WALL, 0.03) for side in walls["wall"]]
-        lines += [_line(LINE_STRIP, _points(side, z), EFFECTIVE) for side in walls["effective"]]
-        floor = _floor(*walls["effective"], tube.z_min, (*EFFECTIVE[:3], FLOOR_ALPHA))
-        nz = 0.5 * (nominal.z_min + nominal.z_max)
-        nominal_walls = boundaries(nominal)["wall"]
-        nom = [_line(LINE_STRIP, _points(s, nz), NOMINAL, 0.015) for s in nominal_walls]
-        return [{"lines": lines, "triangles": [floor]}, {"lines": nom}]
+        drawn: dict[str, list[Json]] = {"lines": [], "triangles": []}
+        walls, z = boundaries(tube), 0.5 * (tube.z_min + tube.z_max)
+        if walls is not None:
+            lines = [_line(LINE_STRIP, _points(side, z), WALL, 0.03) for side in walls["wall"]]
+            lines += [_line(LINE_STRIP, _points(s, z), EFFECTIVE) for s in walls["effective"]]
+            floor = _floor(*walls["effective"], tube.z_min, (*EFFECTIVE[:3], FLOOR_ALPHA))
+            drawn = {"lines": lines, "triangles": [floor]}
+        nominal_walls, nz = boundaries(nominal), 0.5 * (nominal.z_min + nominal.z_max)
+        sides = nominal_walls["wall"] if nominal_walls is not None else ()
+        nom = [_line(LINE_STRIP, _points(s, nz), NOMINAL, 0.015) for s in sides]
+        return [drawn, {"lines": nom}]
 
     def _agent_entities(self, t_ns: int) -> list[Json]:
         out = []

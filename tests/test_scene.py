@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from swarm_runtime.geometry import TubeGeometryError, waypoint_frames
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     AgentState,
@@ -30,14 +31,13 @@ from swarm_runtime.scene import (
     SCENE_SCHEMA_NAME,
     SceneBuilder,
     SceneClock,
-    effective_radii,
+    boundaries,
     scene_schema,
-    waypoint_normals,
 )
 from tools.bench.analyze import write_synthetic_log
 from tools.logs import open_log
 from tools.scene import frames, recorded_scenes, run_context, scenes
-from tube_service.tube import waypoint_frames
+from tube_service.tube import Tube
 
 R_SAFE, THETA_Z = 0.4, 2.0
 
@@ -178,14 +178,23 @@ def test_scene_validates_against_its_schema_and_names_foxglove_types() -> None:
 
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.floats(-5, 5), min_size=2, max_size=12), st.floats(0.3, 2.0))
-def test_waypoint_normals_match_the_tube_core(ys: list[float], spacing: float) -> None:
+def test_scene_walls_are_the_tube_cores_boundary_chains(ys: list[float], spacing: float) -> None:
     c = np.column_stack([np.arange(len(ys)) * spacing, np.asarray(ys) * 0.2])
+    m = TubeState(stamp_ns=0, seq=1, version=0, centreline=[tuple(p) for p in c.tolist()],
+                  radii=[1.0] * len(ys), z_min=0.9, z_max=1.1, r_safe=R_SAFE)  # fmt: skip
     try:
-        _, normals, _ = waypoint_frames(c)
-    except Exception:  # reversals the tube core refuses are not drawn either
-        return
-    assert np.allclose(waypoint_normals(c), normals, atol=1e-9)
-    assert np.allclose(effective_radii(np.array([1.0, 0.1]), 0.4), [0.8, 0.2])
+        tube = Tube(c, np.ones(len(ys)), 0.9, 1.1, R_SAFE)
+    except TubeGeometryError:
+        try:
+            waypoint_frames(c)
+        except TubeGeometryError:  # no frames: the core refuses it, the scene does not draw it
+            assert boundaries(m) is None
+        return  # a fold: the core refuses it, the scene draws what it was sent
+    walls = boundaries(m)
+    assert walls is not None
+    for drawn, core in ((walls["wall"], tube.boundary_chains(False)),
+                        (walls["effective"], tube.boundary_chains(True))):  # fmt: skip
+        assert all(np.array_equal(a, b) for a, b in zip(drawn, core, strict=True))
 
 
 @settings(max_examples=150, deadline=None)

@@ -114,11 +114,12 @@ def clearances(series: Series) -> dict[int, tuple[np.ndarray, np.ndarray]]:
 
 def _draw_tube(ax: Axes, frame: Frame) -> None:
     if frame.nominal is not None and frame.nominal is not frame.tube:
-        for side in boundaries(frame.nominal)["wall"]:
+        nominal = boundaries(frame.nominal)
+        for side in nominal["wall"] if nominal is not None else ():
             ax.plot(side[:, 0], side[:, 1], color="0.6", lw=0.8, ls=":")
-    if frame.tube is None:
+    walls = boundaries(frame.tube) if frame.tube is not None else None
+    if walls is None:
         return
-    walls = boundaries(frame.tube)
     for side in walls["wall"]:
         ax.plot(side[:, 0], side[:, 1], color="tab:blue", lw=1.2)
     left, right = walls["effective"]
@@ -176,8 +177,9 @@ def _limits(all_frames: list[Frame]) -> tuple[tuple[float, float], tuple[float, 
     """Axis limits that hold every frame's tube and agents (so the animation does not jump)."""
     pts = []
     for f in all_frames:
-        if f.tube is not None:
-            pts.extend(np.vstack(boundaries(f.tube)["wall"]))
+        walls = boundaries(f.tube) if f.tube is not None else None
+        if walls is not None:
+            pts.extend(np.vstack(walls["wall"]))
         pts.extend(np.asarray(s.p[:2]) for s in f.agents.values())
         for o in f.obstacles.values():  # as reported; reach of the footprint around it
             r = max(o.size)

@@ -20,47 +20,16 @@ from functools import cached_property
 import numpy as np
 import shapely
 
+from swarm_runtime.geometry import (
+    TubeGeometryError,
+    boundary_chains,
+    effective_radii,
+    left_normal,
+    waypoint_frames,
+)
 from swarm_runtime.obstacles import Obstacle
 
-_MIN_SEGMENT = 1e-6  # m: consecutive waypoints closer than this are "coincident"
 COVER_TOL = 1e-6  # m: tolerance of the "inside the effective tube" checks
-
-
-class TubeGeometryError(ValueError):
-    """The tube cannot be built from the given geometry; the message names the problem."""
-
-
-def _rot90(v: np.ndarray) -> np.ndarray:
-    """Rotate 2-vectors (..., 2) by +90 degrees: the left normal of a tangent."""
-    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
-
-
-def waypoint_frames(centreline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-waypoint unit tangents, unit left normals (n, 2) and arc lengths (n,).
-
-    Raises TubeGeometryError on coincident waypoints or an exact reversal of direction.
-    """
-    seg = np.diff(centreline, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    bad = np.flatnonzero(seg_len < _MIN_SEGMENT)
-    if bad.size:
-        i = int(bad[0])
-        raise TubeGeometryError(
-            f"waypoints {i} and {i + 1} coincide at {centreline[i].tolist()}: "
-            "remove duplicates (the tangent is undefined)"
-        )
-    seg_t = seg / seg_len[:, None]
-    tang = np.empty_like(centreline)
-    tang[0], tang[-1] = seg_t[0], seg_t[-1]
-    mid = seg_t[:-1] + seg_t[1:]
-    mid_len = np.linalg.norm(mid, axis=1)
-    rev = np.flatnonzero(mid_len < 1e-9)
-    if rev.size:
-        i = int(rev[0]) + 1
-        raise TubeGeometryError(f"the centreline reverses direction at waypoint {i}")
-    tang[1:-1] = mid / mid_len[:, None]
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    return tang, _rot90(tang), cum
 
 
 def check_no_fold(centreline: np.ndarray, normals: np.ndarray, half_widths: np.ndarray) -> None:
@@ -126,8 +95,7 @@ class Tube:
     @cached_property
     def effective_radii(self) -> np.ndarray:
         """R_tube,i = max(R_i - r'_min/2, r'_min/2): the half-width admissible for agent centres."""
-        half = 0.5 * self.r_safe
-        return np.maximum(self.radii - half, half)
+        return effective_radii(self.radii, self.r_safe)
 
     @property
     def tangents(self) -> np.ndarray:
@@ -179,7 +147,7 @@ class Tube:
 
     def normal_at(self, s: float | np.ndarray) -> np.ndarray:
         """Unit left normal at s (the direction of positive lateral offset)."""
-        return _rot90(self.tangent_at(s))
+        return left_normal(self.tangent_at(s))
 
     def effective_radius_at(self, s: float | np.ndarray) -> np.ndarray | float:
         s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
@@ -207,8 +175,7 @@ class Tube:
     def boundary_chains(self, effective: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Left and right boundary points (n, 2) of the cross-sections."""
         w = self.effective_radii if effective else self.radii
-        off = w[:, None] * self.normals
-        return self.centreline + off, self.centreline - off
+        return boundary_chains(self.centreline, self.normals, w)
 
     def quads(self, effective: bool = True) -> np.ndarray:
         """The quadrangles between consecutive cross-sections (n-1, 4, 2), counter-clockwise."""
