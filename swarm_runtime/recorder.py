@@ -38,7 +38,7 @@ from swarm_runtime.node import (
     run_node,
 )
 from swarm_runtime.recording import LogWriter
-from swarm_runtime.scene import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
+from swarm_runtime.scene_builder import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 from swarm_runtime.validate import Guard
 
 NAME = "recorder"

@@ -82,7 +82,7 @@ def test_info_json_lists_channels_metadata_and_the_scene(launched: tuple[Path, d
 
 
 def test_recorded_scene_equals_a_rebuild_from_the_launch_log(launched: tuple[Path, dict]) -> None:
-    from tools.scene import recorded_scenes, run_context, scenes
+    from tools.scene_replay import recorded_scenes, run_context, scenes
 
     reader = open_log(launched[0])
     ctx = run_context(reader)

@@ -12,7 +12,7 @@ from PIL import Image
 from tools.bench.analyze import write_synthetic_log
 from tools.logs import open_log
 from tools.plot import PlotError, Series, clearances, plot_log, separation
-from tools.scene import run_context
+from tools.scene_replay import run_context
 
 DURATION_S = 4.0
 
@@ -48,7 +48,7 @@ def test_without_animation_there_is_no_gif(log: Path, tmp_path: Path) -> None:
 
 
 def test_time_series_match_the_recorded_states(log: Path) -> None:
-    from tools.scene import frames
+    from tools.scene_replay import frames
 
     reader = open_log(log)
     ctx = run_context(reader)

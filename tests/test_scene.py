@@ -26,7 +26,7 @@ from swarm_runtime.messages import (
 )
 from swarm_runtime.recorder import Recording
 from swarm_runtime.recording import LogWriter
-from swarm_runtime.scene import (
+from swarm_runtime.scene_builder import (
     SCENE_PERIOD_NS,
     SCENE_SCHEMA_NAME,
     SceneBuilder,
@@ -36,7 +36,7 @@ from swarm_runtime.scene import (
 )
 from tools.bench.analyze import write_synthetic_log
 from tools.logs import open_log
-from tools.scene import frames, recorded_scenes, run_context, scenes
+from tools.scene_replay import frames, recorded_scenes, run_context, scenes
 from tube_service.tube import Tube
 
 R_SAFE, THETA_Z = 0.4, 2.0

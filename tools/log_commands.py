@@ -221,7 +221,7 @@ def _apt_loss(links: Iterable[KeyStats], keys: Keys) -> dict[int, dict[str, int]
 def analyze_log(reader: LogReader) -> LogAnalysis:
     """Metrics, loss and latency of a log (one pass over its messages)."""
     from tools.analyze import RunAnalyzer
-    from tools.scene import run_context
+    from tools.scene_replay import run_context
 
     ctx = run_context(reader)
     analyzer = RunAnalyzer(ctx.scenario, ctx.keys)

@@ -9,8 +9,8 @@
 - solve_hist.png: histogram of the planners' step times (total and QP alone);
 - flight.gif: the whole flight, one frame per `frame_every_s` of run time (PillowWriter).
 
-Everything is read in one pass: the frames come from tools.scene (the same state the Foxglove
-scene shows), the time series from every true state, tube state and diagnostic of the log.
+Everything is read in one pass: the frames come from tools.scene_replay (the same state the
+Foxglove scene shows), the time series from every true state, tube state and diagnostic of the log.
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ from matplotlib.patches import Circle, Ellipse, Polygon
 
 from swarm_runtime.messages import AgentState, Diag, Message, ObstacleMsg, TubeState
 from swarm_runtime.metrics import pairwise_min
-from swarm_runtime.scene import agent_color, boundaries
+from swarm_runtime.scene_builder import agent_color, boundaries
 from tools.logs import LogMessage, LogReader
-from tools.scene import Frame, RunContext, frames, run_context
+from tools.scene_replay import Frame, RunContext, frames, run_context
 from tube_service.runner import tube_from_msg
 from tube_service.tube import Tube
 

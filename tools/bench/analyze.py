@@ -43,7 +43,7 @@ from swarm_runtime.messages import (
 )
 from swarm_runtime.recorder import Recording
 from swarm_runtime.recording import LogWriter
-from swarm_runtime.scene import SceneBuilder
+from swarm_runtime.scene_builder import SceneBuilder
 from tools.logs import open_log
 
 TARGET_S = 1.0

@@ -1,10 +1,10 @@
-"""A recorded run seen as a sequence of pictures: its context, its frames, its Foxglove scenes.
+"""Scene replay: a recorded run seen as a sequence of pictures (its context, frames, scenes).
 
-The recorder draws the scene live with swarm_runtime.scene; this module replays a log through the
-same `SceneBuilder` and `SceneClock` in the recorder's order (log time, ties in file order), so
-that `scenes(log)` gives the recorded scene channel back byte for byte, a log recorded without
-one can still be drawn, and `swarm plot` can take its snapshots and animation frames from the
-very state the scene shows.
+The recorder draws the scene live with swarm_runtime.scene_builder; this module replays a log
+through the same `SceneBuilder` and `SceneClock` in the recorder's order (log time, ties in file
+order), so that `scenes(log)` gives the recorded scene channel back byte for byte, a log
+recorded without one can still be drawn, and `swarm plot` can take its snapshots and animation
+frames from the very state the scene shows.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from swarm_runtime.messages import (
     TubeState,
     decode,
 )
-from swarm_runtime.scene import SCENE_PERIOD_NS, SCENE_SCHEMA_NAME, SceneBuilder, SceneClock
+from swarm_runtime.scene_builder import SCENE_PERIOD_NS, SCENE_SCHEMA_NAME, SceneBuilder, SceneClock
 from tools.logs import LogError, LogMessage, LogReader
 
 if sys.version_info >= (3, 11):
