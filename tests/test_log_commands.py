@@ -17,8 +17,8 @@ from mcap.writer import Writer
 
 from swarm_runtime.keys import Keys
 from swarm_runtime.recording import FORMAT_METADATA_NAME, PROFILE, LogWriter
+from tools.analyze import LinkTracker, analyze_log
 from tools.bench.analyze import write_synthetic_log
-from tools.log_commands import LinkTracker, analyze_log
 from tools.logs import open_log
 
 SWARM = [sys.executable, "-m", "tools.cli"]

@@ -32,7 +32,8 @@ from swarm_runtime.keys import Keys
 from swarm_runtime.messages import Event, decode, encode
 from swarm_runtime.recorder import DRAIN_MAX_S, Recording, record
 from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE, LogWriter
-from tools.logs import LogError, LogMessage, info_table, open_log
+from tools.log_commands import info_table
+from tools.logs import LogError, LogMessage, open_log
 
 STATE_SCHEMA = {"type": "object", "properties": {"seq": {"type": "integer"}}}
 APT_SCHEMA = {"type": "object", "properties": {"points": {"type": "array"}}}

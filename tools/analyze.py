@@ -4,13 +4,29 @@
 and computes the same `Metrics` as the one-process simulation: true separation and tube clearance
 per tick (each tick's truth against the tube state in force at that tick), planned separation
 from the APTs' first points, solve figures from the diagnostics, arrivals from the world's events.
+
+`analyze_log` is `swarm analyze`: a log's metrics by the same `RunAnalyzer` that `swarm launch`
+feeds live (so both print the same figures), plus per-key loss and latency (`LinkTracker`):
+
+- loss: every message carries its sender's per-key `seq` (1, 2, ...), so the recorded count
+  against the seq range says how many the recorder never got;
+- latency: log_time is the recorder's wall clock, publish_time the run clock. Under the sim clock
+  the two are unrelated (run time advances as fast as the lockstep allows), so what is reported
+  per key kind is the receive-time spread of one tick: how long after the first message of a
+  kind stamped t the last one arrived. Under the wall clock run time starts at 0 when the world
+  starts, so log_time - stamp is latency plus one constant offset; the offset is estimated as the
+  smallest (log_time - stamp) over all messages and latency is reported above it (a lower bound
+  on the true one-way delay distribution, exact in its spread).
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 
 from swarm_runtime.clock import PHASES as LOCKSTEP_PHASES
@@ -33,6 +49,9 @@ from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distance
 from swarm_runtime.validate import Guard, count
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
+
+if TYPE_CHECKING:  # the log reader's imports (mcap) only where a log is read
+    from tools.logs import LogReader
 
 ANALYSED = frozenset({"truth", "apt", "diag", "tube_state", "obstacle", "event", "hull"})
 
@@ -203,3 +222,216 @@ class _TubeTimeline:
         if idx not in self._built:
             self._built[idx] = tube_from_msg(self.states[idx])
         return self._built[idx]
+
+
+# -- a log: metrics, loss and latency ----------------------------------------------------------
+
+
+class _Head(msgspec.Struct):
+    """The two fields every message has that loss and latency need; the rest is skipped."""
+
+    stamp_ns: int = 0
+    seq: int = 0
+
+
+_HEAD = msgspec.json.Decoder(_Head)
+
+
+@dataclass
+class _KeyTrack:
+    kind: str
+    count: int = 0
+    seqs: set[int] = field(default_factory=set)
+    delays_ns: list[int] = field(default_factory=list)  # log_time - stamp (offset removed later)
+
+
+@dataclass(frozen=True)
+class KeyStats:
+    """Loss and latency of one key (one sender -> the recorder)."""
+
+    key: str
+    kind: str
+    count: int
+    seq_first: int
+    seq_last: int
+    missing: int  # seqs in [first, last] never recorded
+    duplicates: int
+    latency_p50_ms: float | None
+    latency_p99_ms: float | None
+    latency_max_ms: float | None
+
+
+@dataclass(frozen=True)
+class LogAnalysis:
+    metrics: Metrics
+    clock: str
+    latency_kind: str  # what the latency figures mean under this clock
+    offset_ns: int | None  # the estimated log_time - run time offset (wall clock)
+    links: list[KeyStats]
+    kinds: dict[str, dict[str, float | int | None]]  # per key kind: totals and latency
+    apt_loss: dict[int, dict[str, int]]  # per sending agent: recorded, expected, missing
+    truncated: bool
+    extras: dict[str, Any] = field(default_factory=dict)  # what launch adds to Metrics
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = msgspec.to_builtins(self.metrics)
+        out.update(msgspec.to_builtins(self.extras))
+        out["links"] = {
+            "clock": self.clock,
+            "latency": self.latency_kind,
+            "offset_ns": self.offset_ns,
+            "per_kind": self.kinds,
+            "per_key": [msgspec.to_builtins(_as_dict(s)) for s in self.links],
+            "apt_loss": {str(i): v for i, v in sorted(self.apt_loss.items())},
+        }
+        out["truncated"] = self.truncated
+        return out
+
+
+def _as_dict(s: KeyStats) -> dict[str, Any]:
+    return {name: getattr(s, name) for name in KeyStats.__dataclass_fields__}
+
+
+def _above(delays_ns: list[int], offset: int | None) -> np.ndarray:
+    """Delays minus the offset, in integers first: epoch nanoseconds (~1.7e18) do not fit a
+    float64 to the nanosecond, their difference does."""
+    return (np.asarray(delays_ns, dtype=np.int64) - (offset or 0)).astype(float)
+
+
+def _ms(values: np.ndarray, q: float) -> float | None:
+    return round(float(np.percentile(values, q)) * 1e-6, 6) if values.size else None
+
+
+class LinkTracker:
+    """Collects, per key, the seqs recorded and the receive times against the stamps."""
+
+    def __init__(self, keys: Keys, clock: str) -> None:
+        self.keys = keys
+        self.clock = clock
+        self.tracks: dict[str, _KeyTrack] = {}
+        # sim clock: (kind, stamp) -> [first, last] receive time of that tick's messages
+        self._ticks: dict[tuple[str, int], list[int]] = {}
+
+    def add(self, key: str, data: bytes, log_time_ns: int) -> None:
+        track = self.tracks.get(key)
+        if track is None:
+            try:
+                kind = self.keys.parse(key).kind
+            except ValueError:
+                return  # the scene channel, foreign keys
+            track = _KeyTrack(kind)
+        try:
+            head = _HEAD.decode(data)
+        except msgspec.DecodeError:
+            return  # not a message (the RunAnalyzer counts it as rejected)
+        self.tracks.setdefault(key, track)
+        track.count += 1
+        track.seqs.add(head.seq)
+        if self.clock == "wall":
+            track.delays_ns.append(log_time_ns - head.stamp_ns)
+        else:
+            span = self._ticks.get((track.kind, head.stamp_ns))
+            if span is None:
+                self._ticks[(track.kind, head.stamp_ns)] = [log_time_ns, log_time_ns]
+            else:
+                span[0] = min(span[0], log_time_ns)
+                span[1] = max(span[1], log_time_ns)
+
+    def result(self) -> tuple[str, int | None, list[KeyStats], dict[str, dict[str, Any]]]:
+        offset = None
+        if self.clock == "wall":
+            lows = [min(t.delays_ns) for t in self.tracks.values() if t.delays_ns]
+            offset = min(lows) if lows else None
+        links = [self._link(k, t, offset) for k, t in sorted(self.tracks.items())]
+        return self._latency_kind(), offset, links, self._kinds(links, offset)
+
+    def _latency_kind(self) -> str:
+        if self.clock == "wall":
+            return "log_time - stamp above the smallest such offset of the log"
+        return "receive-time spread of one tick per key kind (sim clock: no one-way latency)"
+
+    def _link(self, key: str, t: _KeyTrack, offset: int | None) -> KeyStats:
+        first, last = (min(t.seqs), max(t.seqs)) if t.seqs else (0, 0)
+        delays = _above(t.delays_ns, offset)
+        return KeyStats(
+            key=key,
+            kind=t.kind,
+            count=t.count,
+            seq_first=first,
+            seq_last=last,
+            missing=(last - first + 1 - len(t.seqs)) if t.seqs else 0,
+            duplicates=t.count - len(t.seqs),
+            latency_p50_ms=_ms(delays, 50),
+            latency_p99_ms=_ms(delays, 99),
+            latency_max_ms=_ms(delays, 100),
+        )
+
+    def _kinds(self, links: list[KeyStats], offset: int | None) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        by_kind: dict[str, list[KeyStats]] = defaultdict(list)
+        for s in links:
+            by_kind[s.kind].append(s)
+        for kind, group in sorted(by_kind.items()):
+            if self.clock == "wall":
+                values = _above([d for s in group for d in self.tracks[s.key].delays_ns], offset)
+            else:
+                values = np.asarray(
+                    [b - a for (k, _), (a, b) in self._ticks.items() if k == kind], dtype=float
+                )
+            out[kind] = {
+                "keys": len(group),
+                "count": sum(s.count for s in group),
+                "missing": sum(s.missing for s in group),
+                "p50_ms": _ms(values, 50),
+                "p99_ms": _ms(values, 99),
+                "max_ms": _ms(values, 100),
+            }
+        return out
+
+
+def _apt_loss(links: Iterable[KeyStats], keys: Keys) -> dict[int, dict[str, int]]:
+    out = {}
+    for s in links:
+        if s.kind == "apt":
+            agent = keys.parse(s.key).id
+            expected = s.seq_last - s.seq_first + 1 if s.count else 0
+            out[int(agent)] = {"recorded": s.count, "expected": expected, "missing": s.missing}
+    return out
+
+
+def analyze_log(reader: LogReader) -> LogAnalysis:
+    """Metrics, loss and latency of a log (one pass over its messages)."""
+    from tools.scene_replay import run_context  # the log's own modules: imported for logs only
+
+    ctx = run_context(reader)
+    analyzer = RunAnalyzer(ctx.scenario, ctx.keys)
+    tracker = LinkTracker(ctx.keys, ctx.clock)
+    for m in reader.messages():
+        analyzer.feed(m.key, m.data)
+        tracker.add(m.key, m.data, m.log_time_ns)
+    latency_kind, offset, links, kinds = tracker.result()
+    return LogAnalysis(
+        metrics=analyzer.finish(),
+        clock=ctx.clock,
+        latency_kind=latency_kind,
+        offset_ns=offset,
+        links=links,
+        kinds=kinds,
+        apt_loss=_apt_loss(links, ctx.keys),
+        truncated=reader.truncated,
+        extras=summary_extras(analyzer),
+    )
+
+
+def summary_extras(analyzer: Any) -> dict[str, Any]:
+    """The run figures `swarm launch --json` prints beside the Metrics, taken from the same
+    analyzer (the wall-clock state -> command latency event, missed planning deadlines), so the
+    two summaries stay comparable key by key."""
+    out: dict[str, Any] = {}
+    if hasattr(analyzer, "latency"):
+        out["state_to_cmd"] = analyzer.latency
+    if hasattr(analyzer, "deadlines_missed"):
+        out["deadlines_missed"] = analyzer.deadlines_missed
+    if hasattr(analyzer, "budget"):
+        out["budget"] = analyzer.budget
+    return out

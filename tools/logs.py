@@ -1,4 +1,5 @@
-"""Reading tube-swarm MCAP logs: open, iterate, summarise (`swarm info`), survive truncation.
+"""Reading tube-swarm MCAP logs: open, iterate, summarise (what `swarm info` shows), survive
+truncation.
 
 Two ways in. A log whose footer and summary check out (summary CRC verified) is read by its chunk
 index: chunks without a wanted key are skipped, and when chunks follow each other in time (the
@@ -33,8 +34,6 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.summary import Summary
-from rich.markup import escape
-from rich.table import Table
 from zstandard import ZstdError
 
 from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE
@@ -517,35 +516,3 @@ def _log_message(channel: Channel, schema: Schema | None, msg: Message) -> LogMe
         publish_time_ns=msg.publish_time,
         sequence=msg.sequence,
     )
-
-
-# -- presentation -----------------------------------------------------------------------------
-
-
-def info_table(info: LogInfo) -> Table:
-    """The `swarm info` table: one row per key, the log's totals in the title and caption."""
-    state = "[bold red]TRUNCATED[/]" if info.truncated else "complete"
-    table = Table(
-        title=(
-            f"{escape(info.path.name)}: {info.message_count} messages, "
-            f"{info.duration_s:.2f} s, {state}"
-        ),
-        caption=_caption(info),
-    )
-    table.add_column("key")
-    table.add_column("schema")
-    table.add_column("messages", justify="right")
-    table.add_column("rate (Hz)", justify="right")
-    for c in info.channels:
-        table.add_row(c.key, c.schema, str(c.count), f"{c.rate_hz:.1f}")
-    return table
-
-
-def _caption(info: LogInfo) -> str:
-    parts = [f"tube-swarm {info.software_version or '?'}, format {info.format_version}"]
-    names = [n for n in info.metadata if n != FORMAT_METADATA_NAME]
-    if names:
-        parts.append("metadata: " + ", ".join(sorted(names)))
-    if info.note:
-        parts.append(info.note)
-    return "; ".join(parts)

@@ -184,7 +184,7 @@ def _step(w: _Writer, k: Keys, step: int, agents: int, drop: float) -> None:
 
 
 def run(as_json: bool, argv: list[str]) -> dict:
-    from tools.log_commands import analyze_log
+    from tools.analyze import analyze_log
 
     parser = argparse.ArgumentParser(prog="python -m tools.bench analyze")
     parser.add_argument("--duration", type=float, default=60.0, help="run time of the log (s)")
