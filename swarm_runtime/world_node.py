@@ -20,7 +20,6 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -51,93 +50,16 @@ from swarm_runtime.node import (
 )
 from swarm_runtime.obstacles import Obstacle
 from swarm_runtime.world import (
-    World,
     WorldSnapshot,
-    obstacle_msg,
     obstacles_from_scenario,
     set_exit,
-    state_msg,
     world_from_scenario,
 )
+from swarm_runtime.world_shell import WorldShell, subscribe_inputs
 
 NAME = "world"
 START_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0  # a live member silent this long in one phase is a runtime fault
-
-
-class ExitTarget(Protocol):
-    exit_slots: dict[int, np.ndarray]
-
-    def set_exit(self, agent_id: int, slot: Sequence[float] | np.ndarray) -> None: ...
-
-
-class WorldShell:
-    """Publishes the world's snapshot and latches the agents' commands."""
-
-    def __init__(self, node: Node, world: World, h: float = 0.2) -> None:
-        self.node = node
-        self.world = world
-        self.keys = node.keys
-        self.world_h = h  # the planning step: a command's inputs are one per step
-        self._scheduled: dict[str, int] = {}  # cmd key -> seq scheduled last
-        # agent -> (seq, response ns) of its newest command scheduled: told back in its state
-        self.landed: dict[int, tuple[int, int]] = {}
-
-    def publish(self, snap: WorldSnapshot, stamp_ns: int, measured: bool = True) -> None:
-        """The measured states (unless the agents measure themselves), then truth and obstacles:
-        the states first, as the agents wait for them to plan (state-to-command latency)."""
-        k = self.keys
-        kinds = [(k.state, snap.measured)] if measured else []
-        for key_of, values in [*kinds, (k.truth, snap.truth)]:
-            for i in sorted(values):
-                key = key_of(i)
-                landed = self.landed.get(i, (0, 0)) if key_of == k.state else (0, 0)
-                msg = state_msg(i, values[i], stamp_ns, self.node.next_seq(key), landed)
-                self.node.put(key, msg, block=True)
-        for o in snap.obstacles:
-            key = k.obstacle(o.obstacle_id)
-            self.node.put(key, obstacle_msg(o, snap.t, stamp_ns, self.node.next_seq(key)))
-        for i in snap.newly_arrived:
-            self.node.event(stamp_ns, "arrived", agent=i, t=snap.t)
-
-    def latch_exits(
-        self, now: float, upto: dict[str, int] | None = None, target: ExitTarget | None = None
-    ) -> None:
-        """Take each agent's exit slot from its newest hull (the tube service assigns them)."""
-        target = target or self.world
-        for i in sorted(target.exit_slots):
-            hull = self.node.visible(self.keys.hull(i), upto, now)
-            if isinstance(hull, HullMsg) and hull.exit_slot is not None:
-                target.set_exit(i, hull.exit_slot)
-
-    def schedule_commands(self, now: float, landed: Mapping[str, tuple[int, float]]) -> None:
-        """Wall clock: each agent's newest command delivered by `now`, as a schedule that takes
-        effect at its start or when it landed (`landed`: key -> (seq, run time it arrived)),
-        whichever is later; a command without a start takes effect when it landed. Each
-        command is scheduled once."""
-        h = self.world_h
-        for i in self.world.agent_ids:
-            key = self.keys.cmd(i)
-            cmd = self.node.visible(key, None, now)
-            if not isinstance(cmd, Command) or self._scheduled.get(key) == cmd.seq:
-                continue
-            self._scheduled[key] = cmd.seq
-            seq, arrived = landed.get(key, (cmd.seq, now))
-            at = arrived if seq == cmd.seq else now
-            # Never after `now`: a world running behind the wall clock latches it in this step.
-            at = min(max(at, self.node.inbox.delivered_at(key, cmd.seq) or 0.0), now)
-            start = at if cmd.start_ns is None else cmd.start_ns * 1e-9
-            inputs = np.asarray([cmd.u, *cmd.then], dtype=float)
-            self.world.schedule_command(i, inputs, start, h, cmd.valid_until_ns * 1e-9, at)
-            self.landed[i] = (cmd.seq, max(round(at * 1e9) - cmd.stamp_ns, 0))
-
-    def latch_commands(self, now: float, upto: dict[str, int] | None = None) -> None:
-        """Take each agent's newest command delivered by `now` (and announced, sim clock)."""
-        for i in self.world.agent_ids:
-            key = self.keys.cmd(i)
-            cmd = self.node.visible(key, upto, now)
-            if isinstance(cmd, Command):
-                self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
 
 
 def finish(node: Node, t_ns: int, snap: WorldSnapshot, agents: int) -> int:
@@ -156,8 +78,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     tube_barrier, agent_barrier = Barrier({"tube"}), Barrier(set(agents))
     alive = node.bus.watch_liveliness(k.all_alive())
     node.subscribe(k.all_acks(), Ack)
-    node.subscribe(k.all_agents("cmd"), Command)
-    node.subscribe(k.all_agents("hull"), HullMsg)
+    subscribe_inputs(node)
     declare_alive(node)
     members = {"tube", *agents, *args.extra.wait_for}
     _wait_members(node, alive, members, k)
@@ -292,8 +213,7 @@ def run_wall(node: Node, args: NodeArgs, shell: WorldShell, rate_hz: float) -> i
     apart, and the obstacles would otherwise move (and the walls with them) while agents that
     are not there yet cannot get out of the way."""
     s, k = args.scenario, node.keys
-    node.subscribe(k.all_agents("cmd"), Command)
-    node.subscribe(k.all_agents("hull"), HullMsg)
+    subscribe_inputs(node)
     alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
     members = {"tube", *map(agent_process, range(s.swarm.agents)), *args.extra.wait_for}
@@ -460,8 +380,7 @@ def run_external(
     s, k = args.scenario, node.keys
     n = s.swarm.agents
     node.subscribe(k.all_agents("state"), AgentState)
-    node.subscribe(k.all_agents("cmd"), Command)
-    node.subscribe(k.all_agents("hull"), HullMsg)
+    subscribe_inputs(node)
     alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
     _wait_members(node, alive, {"tube", *map(agent_process, range(n)), *args.extra.wait_for}, k)

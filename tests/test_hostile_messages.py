@@ -45,7 +45,7 @@ from swarm_runtime.node import Node
 from swarm_runtime.recorder import DiskFull, Recording
 from swarm_runtime.validate import Guard, check
 from swarm_runtime.world import world_from_scenario
-from swarm_runtime.world_node import WorldShell
+from swarm_runtime.world_shell import WorldShell
 from tools.analyze import RunAnalyzer
 from tube_service.core import TubeServiceCore
 from tube_service.layout import build_layout, explicit_scenario
@@ -511,9 +511,9 @@ def test_a_clean_flight_is_never_rejected() -> None:
     from tools.simulate import SwarmSimulation
 
     sim = SwarmSimulation(resolve("paper-dynamic-12", ["run.duration=4"]))
-    guards = {n: Guard.for_scenario(sim.scenario, "sim", sim.keys) for n in sim.inboxes}
+    guards = {n: Guard.for_scenario(sim.scenario, "sim", sim.keys) for n in sim.bus.ports}
     rejected: list[str] = []
-    send = sim._send
+    send = sim.bus.send
 
     def sender(key: str) -> int:
         kind, i = sim.keys.parse(key)
@@ -530,7 +530,7 @@ def test_a_clean_flight_is_never_rejected() -> None:
                 rejected.append(f"{name} {key}: {reason}")
         send(key, msg, to, source)
 
-    sim._send = checked  # type: ignore[method-assign]
+    sim.bus.send = checked  # type: ignore[method-assign]
     while sim.snapshot.t < 4.0 - 1e-9:
         sim.step()
     assert not rejected, rejected[:5]

@@ -3,14 +3,17 @@
 Every step k, in this order, exactly as the multi-process sim clock runs it:
 
 1. the world's snapshot at t_k becomes state messages (measured) and obstacle messages;
-2. the tube runner deforms the tube and builds every agent's hull from them;
-3. every agent runner plans with its state, its hull and its neighbours' APTs of step k-1;
+2. the tube service deforms the tube and builds every agent's hull from them;
+3. every agent plans with its state, its hull and its neighbours' APTs of step k-1;
 4. the world latches the commands and integrates to t_{k+1}.
 
-The runners are the same objects the processes use and the messages are the same structs, and
-every step plans on one BLAS thread as every process does (swarm_runtime.threads), so the
-trajectories equal those of `swarm launch --clock sim` to the bit, whatever BLAS thread count the
-caller's environment or program has set.
+The world, tube and agent shells are the ones the processes run (swarm_runtime.world_shell,
+tube_service.shell, agents.shell), each on its own port of one in-memory bus
+(swarm_runtime.port) with its own inbox and fault receiver; what a phase publishes is delivered
+when the phase ends, as a lockstep tick announces only what was published before it. Every step
+plans on one BLAS thread as every process does (swarm_runtime.threads), so the trajectories
+equal those of `swarm launch --clock sim` to the bit, whatever BLAS thread count the caller's
+environment or program has set.
 """
 
 from __future__ import annotations
@@ -21,19 +24,24 @@ from dataclasses import dataclass, field
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from agents.runner import AgentOutput, AgentRunner, deterministic
-from swarm_runtime.clock import Inbox, tick_ns, tick_s
+from agents.shell import AgentShell
+from agents.shell import subscribe_inputs as subscribe_agent
+from swarm_runtime.clock import tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
-from swarm_runtime.delivery import Receiver, process_state
+from swarm_runtime.delivery import process_state
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.keys import Keys, agent_process
-from swarm_runtime.messages import AgentState, AptMsg, Command, HullMsg, Message, ObstacleMsg
+from swarm_runtime.messages import AptMsg
 from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
+from swarm_runtime.port import LocalBus
 from swarm_runtime.threads import one_blas_thread
-from swarm_runtime.world import WorldSnapshot, obstacle_msg, state_msg, world_from_scenario
-from tube_service.core import TubeServiceCore
+from swarm_runtime.world import WorldSnapshot, world_from_scenario
+from swarm_runtime.world_shell import WorldShell
+from swarm_runtime.world_shell import subscribe_inputs as subscribe_world
 from tube_service.layout import build_layout, explicit_scenario
-from tube_service.runner import TubeOutput, TubeRunner
+from tube_service.runner import TubeOutput
+from tube_service.shell import TubeShell
+from tube_service.shell import subscribe_inputs as subscribe_tube
 from tube_service.tube import Tube
 
 
@@ -54,10 +62,10 @@ class SimResult:
 
 
 class SwarmSimulation:
-    """The cores of one run, wired in one process; `step()` advances one planning step.
+    """The shells of one run, wired in one process; `step()` advances one planning step.
 
-    Each simulated process has its own inbox behind its own fault receiver, exactly as the
-    processes of a launch have, so injected faults act the same way in both.
+    This object is the clock master (swarm_runtime.world_node.run_sim): it orders the phases,
+    applies the scenario's process events at tick times and says which agents are gone.
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -66,25 +74,21 @@ class SwarmSimulation:
         cfg = scenario.planner
         self.keys = Keys("sim")
         self.world = world_from_scenario(scenario)
-        self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, scenario.tube))
-        planner_cfg = deterministic(cfg)
         ids = sorted(layout.starts)
-        self.agents = {i: AgentRunner(i, planner_cfg, scenario.agent, ids) for i in ids}
         model = None if scenario.faults.empty else FaultModel(scenario.faults, scenario.run.seed)
-        names = ["world", "tube", *(agent_process(i) for i in self.agents)]
-        self.receivers = {n: Receiver(n, self.keys, model) for n in names}
-        self.inboxes = {n: Inbox() for n in names}
-        # Each simulated process's session (Message.session): a restart is a new one, as a
-        # restarted process has, so that receivers drop the old one's history as theirs do.
-        self.sessions = {n: k + 1 for k, n in enumerate(names)}
-        self.state_timeout_ns = round(scenario.agent.state_timeout * 1e9)
+        self.bus = LocalBus(self.keys, model)
+        world_port = self.bus.join("world")
+        subscribe_world(world_port)
+        self.world_shell = WorldShell(world_port, self.world, cfg.h)
+        self.tube = self._tube_shell()
+        self.agents = {i: self._agent_shell(i) for i in ids}
         self._was_down: set[str] = set()
         self.k = 0
         self.metrics = MetricsAccumulator(
             scenario=scenario.name,
             seed=scenario.run.seed,
             activation=cfg.activation,
-            agent_ids=sorted(self.agents),
+            agent_ids=ids,
             r_min=cfg.r_min,
             r_safe=cfg.r_safe,
             theta_z=cfg.theta_z,
@@ -93,6 +97,16 @@ class SwarmSimulation:
         self.snapshot: WorldSnapshot = self.world.snapshot()
         self.current_tube: Tube = layout.tube
         self._blas = ThreadpoolController()  # scanned once, every import done
+
+    def _tube_shell(self) -> TubeShell:
+        port = self.bus.join("tube")
+        subscribe_tube(port, clock=False)
+        return TubeShell(port, self.scenario, "sim")
+
+    def _agent_shell(self, i: int) -> AgentShell:
+        port = self.bus.join(agent_process(i))
+        subscribe_agent(port, i, own_state=True, clock=False)
+        return AgentShell(port, self.scenario, "sim", i)
 
     @property
     def done(self) -> bool:
@@ -103,56 +117,35 @@ class SwarmSimulation:
         with one_blas_thread(self._blas):
             return self._step()
 
-    def _send(self, key: str, msg: Message, to: list[str], sender: str) -> None:
-        session = self.sessions[sender]
-        for name in to:
-            deliver_t, _ = self.receivers[name].verdict(key, msg)
-            self.inboxes[name].add(key, msg.seq, msg, deliver_t, session)
-
     def _step(self) -> StepRecord:
-        h, snap, k, keys = self.scenario.planner.h, self.snapshot, self.k, self.keys
-        t_ns, seq, t = tick_ns(k, h), k + 1, snap.t
+        h, snap, k = self.scenario.planner.h, self.snapshot, self.k
+        t_ns, t = tick_ns(k, h), snap.t
         # Process events first: a process that comes back this step is there, with an empty
         # inbox, before the step's states are published (as the world waits for it to join).
-        up = {name: self._up(name, t) for name in self.inboxes if name != "world"}
-        for i, x in snap.measured.items():
-            self._send(
-                keys.state(i), state_msg(i, x, t_ns, seq), ["tube", agent_process(i)], "world"
-            )
-        for o in snap.obstacles:
-            self._send(
-                keys.obstacle(o.obstacle_id), obstacle_msg(o, t, t_ns, seq), ["tube"], "world"
-            )
+        up = {name: self._up(name, t) for name in list(self.bus.ports) if name != "world"}
+        self.world_shell.publish(snap, t_ns)
+        self.bus.deliver()
         tube_out = self._tube_step(t_ns) if up["tube"] else None
+        self.bus.deliver()
         if tube_out is not None:
             self.current_tube = tube_out.update.tube
         self._record_truth(snap)
         for i, hull in (tube_out.hulls if tube_out else {}).items():
-            self._send(keys.hull(i), hull, [agent_process(i), "world"], "tube")
             self.metrics.record_hull(
                 i, hull.blocked, hull.is_final, np.asarray(hull.subgoal), hull.waiting
             )
-        gone = self.gone_at(t_ns)
+        gone = [agent_process(j) for j in sorted(self.gone_at(t_ns))]
         outputs = {
             i: out
-            for i in self.agents
-            if up[agent_process(i)] and (out := self._agent_step(i, t_ns, gone)) is not None
+            for i, shell in self.agents.items()
+            if up[agent_process(i)] and (out := shell.step(t_ns, None, gone=gone)) is not None
         }
-        for i, out in outputs.items():
-            others = [agent_process(j) for j in self.agents if j != i]
-            self._send(keys.apt(i), out.apt, others, agent_process(i))
-            self._send(keys.cmd(i), out.cmd, ["world"], agent_process(i))
+        self.bus.deliver()
+        for out in outputs.values():
             d = out.diag
             self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
-        world_inbox = self.inboxes["world"]
-        for i in self.agents:  # as swarm_runtime.world_node.WorldShell.latch_exits
-            hull = world_inbox.latest(keys.hull(i), now=t)
-            if isinstance(hull, HullMsg) and hull.exit_slot is not None:
-                self.world.set_exit(i, hull.exit_slot)
-        for i in self.agents:
-            cmd = world_inbox.latest(keys.cmd(i), now=t)
-            if isinstance(cmd, Command):
-                self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
+        self.world_shell.latch_exits(t)
+        self.world_shell.latch_commands(t)
         apts = {i: out.apt for i, out in outputs.items()}
         announced = {i for i, out in outputs.items() if out.diag.rung == 0}
         self.metrics.record_plans(
@@ -168,57 +161,24 @@ class SwarmSimulation:
     def _up(self, name: str, t: float) -> bool:
         """Apply the scenario's process events as the processes do (swarm_runtime.node.
         run_lockstep): down or frozen processes do nothing; one that comes back after a restart
-        is a new process, with a fresh core and an empty inbox."""
+        is a new process, with a fresh core, an empty inbox and a new session."""
         state = process_state(self.scenario.faults.events, name, t)
         if state == "down":
             self._was_down.add(name)
         elif name in self._was_down:
             self._was_down.discard(name)
-            self.inboxes[name] = Inbox()
             self._restart(name)
         return state == "up"
 
     def _restart(self, name: str) -> None:
-        s = self.scenario
-        self.sessions[name] = max(self.sessions.values()) + 1
         if name == "tube":
-            layout = build_layout(s)
-            self.tube = TubeRunner(TubeServiceCore(layout.tube, layout.tasks, s.tube))
+            self.tube = self._tube_shell()
         else:
             i = int(name.split("-")[1])
-            self.agents[i] = AgentRunner(i, deterministic(s.planner), s.agent, self.agents)
+            self.agents[i] = self._agent_shell(i)
 
     def _tube_step(self, t_ns: int) -> TubeOutput:
-        inbox, keys, t = self.inboxes["tube"], self.keys, t_ns * 1e-9
-        states = {
-            i: m
-            for i in self.agents
-            if isinstance(m := inbox.latest(keys.state(i), now=t), AgentState)
-        }
-        obstacles = [
-            m
-            for o in sorted(ob.obstacle_id for ob in self.world.obstacles)
-            if isinstance(m := inbox.latest(keys.obstacle(o), now=t), ObstacleMsg)
-        ]
-        return self.tube.step(t_ns, self.scenario.planner.h, states, obstacles)
-
-    def _agent_step(
-        self, i: int, t_ns: int, gone: frozenset[int] = frozenset()
-    ) -> AgentOutput | None:
-        """As agents.__main__.AgentShell.step: plan with what agent i may see at t_ns, with the
-        agents the tick names as gone."""
-        inbox, keys, now = self.inboxes[agent_process(i)], self.keys, t_ns * 1e-9
-        state, hull = inbox.latest(keys.state(i), now=now), inbox.latest(keys.hull(i), now=now)
-        if not isinstance(state, AgentState) or not isinstance(hull, HullMsg):
-            return None
-        if t_ns - state.stamp_ns > self.state_timeout_ns:
-            return None
-        apts = {
-            j: m
-            for j in self.agents
-            if j != i and isinstance(m := inbox.latest(keys.apt(j), now=now), AptMsg)
-        }
-        return self.agents[i].step(state.stamp_ns, state, hull, apts, gone)
+        return self.tube.step(t_ns, None)
 
     def gone_at(self, t_ns: int) -> frozenset[int]:
         """Agents the clock master's tick names as gone at t_ns: down (killed, or restarting)

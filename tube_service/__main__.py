@@ -13,7 +13,7 @@ import time
 from collections.abc import Sequence
 
 from swarm_runtime.config.faults import ProcessEvent
-from swarm_runtime.messages import AgentState, ClockTick, Message, ObstacleMsg
+from swarm_runtime.messages import AgentState
 from swarm_runtime.node import (
     EXIT_OK,
     Node,
@@ -24,53 +24,9 @@ from swarm_runtime.node import (
     run_lockstep,
     run_node,
 )
-from tube_service.core import TubeServiceCore
-from tube_service.layout import build_layout
-from tube_service.runner import TubeRunner
+from tube_service.shell import TubeShell, subscribe_inputs
 
 NAME = "tube"
-
-
-class TubeShell:
-    def __init__(self, node: Node, args: NodeArgs) -> None:
-        layout = build_layout(args.scenario)
-        self.node, self.keys = node, node.keys
-        self.agents = sorted(layout.tasks)
-        self.obstacle_ids = sorted(o.id for o in args.scenario.obstacles)
-        self.h = args.scenario.planner.h
-        tube = args.scenario.tube
-        # Under the wall clock the service may update more often than agents plan.
-        self.updates = tube.wall_updates_per_step if args.clock == "wall" else 1
-        self.dt = self.h / self.updates
-        core = TubeServiceCore(layout.tube, layout.tasks, tube, planning_step=self.h)
-        self.runner = TubeRunner(core)
-
-    def input_keys(self) -> list[str]:
-        k = self.keys
-        return [k.state(i) for i in self.agents] + [k.obstacle(o) for o in self.obstacle_ids]
-
-    def step(self, t_ns: int, upto: dict[str, int] | None, dt: float | None = None) -> None:
-        """Update at run time t_ns, `dt` after the previous update (default: the period)."""
-        k, now = self.keys, t_ns * 1e-9
-
-        def newest(key: str) -> Message | None:
-            return self.node.visible(key, upto, now)
-
-        states = {i: m for i in self.agents if isinstance(m := newest(k.state(i)), AgentState)}
-        obstacles = [
-            m for o in self.obstacle_ids if isinstance(m := newest(k.obstacle(o)), ObstacleMsg)
-        ]
-        dt = self.dt if dt is None else dt
-        # Late by more than a whole period (an update skipped): the hulls look that much further.
-        late = max(dt - 2 * self.dt, 0.0)
-        out = self.runner.step(t_ns, dt, states, obstacles, late=late)
-        for i, hull in out.hulls.items():
-            self.node.put(k.hull(i), hull, block=True)
-        if out.tube_state is not None:
-            self.node.put(k.tube_state(), out.tube_state, block=True)
-        for i, trigger in out.update.triggers.items():
-            if trigger == "obstacle":
-                self.node.event(t_ns, "hull.rebuilt", agent=i, trigger=trigger)
 
 
 def run_sim(node: Node, shell: TubeShell, events: Sequence[ProcessEvent]) -> int:
@@ -113,12 +69,8 @@ def run_wall(node: Node, shell: TubeShell) -> int:
 
 
 def body(node: Node, args: NodeArgs) -> int:
-    shell = TubeShell(node, args)
-    k = node.keys
-    node.subscribe(k.all_agents("state"), AgentState)
-    node.subscribe(k.all_obstacles(), ObstacleMsg)
-    if args.clock == "sim":
-        node.subscribe(k.clock(), ClockTick)
+    shell = TubeShell(node, args.scenario, args.clock)
+    subscribe_inputs(node, clock=args.clock == "sim")
     declare_alive(node)
     if args.clock == "sim":
         return run_sim(node, shell, args.scenario.faults.events)
