@@ -6,6 +6,12 @@ returns with `node.put()`. Everything else is here, once: the run id and endpoin
 or environment, one Zenoh session closed on every exit path, a liveliness token, per-key sequence
 numbers and stamps, validated decoding with per-key rejection counters, the sim-clock tick/ack
 protocol, and exit codes (0 done, 2 bad input, 3 runtime fault, 128+signal when stopped).
+
+The process mains parse their arguments with argparse, not with the `swarm` CLI's typer: a
+launch spawns one process per agent beside the world, the tube service and the recorder, and
+respawns restarted ones while the run waits for them, so each parses its argv before it joins;
+argparse imports in about 4 ms, typer with rich in 45-65 ms (measured on a 2-core machine),
+for nothing a child uses: its errors are one line on stderr, which the launcher keeps as its log.
 """
 
 from __future__ import annotations

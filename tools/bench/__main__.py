@@ -1,7 +1,11 @@
 """`python -m tools.bench NAME [--json]`: run one benchmark and print its figures.
 
 Each benchmark is a module `tools.bench.NAME` with `run(as_json: bool, argv: list[str]) -> dict`;
-this entry point only dispatches, so benchmarks stay independent of each other.
+this entry point only dispatches, so benchmarks stay independent of each other. That is why they
+parse their options with argparse rather than typer: each takes the rest of the command line
+from this dispatcher as a plain list, with no shared app to register on, and the children some of
+them spawn (tools.bench.bus) are process mains, which parse with argparse (swarm_runtime.node says
+why).
 """
 
 from __future__ import annotations

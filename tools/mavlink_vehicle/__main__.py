@@ -8,6 +8,9 @@ launcher can start vehicle i where scenario agent i starts. The vehicle's local 
 project origin. SIGINT/SIGTERM end it cleanly; --duration ends it after that many seconds;
 --exit-with-parent ends it when the process that started it is gone (a launcher that was
 SIGKILLed leaves no vehicle behind: the vehicle has no bus on which to notice it otherwise).
+
+Its arguments are parsed with argparse, as every process main's (swarm_runtime.node says why:
+a launch spawns one vehicle per agent, and typer with rich takes ten times argparse's import).
 """
 
 from __future__ import annotations
