@@ -43,16 +43,16 @@ from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml
 from swarm_runtime.delivery import Receiver, fault_event, process_state
 from swarm_runtime.faults import FaultModel
-from swarm_runtime.keys import WORLD, Keys
+from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     Ack,
     ClockTick,
     EncodeError,
-    Event,
     Message,
     Rejections,
     encode,
 )
+from swarm_runtime.port import process_event, visible
 from swarm_runtime.priority import PriorityError, range_problem, set_realtime
 from swarm_runtime.threads import single_threaded_blas
 from swarm_runtime.validate import Guard, count, new_session
@@ -236,11 +236,7 @@ class Node:
     def event(self, stamp_ns: int, kind: str, **detail: str | int | float | bool) -> None:
         """Publish a lifecycle or fault event (never dropped: the recording must show it)."""
         self._event_seq += 1
-        msg = Event(
-            stamp_ns=stamp_ns, seq=self._event_seq, source=self.name, kind=kind, detail=detail
-        )
-        # The world's are the run's (arrived, finished, ...); every other process has its own key.
-        key = self.keys.event() if self.name == WORLD else self.keys.process_event(self.name)
+        key, msg = process_event(self.keys, self.name, self._event_seq, stamp_ns, kind, detail)
         self.put(key, msg, block=True)
 
     # -- receiving -------------------------------------------------------------------------------
@@ -346,17 +342,8 @@ class Node:
         self.put(key, msg, block=True)
 
     def visible(self, key: str, upto: Mapping[str, int] | None, now: float) -> Message | None:
-        """The newest message on `key` this process may act on at run time `now`.
-
-        Under the sim clock `upto` is the tick's announcement: only what was published before
-        the tick counts (a key it does not announce has nothing yet, even if a faster sender's
-        newer message is already here). Under the wall clock (`upto` None) the newest delivered.
-        """
-        if upto is None:
-            return self.inbox.latest(key, None, now)
-        if key not in upto:
-            return None
-        return self.inbox.latest(key, upto[key], now)
+        """The newest message on `key` this process may act on at run time `now` (port.visible)."""
+        return visible(self.inbox, key, upto, now)
 
     def complete(self, tick: ClockTick, keys: Iterable[str]) -> bool:
         """True when every key of `keys` announced by the tick has arrived up to its seq."""

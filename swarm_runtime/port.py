@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 from swarm_runtime.clock import Inbox
 from swarm_runtime.delivery import Receiver
@@ -42,6 +42,29 @@ class Port(Protocol):
     def put(self, key: str, message: Message, *, block: bool = False) -> bool: ...
 
     def event(self, stamp_ns: int, kind: str, **detail: str | int | float | bool) -> None: ...
+
+
+def visible(inbox: Inbox, key: str, upto: Mapping[str, int] | None, now: float) -> Message | None:
+    """The newest message on `key` a process may act on at run time `now`.
+
+    Under the sim clock `upto` is the tick's announcement: only what was published before
+    the tick counts (a key it does not announce has nothing yet, even if a faster sender's
+    newer message is already here). Under the wall clock (`upto` None) the newest delivered.
+    """
+    if upto is None:
+        return inbox.latest(key, None, now)
+    if key not in upto:
+        return None
+    return inbox.latest(key, upto[key], now)
+
+
+def process_event(
+    keys: Keys, name: str, seq: int, stamp_ns: int, kind: str, detail: dict[str, Any]
+) -> tuple[str, Event]:
+    """Process `name`'s event number `seq` and its key: the world's are the run's (arrived,
+    finished, ...); every other process has its own key."""
+    msg = Event(stamp_ns=stamp_ns, seq=seq, source=name, kind=kind, detail=detail)
+    return (keys.event() if name == WORLD else keys.process_event(name)), msg
 
 
 def key_matches(expr: str, key: str) -> bool:
@@ -80,12 +103,7 @@ class LocalPort:
         return any(key_matches(expr, key) for expr in self.subscriptions)
 
     def visible(self, key: str, upto: Mapping[str, int] | None, now: float) -> Message | None:
-        """As Node.visible: the newest message on `key` this process may act on at `now`."""
-        if upto is None:
-            return self.inbox.latest(key, None, now)
-        if key not in upto:
-            return None
-        return self.inbox.latest(key, upto[key], now)
+        return visible(self.inbox, key, upto, now)
 
     def next_seq(self, key: str) -> int:
         return self.published.get(key, 0) + 1
@@ -97,11 +115,7 @@ class LocalPort:
 
     def event(self, stamp_ns: int, kind: str, **detail: str | int | float | bool) -> None:
         self._event_seq += 1
-        msg = Event(
-            stamp_ns=stamp_ns, seq=self._event_seq, source=self.name, kind=kind, detail=detail
-        )
-        key = self.keys.event() if self.name == WORLD else self.keys.process_event(self.name)
-        self.put(key, msg)
+        self.put(*process_event(self.keys, self.name, self._event_seq, stamp_ns, kind, detail))
 
 
 class LocalBus:
