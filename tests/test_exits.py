@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,7 @@ from tube_service.layout import build_layout
 from tube_service.runner import TubeRunner
 from tube_service.tube import Tube
 
+SCENARIOS = Path(__file__).parent / "scenarios"
 TUBE = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, (0.5, 1.5), 0.4)
 LANES = (-0.55, 0.0, 0.55)
 
@@ -182,13 +185,49 @@ def test_agents_swap_only_when_one_stands_in_the_others_way() -> None:
     exits, pos = _hw_dynamic_3()
     before = dict(exits.holds)
     assert exits.step({**pos, 2: _low(3.1, 2.22)}) == {} and exits.holds == before
-    # Agent 0 back from the slot it stood on (0.35 m): agent 2 can reach its slot; nothing.
+    # Agent 0 back from the slot it stood on (0.35 m): no swap; but agent 2, parked, stands in
+    # agent 0's way down to its own slot, so the row is assigned afresh (_make_way): each takes
+    # the slot it is nearer to.
     exits, pos = _hw_dynamic_3()
-    assert exits.step({**pos, 0: _low(3.6, 2.35)}) == {} and exits.holds == before
+    assert set(exits.step({**pos, 0: _low(3.6, 2.35)})) == {0, 2}
+    assert exits.holds[0] == before[2] and exits.holds[2] == before[0]
     # Agent 2 further from agent 0's slot than agent 0 is: no swap either.
     exits, pos = _hw_dynamic_3()
     exits.holds[2], exits.holds[0] = exits.holds[0], exits.holds[2]
     assert 0 not in exits.step(pos)
+
+
+def _bottleneck_1() -> tuple[ExitAssigner, dict[int, np.ndarray]]:
+    """The generated gen-bottleneck-1's exit as its flight left it (2 of 9 arrived): agents 3
+    and 0 parked at the deep row's slots 0 and 1; agent 1, holding slot 2 at the row's far
+    end, overshot past the row and stands below and between them, its straight way to slot 2
+    through agent 0; the six agents behind wait for the row for good."""
+    layout = build_layout(scenarios.resolve(SCENARIOS / "gen-bottleneck-1.toml"))
+    exits = ExitAssigner(layout.tube, layout.tasks, claim_distance=3.0, park_distance=0.3)
+    _parked(exits, {3: 0, 0: 1, 1: 2}, {3, 0})
+    return exits, {3: _at(9.71, -10.16), 0: _at(10.41, -10.22), 1: _at(10.03, -10.47)}
+
+
+def test_a_parked_agent_in_the_way_of_its_rows_last_slot_makes_way() -> None:
+    exits, pos = _bottleneck_1()
+    assert exits._in_way(pos[0], pos[1], 2)
+    new = exits.step(pos)
+    # The row is assigned afresh: agent 1 the slot beside it, agent 0 the far one, each on its
+    # own side; neither way runs through another agent; agent 3 keeps its slot, parked.
+    assert exits.holds[1] == 1 and exits.holds[0] == 2 and set(new) == {0, 1}
+    assert not exits._in_way(pos[1], pos[0], 2)  # agent 0 moves off its old slot freely
+    assert exits.holds[3] == 0 and 3 in exits.parked
+    # As they move on, the assignment stays.
+    halfway = {**pos, 0: _at(10.68, -10.2), 1: _at(10.2, -10.35)}
+    assert {0, 1}.isdisjoint(exits.step(halfway))
+    assert exits.holds[1] == 1 and exits.holds[0] == 2
+
+
+def test_a_parked_agent_nobody_needs_to_pass_stays_parked() -> None:
+    # Agent 1 on its own side of the row, beyond agent 0: its way is clear, nothing changes.
+    exits, pos = _bottleneck_1()
+    assert exits.step({**pos, 1: _at(10.75, -9.9)}) == {}
+    assert exits.holds == {3: 0, 0: 1, 1: 2} and exits.parked == {3, 0}
 
 
 def test_fixed_exits_never_change_and_hulls_name_the_slot() -> None:

@@ -84,9 +84,11 @@ class ExitAssigner:
                     changed[a] = self.task(j)
         self._promote(pos, changed)
         self._unbox(pos, changed)
-        movers = [a for a, p in pos.items() if a not in self.parked and self._claims(p)]
         taken = {self.holds[a] for a in self.parked}
         free = [j for j in range(len(self.slots)) if j not in taken]
+        self._make_way(pos, free)
+        movers = [a for a, p in pos.items() if a not in self.parked and self._claims(p)]
+        free = [j for j in range(len(self.slots)) if j not in {self.holds[a] for a in self.parked}]
         if not movers or not free:
             return changed
         # Row by row from the far end, the agents furthest ahead fill the free slots; within
@@ -174,6 +176,31 @@ class ExitAssigner:
                     continue  # swapped, a would be kept from b's slot by b: no better
                 self._swap(b, a, held, changed)
                 break
+
+    def _make_way(self, pos: Mapping[int, np.ndarray], free: list[int]) -> None:
+        """A parked agent standing in the way of a holder of the open row's free slot is a mover
+        again, so that the row's slots are assigned afresh among them below.
+
+        An agent can reach the open row on the wrong side of an agent that parked in it (it
+        overshot past the row, or the swarm reordered on the way): its straight way to its slot
+        runs through the parked one, it keeps r' from it and never arrives, and every row behind
+        waits for that row for good. The assignment of least total squared distance, made again
+        with the parked one among the movers, gives each the slot on its own side (their paths
+        no longer cross), or gives back the same slots, and the parked one parks again on the
+        next step.
+        """
+        if not free:
+            return
+        open_row = min(int(self._row[j]) for j in free)
+        for b, k in sorted(self.holds.items()):
+            if b in self.parked or k not in free or self._row[k] != open_row or b not in pos:
+                continue
+            if not self._claims(pos[b]):
+                continue
+            for a in sorted(self.parked):
+                same_row = a in pos and self._row[self.holds[a]] == open_row
+                if same_row and self._in_way(pos[a], pos[b], k):
+                    self.parked.discard(a)
 
     def _swap(self, b: int, a: int, held: dict[int, int], changed: dict[int, AgentTask]) -> None:
         """b takes a's slot, parked there; a takes b's and is a mover again."""
