@@ -17,7 +17,9 @@ from agents.lead import CommandLead
 from agents.runner import AgentOutput, AgentRunner, deterministic
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import agent_process
-from swarm_runtime.messages import AgentState, AptMsg, ClockTick, HullMsg, Message
+from swarm_runtime.messages import AgentState, AptMsg, HullMsg, Message
+from swarm_runtime.nodes import AGENT, CLOCK, VEHICLES
+from swarm_runtime.nodes import subscribe_inputs as subscribe_declared
 from swarm_runtime.port import Port
 
 if TYPE_CHECKING:  # the bus (Zenoh) only where a process runs
@@ -115,12 +117,7 @@ class AgentShell:
 
 
 def subscribe_inputs(node: Port, i: int, own_state: bool, clock: bool) -> None:
-    """What agent i reads: its hull, every APT, and its state and the clock where they come from
-    the bus."""
-    k = node.keys
-    if own_state:
-        node.subscribe(k.state(i), AgentState)
-    node.subscribe(k.hull(i), HullMsg)
-    node.subscribe(k.all_agents("apt"), AptMsg)
-    if clock:
-        node.subscribe(k.clock(), ClockTick)
+    """What agent i reads (declared in swarm_runtime.nodes.AGENT): its hull, every APT, and its
+    state and the clock where they come from the bus."""
+    modes = ([] if own_state else [VEHICLES]) + ([CLOCK] if clock else [])
+    subscribe_declared(node, AGENT, modes, i)

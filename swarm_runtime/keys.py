@@ -55,7 +55,8 @@ def new_run_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(4)
 
 
-def _index(i: int) -> int:
+def index(i: int) -> int:
+    """Return `i` if it is an agent or obstacle number (an int >= 0), else raise ValueError."""
     if isinstance(i, bool) or not isinstance(i, int) or i < 0:
         raise ValueError(f"invalid index {i!r}: want an int >= 0")
     return i
@@ -75,7 +76,7 @@ class Keys:
     def agent(self, i: int, kind: str) -> str:
         if kind not in AGENT_KINDS:
             raise ValueError(f"unknown agent key kind {kind!r}")
-        return f"{self.prefix}/agent/{_index(i)}/{kind}"
+        return f"{self.prefix}/agent/{index(i)}/{kind}"
 
     def state(self, i: int) -> str:
         return self.agent(i, "state")
@@ -99,7 +100,7 @@ class Keys:
         return f"{self.prefix}/tube/state"
 
     def obstacle(self, o: int) -> str:
-        return f"{self.prefix}/obstacle/{_index(o)}"
+        return f"{self.prefix}/obstacle/{index(o)}"
 
     def clock(self) -> str:
         return f"{self.prefix}/clock"

@@ -6,7 +6,9 @@ forked), with `vehicles="mavlink-sim"` also one MAVLink point-mass vehicle per a
 agents, follows the run on the bus, and stops everything when the world says the run finished,
 on timeout, on Ctrl-C/SIGTERM, or when a child dies unexpectedly. Children also watch their
 parent and exit if it disappears, so even a SIGKILLed launcher leaves no orphan for long.
-It imports no agent or tube internals: processes are started by module name.
+It names no module above the base layer: which children there are, in which order and under
+which names comes from their declarations (swarm_runtime.nodes.CHILDREN), and the module each kind
+runs from the entry table the caller passes in (`LaunchPlan.entries`, tools.launch.ENTRIES).
 """
 
 from __future__ import annotations
@@ -20,15 +22,16 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
-from swarm_runtime.keys import Keys, agent_process
+from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
+from swarm_runtime.nodes import AGENT, CHILDREN, RECORDER, TUBE, VEHICLE, WORLD, NodeDecl
 from swarm_runtime.ports import free_udp_port
 from swarm_runtime.priority import range_problem, set_normal, set_realtime
 from swarm_runtime.security import (
@@ -62,6 +65,7 @@ class LaunchPlan:
     run_id: str
     scenario_path: Path  # explicit, resolved scenario (every agent's start and exit)
     agents: int
+    entries: Mapping[str, str]  # process kind (swarm_runtime.nodes) -> the module it runs
     clock: str = "sim"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     record: Path | None = None
@@ -127,8 +131,8 @@ class LaunchPlan:
     def bus_members(self) -> list[str]:
         """Every process that joins the bus, hand-joined agents included (each gets a
         certificate); vehicles speak MAVLink only."""
-        names = ["recorder"] if self.record is not None else []
-        return [*names, "tube", "world", *(agent_process(i) for i in range(self.agents))]
+        kinds = [d for d in CHILDREN if d.on_bus and (d is not RECORDER or self.record is not None)]
+        return [name for d in kinds for name in d.names(self.agents)]
 
     def processes(
         self, endpoint: str, credentials: dict[str, TlsFiles] | None = None
@@ -141,56 +145,77 @@ class LaunchPlan:
                 spec.argv.extend(credentials[spec.name].argv())
         return specs
 
+    def run_module(self, decl: NodeDecl) -> list[str]:
+        """`python -m MODULE` of a process kind, from the entry table."""
+        if decl.kind not in self.entries:
+            raise ValueError(f"no module for process kind {decl.kind!r} in the entry table")
+        return [sys.executable, "-m", self.entries[decl.kind]]
+
     def _processes(self, endpoint: str) -> list[ProcessSpec]:
-        py, common = sys.executable, self.common(endpoint)
+        """The children in their declared spawn order (swarm_runtime.nodes.CHILDREN)."""
+        common = self.common(endpoint)
+        urls = self.vehicle_urls()
+        build = {
+            RECORDER.kind: lambda: self._recorder(common),
+            TUBE.kind: lambda: [ProcessSpec(TUBE.name, [*self.run_module(TUBE), *common])],
+            VEHICLE.kind: lambda: self._vehicles(urls),
+            AGENT.kind: lambda: self._agents(common, urls),
+            WORLD.kind: lambda: [ProcessSpec(WORLD.name, self._world(common))],
+        }
+        return [spec for decl in CHILDREN for spec in build[decl.kind]()]
+
+    def _recorder(self, common: list[str]) -> list[ProcessSpec]:
+        if self.record is None:
+            return []
+        argv = [*self.run_module(RECORDER), *common, "--out", str(self.record),
+                "--command-line", self.command_line, "--faults", self.faults]  # fmt: skip
+        return [ProcessSpec(RECORDER.name, argv)]
+
+    def _agents(self, common: list[str], urls: dict[int, str]) -> list[ProcessSpec]:
         specs: list[ProcessSpec] = []
-        world_extra = [*self.extra_world_args, *self.realtime(carrier=True)]
-        if self.record is not None:
-            specs.append(
-                ProcessSpec("recorder", [py, "-m", "swarm_runtime.recorder", *common,
-                                         "--out", str(self.record),
-                                         "--command-line", self.command_line,
-                                         "--faults", self.faults])
-            )  # fmt: skip
-            world_extra += ["--wait-for", "recorder"]
-        specs.append(ProcessSpec("tube", [py, "-m", "tube_service", *common]))
-        urls = self.vehicle_urls(specs)
-        if self.mavlink:
-            world_extra += ["--vehicles", "external"]
         for i in (i for i in range(self.agents) if i not in self.external_agents):
             extra = ["--vehicle-url", urls[i]] if self.mavlink else []
             extra += self.realtime(carrier=False)
             if self.clock == "wall" and self.phase_step_s > 0:
                 extra += ["--phase", f"{i * self.phase_step_s:.6f}"]
-            specs.append(
-                ProcessSpec(agent_process(i), [py, "-m", "agents", *common, "--id", str(i), *extra])
-            )
-        specs.append(
-            ProcessSpec("world", [py, "-m", "swarm_runtime.world_node", *common, *world_extra])
-        )
+            argv = [*self.run_module(AGENT), *common, "--id", str(i), *extra]
+            specs.append(ProcessSpec(AGENT.process(i), argv))
         return specs
 
-    def vehicle_urls(self, specs: list[ProcessSpec]) -> dict[int, str]:
-        """Each agent's MAVLink URL; with mavlink-sim also appends one vehicle process per agent
-        (hand-joined agents included: they need a vehicle too) on a fresh loopback UDP port,
-        system id i + 1, starting where the scenario starts agent i."""
+    def _world(self, common: list[str]) -> list[str]:
+        extra = [*self.extra_world_args, *self.realtime(carrier=True)]
+        if self.record is not None:
+            extra += ["--wait-for", RECORDER.name]
+        if self.mavlink:
+            extra += ["--vehicles", "external"]
+        return [*self.run_module(WORLD), *common, *extra]
+
+    def vehicle_urls(self) -> dict[int, str]:
+        """Each agent's MAVLink URL; with mavlink-sim a fresh loopback UDP port per agent
+        (hand-joined agents included: they need a vehicle too)."""
         if self.vehicles == "mavlink":
             return {i: self.mavlink_url for i in range(self.agents)}  # the agent fills it in
         if self.vehicles != "mavlink-sim":
             return {}
+        return {i: f"udpout:127.0.0.1:{free_udp_port()}" for i in range(len(self.vehicle_starts))}
+
+    def _vehicles(self, urls: dict[int, str]) -> list[ProcessSpec]:
+        """mavlink-sim: one vehicle process per agent on its agent's port, system id i + 1,
+        starting where the scenario starts agent i."""
+        if self.vehicles != "mavlink-sim":
+            return []
         v_max, a_max = self.vehicle_limits
-        urls: dict[int, str] = {}
+        specs: list[ProcessSpec] = []
         for i, start in enumerate(self.vehicle_starts):
-            port = free_udp_port()
-            urls[i] = f"udpout:127.0.0.1:{port}"
+            port = urls[i].rsplit(":", 1)[1]
             argv = [
-                sys.executable, "-m", "tools.mavlink_vehicle", "--url", f"udpin:127.0.0.1:{port}",
+                *self.run_module(VEHICLE), "--url", f"udpin:127.0.0.1:{port}",
                 "--id", str(i + 1), "--start=" + ",".join(repr(float(c)) for c in start),
                 "--v-max", repr(float(v_max)), "--a-max", repr(float(a_max)), "--exit-with-parent",
                 *self.realtime(carrier=True),
             ]  # fmt: skip
-            specs.append(ProcessSpec(f"vehicle-{i}", argv, link_url=urls[i]))
-        return urls
+            specs.append(ProcessSpec(VEHICLE.process(i), argv, link_url=urls[i]))
+        return specs
 
 
 @dataclass

@@ -283,22 +283,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     )
 }
 
-# The struct each kind of key carries (kinds as swarm_runtime.keys parses them): one map for every
-# reader that decodes by key (recorder, analysis).
-KIND_TYPES: dict[str, type[Message]] = {
-    "state": AgentState,
-    "truth": AgentState,
-    "cmd": Command,
-    "apt": AptMsg,
-    "hull": HullMsg,
-    "diag": Diag,
-    "tube_state": TubeState,
-    "obstacle": ObstacleMsg,
-    "clock": ClockTick,
-    "ack": Ack,
-    "event": Event,
-}
-
 _ENCODER = msgspec.json.Encoder()
 _DECODERS: dict[type, msgspec.json.Decoder] = {
     cls: msgspec.json.Decoder(cls) for cls in MESSAGE_TYPES.values()

@@ -20,13 +20,7 @@ from pathlib import Path
 import swarm_runtime
 from swarm_runtime.bus import Shutdown
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import (
-    KIND_TYPES,
-    DecodeError,
-    Message,
-    decode,
-    json_schema,
-)
+from swarm_runtime.messages import DecodeError, Message, decode, json_schema
 from swarm_runtime.node import (
     EXIT_FAULT,
     EXIT_OK,
@@ -37,6 +31,7 @@ from swarm_runtime.node import (
     parse_node_args,
     run_node,
 )
+from swarm_runtime.nodes import KIND_TYPES
 from swarm_runtime.recording import LogWriter
 from swarm_runtime.scene_builder import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 from swarm_runtime.validate import Guard
@@ -54,7 +49,8 @@ class DiskFull(Exception):
 
 
 def message_type(keys: Keys, key: str) -> type[Message] | None:
-    """The message type a key carries, or None for a key that is not the run's."""
+    """The message type a key carries (declared in swarm_runtime.nodes), or None for a key that
+    is not the run's."""
     try:
         return KIND_TYPES.get(keys.parse(key).kind)
     except ValueError:

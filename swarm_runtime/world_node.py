@@ -77,8 +77,7 @@ def run_sim(node: Node, args: NodeArgs, shell: WorldShell) -> int:
     agents = {agent_process(i) for i in range(n)}
     tube_barrier, agent_barrier = Barrier({"tube"}), Barrier(set(agents))
     alive = node.bus.watch_liveliness(k.all_alive())
-    node.subscribe(k.all_acks(), Ack)
-    subscribe_inputs(node)
+    subscribe_inputs(node, sim=True)
     declare_alive(node)
     members = {"tube", *agents, *args.extra.wait_for}
     _wait_members(node, alive, members, k)
@@ -379,8 +378,7 @@ def run_external(
     connected, in offboard and armed), so the run's time does not include vehicle start-up."""
     s, k = args.scenario, node.keys
     n = s.swarm.agents
-    node.subscribe(k.all_agents("state"), AgentState)
-    subscribe_inputs(node)
+    subscribe_inputs(node, vehicles=True)
     alive = node.bus.watch_liveliness(k.all_alive())
     declare_alive(node)
     _wait_members(node, alive, {"tube", *map(agent_process, range(n)), *args.extra.wait_for}, k)

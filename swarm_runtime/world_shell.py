@@ -14,6 +14,8 @@ from typing import Protocol
 import numpy as np
 
 from swarm_runtime.messages import Command, HullMsg
+from swarm_runtime.nodes import SIM, VEHICLES, WORLD
+from swarm_runtime.nodes import subscribe_inputs as subscribe_declared
 from swarm_runtime.port import Port
 from swarm_runtime.world import World, WorldSnapshot, obstacle_msg, state_msg
 
@@ -93,8 +95,9 @@ class WorldShell:
                 self.world.set_command(i, np.asarray(cmd.u), cmd.valid_until_ns * 1e-9)
 
 
-def subscribe_inputs(node: Port) -> None:
-    """What the world reads of the swarm: every agent's command and hull."""
-    k = node.keys
-    node.subscribe(k.all_agents("cmd"), Command)
-    node.subscribe(k.all_agents("hull"), HullMsg)
+def subscribe_inputs(node: Port, sim: bool = False, vehicles: bool = False) -> None:
+    """What the world reads (declared in swarm_runtime.nodes.WORLD): every agent's command and
+    hull; under the sim clock first the members' acks, with the agents' own vehicles first
+    their states."""
+    modes = ([SIM] if sim else []) + ([VEHICLES] if vehicles else [])
+    subscribe_declared(node, WORLD, modes)

@@ -15,7 +15,8 @@ import pytest
 from launching import launched
 
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import KIND_TYPES, Event, decode
+from swarm_runtime.messages import Event, decode
+from swarm_runtime.nodes import KIND_TYPES
 from swarm_runtime.security import access_control, rights
 from tools.logs import open_log
 

@@ -27,7 +27,6 @@ from swarm_runtime.clock import Inbox, tick_ns
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
-    KIND_TYPES,
     AgentState,
     AptMsg,
     ClockTick,
@@ -42,6 +41,7 @@ from swarm_runtime.messages import (
     encode,
 )
 from swarm_runtime.node import Node
+from swarm_runtime.nodes import KIND_TYPES
 from swarm_runtime.recorder import DiskFull, Recording
 from swarm_runtime.validate import Guard, check
 from swarm_runtime.world import world_from_scenario

@@ -19,7 +19,7 @@ from swarm_runtime.launcher import Launcher, LaunchOutcome, LaunchPlan
 from swarm_runtime.messages import Event
 from swarm_runtime.recorder import DiskFull, Recording, record
 from tools.analyze import RunAnalyzer
-from tools.launch import EXIT_FAULT, summary_json
+from tools.launch import ENTRIES, EXIT_FAULT, summary_json
 from tube_service.layout import explicit_scenario
 
 SWARM = [sys.executable, "-m", "tools.cli", "launch", "corridor-swap-2"]
@@ -137,7 +137,7 @@ def test_the_launcher_says_disk_full_and_the_verdict_the_log_is_incomplete(
     s = explicit_scenario(resolve("corridor-swap-2"))
     path = tmp_path / "scenario.toml"
     path.write_text(to_toml(s))
-    launcher = Launcher(LaunchPlan(run_id="full", scenario_path=path, agents=2))
+    launcher = Launcher(LaunchPlan(run_id="full", scenario_path=path, agents=2, entries=ENTRIES))
     event = Event(stamp_ns=0, seq=1, session=3, source="recorder", kind="disk_full",
                   detail={"path": "runs/full.mcap"})  # fmt: skip
     launcher._on_event(event)

@@ -12,7 +12,7 @@ import pytest
 
 from swarm_runtime import priority
 from swarm_runtime.launcher import LaunchPlan
-from tools.launch import realtime_problem_for
+from tools.launch import ENTRIES, realtime_problem_for
 
 
 def test_a_priority_out_of_range_is_named() -> None:
@@ -46,7 +46,8 @@ def test_rt_priority_is_for_the_wall_clock_only(tmp_path: Path) -> None:
     assert "--clock wall" in realtime_problem_for(10, "sim")
     assert realtime_problem_for(0, "sim") == ""
     with pytest.raises(ValueError, match="--clock wall"):
-        LaunchPlan(run_id="r", scenario_path=tmp_path / "s.toml", agents=1, rt_priority=10)
+        LaunchPlan(run_id="r", scenario_path=tmp_path / "s.toml", agents=1, entries=ENTRIES,
+                   rt_priority=10)  # fmt: skip
     done = subprocess.run(
         [sys.executable, "-m", "tools.cli", "launch", "--rt-priority", "10", "--no-record"],
         cwd=tmp_path, capture_output=True, text=True, timeout=60,
@@ -68,7 +69,7 @@ def test_rt_priority_is_for_the_wall_clock_only(tmp_path: Path) -> None:
 def test_only_the_path_processes_get_the_argument(tmp_path: Path) -> None:
     plan = LaunchPlan(
         run_id="r", scenario_path=tmp_path / "s.toml", agents=2, clock="wall", rt_priority=7,
-        record=tmp_path / "r.mcap",
+        entries=ENTRIES, record=tmp_path / "r.mcap",
     )  # fmt: skip
     marked = {
         s.name: s.argv[s.argv.index("--rt-priority") + 1]
@@ -78,7 +79,7 @@ def test_only_the_path_processes_get_the_argument(tmp_path: Path) -> None:
     assert marked == {"agent-0": "7", "agent-1": "7", "world": "8"}
     plan = LaunchPlan(
         run_id="r", scenario_path=tmp_path / "s.toml", agents=1, clock="wall", rt_priority=7,
-        vehicles="mavlink-sim", vehicle_starts=((0.0, 0.0, 1.0),),
+        entries=ENTRIES, vehicles="mavlink-sim", vehicle_starts=((0.0, 0.0, 1.0),),
     )  # fmt: skip
     marked = {
         s.name: s.argv[s.argv.index("--rt-priority") + 1]
@@ -88,4 +89,4 @@ def test_only_the_path_processes_get_the_argument(tmp_path: Path) -> None:
     assert marked == {"agent-0": "7", "vehicle-0": "8", "world": "8"}
     with pytest.raises(ValueError, match=r"1\.\.98"):
         LaunchPlan(run_id="r", scenario_path=tmp_path / "s.toml", agents=1, clock="wall",
-                   rt_priority=99)  # fmt: skip
+                   entries=ENTRIES, rt_priority=99)  # fmt: skip

@@ -33,7 +33,6 @@ from swarm_runtime.clock import PHASES as LOCKSTEP_PHASES
 from swarm_runtime.config.scenario import Scenario
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
-    KIND_TYPES,
     AgentState,
     AptMsg,
     ClockTick,
@@ -46,6 +45,7 @@ from swarm_runtime.messages import (
     apt_points,
 )
 from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
+from swarm_runtime.nodes import KIND_TYPES
 from swarm_runtime.validate import Guard, count
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube

@@ -32,6 +32,7 @@ from swarm_runtime.launcher import (
 )
 from swarm_runtime.launcher import Progress as RunProgress
 from swarm_runtime.metrics import Metrics
+from swarm_runtime.nodes import AGENT, RECORDER, TUBE, VEHICLE, WORLD
 from swarm_runtime.priority import range_problem, realtime_problem
 from swarm_runtime.validate import Guard
 from tools.analyze import RunAnalyzer
@@ -39,6 +40,16 @@ from tools.report import metrics_table
 from tube_service.layout import explicit_scenario
 
 EXIT_OK, EXIT_MISSION, EXIT_BAD_INPUT, EXIT_FAULT = 0, 1, 2, 3
+
+# The module each process kind runs (`python -m MODULE`; kinds: swarm_runtime.nodes): handed to
+# the launcher, which lives in the base layer and so names no module above it.
+ENTRIES: dict[str, str] = {
+    RECORDER.kind: "swarm_runtime.recorder",
+    TUBE.kind: "tube_service",
+    VEHICLE.kind: "tools.mavlink_vehicle",
+    AGENT.kind: "agents",
+    WORLD.kind: "swarm_runtime.world_node",
+}
 
 
 def prepare(
@@ -234,6 +245,7 @@ def launch_run(
         run_id=run,
         scenario_path=folder / "scenario.toml",
         agents=explicit.swarm.agents,
+        entries=ENTRIES,
         clock=clock,
         listen=listen,
         record=log,

@@ -11,7 +11,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from swarm_runtime.config.scenario import Scenario
-from swarm_runtime.messages import AgentState, ClockTick, Message, ObstacleMsg
+from swarm_runtime.messages import AgentState, Message, ObstacleMsg
+from swarm_runtime.nodes import CLOCK, TUBE
+from swarm_runtime.nodes import subscribe_inputs as subscribe_declared
 from swarm_runtime.port import Port
 from tube_service.core import TubeServiceCore
 from tube_service.layout import build_layout
@@ -67,10 +69,6 @@ class TubeShell:
 
 
 def subscribe_inputs(node: Port, clock: bool) -> None:
-    """What the tube service reads: every agent's state, every obstacle, and the clock where it
-    comes from the bus."""
-    k = node.keys
-    node.subscribe(k.all_agents("state"), AgentState)
-    node.subscribe(k.all_obstacles(), ObstacleMsg)
-    if clock:
-        node.subscribe(k.clock(), ClockTick)
+    """What the tube service reads (declared in swarm_runtime.nodes.TUBE): every agent's state,
+    every obstacle, and the clock where it comes from the bus."""
+    subscribe_declared(node, TUBE, [CLOCK] if clock else [])
