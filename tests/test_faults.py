@@ -453,7 +453,7 @@ def test_toml_table_decodes_and_describe_round_trips() -> None:
         ({"links": [{"latncy": 0.1}]}, "$.links[0]", "latncy"),
         ({"partitions": [{"groups": [["a"], ["b"]], "start": 5, "end": 2}]}, "$.partitions[0]",
          "end (2.0) must be greater than start (5.0)"),
-        ({"partitions": [{"groups": [["a"]]}]}, "$.partitions[0]", "at least 2 groups"),
+        ({"partitions": [{"groups": [["a"]]}]}, "$.partitions[0].groups", "length >= 2"),
         ({"events": [{"at": 1, "process": "agent-1", "action": "freeze"}]}, "$.events[0]",
          "freeze needs a duration"),
         ({"events": [{"at": 1, "process": "agent-1", "action": "kill", "duration": 2}]},

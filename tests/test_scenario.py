@@ -279,7 +279,7 @@ def test_segments_tube_radius_is_linear_between_segment_ends() -> None:
         ),
         (
             [{"kind": "line", "length": 1.0, "tube_radius": -1.0}],
-            "geometry.segments[0]: tube_radius must be > 0",
+            "geometry.segments[0].tube_radius: Expected `float` > 0.0",
         ),
         ([{"kind": "spiral", "length": 1.0}], "geometry.segments[0].kind"),
     ],
@@ -309,11 +309,13 @@ def test_kind_specific_fields_with_another_kind_are_errors() -> None:
         ({"waypoints": [[0.0, 0.0], [1.0, 0.0]], "segments": [line]}, "read only with kind"),
         ({"kind": "straight", "corner_radius": 1.0}, 'corners of kind = "polyline"'),
         ({"kind": "segments", "segments": [line], "radii": [1.0, 1.0]}, "radii does not apply"),
-        ({"waypoints": [[0.0, 0.0], [1.0, 0.0]], "corner_radius": -1.0}, "corner_radius must"),
     ]
     for geometry, message in cases:
         with pytest.raises(sc.ScenarioError, match="geometry: .*" + message):
             sc.from_tree("test", {"geometry": geometry})
+    bad_radius = {"waypoints": [[0.0, 0.0], [1.0, 0.0]], "corner_radius": -1.0}
+    with pytest.raises(sc.ScenarioError, match=r"geometry\.corner_radius: Expected `float` > 0"):
+        sc.from_tree("test", {"geometry": bad_radius})
 
 
 CORNERS = [(0.0, 0.0), (5.0, 0.0), (5.0, 5.0), (10.0, 7.0)]  # a left and a right turn

@@ -28,8 +28,9 @@ messages can be late for one neighbour and on time for another. Example:
     duration = 1.5
 
 Numeric bounds are msgspec constraints, so a bad file fails with the field's path
-(`Expected float <= 1.0 - at $.links[0].drop`); `__post_init__` repeats them for structs built
-in code (msgspec checks constraints only when decoding) and checks what spans several fields.
+(`Expected float <= 1.0 - at $.links[0].drop`); `check_fields` (swarm_runtime.config.constraints)
+checks the same constraints on structs built in code (msgspec checks them only when decoding), and
+`__post_init__` writes out only what spans several fields and the process-name globs.
 """
 
 from __future__ import annotations
@@ -41,8 +42,10 @@ from typing import Annotated, Literal
 
 import msgspec
 
-Prob = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
-NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
+from swarm_runtime.config.constraints import NonNegative, Prob, check_fields
+
+NonEmpty = Annotated[str, msgspec.Meta(min_length=1)]
+Group = Annotated[list[str], msgspec.Meta(min_length=1)]  # a partition's group of name globs
 
 # A process-name glob: the launcher's names are [a-z0-9_-]; globs add * ? [ ] and ! inside [].
 _GLOB = re.compile(r"[A-Za-z0-9_*?\[\]!.-]+")
@@ -56,14 +59,6 @@ def _check(checks: list[tuple[bool, str]]) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
-
-
-def _is_prob(x: float) -> bool:
-    return isinstance(x, (int, float)) and 0.0 <= x <= 1.0  # False for NaN too
-
-
-def _is_duration(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x) and x >= 0.0
 
 
 def _check_glob(pattern: str, what: str) -> None:
@@ -104,14 +99,7 @@ class GilbertElliott(_Spec):
     drop_in_good: Prob = 0.0
 
     def __post_init__(self) -> None:
-        _check(
-            [
-                (_is_prob(self.p_good_to_bad), "p_good_to_bad must be in [0, 1]"),
-                (_is_prob(self.p_bad_to_good), "p_bad_to_good must be in [0, 1]"),
-                (_is_prob(self.drop_in_bad), "drop_in_bad must be in [0, 1]"),
-                (_is_prob(self.drop_in_good), "drop_in_good must be in [0, 1]"),
-            ]
-        )
+        check_fields(self)  # the bounds are on the fields; none spans several fields
 
     @property
     def stationary_bad(self) -> float:
@@ -137,8 +125,12 @@ class LinkFault(_Spec):
     delivered one on the same link and kind has been delivered (FIFO, like one TCP stream).
     """
 
-    links: list[str] = msgspec.field(default_factory=lambda: ["*->*"])
-    kinds: list[str] = msgspec.field(default_factory=lambda: ["*"])
+    links: Annotated[list[str], msgspec.Meta(min_length=1)] = msgspec.field(
+        default_factory=lambda: ["*->*"]
+    )
+    kinds: Annotated[list[NonEmpty], msgspec.Meta(min_length=1)] = msgspec.field(
+        default_factory=lambda: ["*"]
+    )
     latency: NonNegative = 0.0
     jitter: NonNegative = 0.0
     drop: Prob = 0.0
@@ -146,20 +138,9 @@ class LinkFault(_Spec):
     reorder: bool = True
 
     def __post_init__(self) -> None:
-        _check(
-            [
-                (bool(self.links), "links must list at least one 'src->dst' pattern"),
-                (bool(self.kinds), "kinds must list at least one kind pattern (or '*')"),
-                (_is_duration(self.latency), "latency must be a finite number of seconds >= 0"),
-                (_is_duration(self.jitter), "jitter must be a finite number of seconds >= 0"),
-                (_is_prob(self.drop), "drop must be in [0, 1]"),
-            ]
-        )
-        for pattern in self.links:
+        check_fields(self)
+        for pattern in self.links:  # a pattern's message says what a link pattern looks like
             split_link_pattern(pattern)
-        for kind in self.kinds:
-            if not isinstance(kind, str) or not kind:
-                raise ValueError("kinds must be non-empty strings")
 
 
 class Partition(_Spec):
@@ -171,22 +152,14 @@ class Partition(_Spec):
     partitioned. `end` omitted: until the end of the run.
     """
 
-    groups: list[list[str]]
+    groups: Annotated[list[Group], msgspec.Meta(min_length=2)]
     start: NonNegative = 0.0
     end: float | None = None
 
     def __post_init__(self) -> None:
-        _check(
-            [
-                (len(self.groups) >= 2, "a partition needs at least 2 groups"),
-                (all(len(g) > 0 for g in self.groups), "partition groups must not be empty"),
-                (_is_duration(self.start), "start must be a finite time >= 0"),
-                (
-                    self.end is None or (math.isfinite(self.end) and self.end > self.start),
-                    f"end ({self.end}) must be greater than start ({self.start})",
-                ),
-            ]
-        )
+        check_fields(self)
+        if not (self.end is None or (math.isfinite(self.end) and self.end > self.start)):
+            raise ValueError(f"end ({self.end}) must be greater than start ({self.start})")
         for group in self.groups:
             for pattern in group:
                 _check_glob(pattern, "partition group pattern")
@@ -209,10 +182,9 @@ class ProcessEvent(_Spec):
     duration: NonNegative = 0.0
 
     def __post_init__(self) -> None:
+        check_fields(self)
         _check(
             [
-                (_is_duration(self.at), "at must be a finite time >= 0"),
-                (_is_duration(self.duration), "duration must be a finite number of seconds >= 0"),
                 (
                     self.action != "freeze" or self.duration > 0,
                     "freeze needs a duration > 0 (how long the process stays stopped)",

@@ -7,10 +7,19 @@ than the paper's and are documented in docs/REPRODUCTION.md.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 import msgspec
 from scipy.special import erfinv
+
+from swarm_runtime.config.constraints import (
+    NonNegative,
+    NonNegativeInt,
+    Positive,
+    PriceFactor,
+    Share,
+    check_fields,
+)
 
 MAX_K = 200  # horizon steps: the QP grows as K^2 (K = 10000 ran every agent out of memory)
 MAX_H = 10.0  # s: a planning step beyond this is no step (h = 1e300 overflowed the world)
@@ -18,42 +27,44 @@ MAX_H = 10.0  # s: a planning step beyond this is no step (h = 1e300 overflowed 
 
 class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     # Model and horizon.
-    h: float = 0.2  # planning step (s)
-    K: int = 15  # horizon length (steps)
+    h: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_H)] = 0.2  # planning step (s)
+    K: Annotated[int, msgspec.Meta(ge=2, le=MAX_K)] = 15  # horizon length (steps)
     # Safety geometry.
-    r_phy: float = 0.1  # physical radius (m)
-    r_min: float = 0.2  # deterministic separation, 2 r_phy (m)
-    sigma: float = 0.03  # localisation standard deviation (m)
-    delta: float = 0.0027  # collision probability threshold
+    r_phy: Positive = 0.1  # physical radius (m)
+    r_min: Positive = 0.2  # deterministic separation, 2 r_phy (m)
+    sigma: NonNegative = 0.03  # localisation standard deviation (m)
+    # Collision probability threshold.
+    delta: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.0027
     # "derived" gives r'_min = r_min + 2 eps from sigma and delta; the paper sets 0.4 m directly.
-    r_min_prime: float | Literal["derived"] = 0.4
-    theta_z: float = 2.0  # vertical scaling of the collision ellipsoid
+    r_min_prime: Positive | Literal["derived"] = 0.4
+    theta_z: Positive = 2.0  # vertical scaling of the collision ellipsoid
     # Kinematic limits, with diagonal weighting Theta_v, Theta_u.
-    v_max: float = 1.0
-    a_max: float = 2.0
-    theta_v: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    theta_u: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    v_max: Positive = 1.0
+    a_max: Positive = 2.0
+    theta_v: tuple[Positive, Positive, Positive] = (1.0, 1.0, 1.0)
+    theta_u: tuple[Positive, Positive, Positive] = (1.0, 1.0, 1.0)
     # "box": per-axis |.| <= limit; "polytope": a polytope inscribed in the norm ball.
     limit_shape: Literal["box", "polytope"] = "box"
-    polytope_facets: int = 8  # facets around z for the polytope approximation
+    # Facets around z for the polytope approximation.
+    polytope_facets: Annotated[int, msgspec.Meta(ge=4)] = 8
     # Cost weights (stage, terminal, effort, input variation).
-    w_stage: float = 1.0
-    w_terminal: float = 10.0
-    w_u: float = 0.05
-    w_d: float = 0.5
+    w_stage: NonNegative = 1.0
+    w_terminal: NonNegative = 10.0
+    w_u: NonNegative = 0.05
+    w_d: NonNegative = 0.5
     # Collision constraint activation: the paper's risk rule or the always-on BVC baseline.
     activation: Literal["risk", "always"] = "risk"
     # Added to r'_min in the activation test; 0 is the paper. Not the paper's default: a pair
     # inactive at r'_min exactly has no rows, so its next plans may close in to below r'_min
     # (each agent moves its plan by up to ~0.1 m per step): the margin activates it first.
-    activation_margin: float = 0.2
+    activation_margin: NonNegative = 0.2
     # Rows of an active neighbour are imposed from step max(1, k_risk - risk_lead); 0 is the
     # paper (from k_risk). Not the paper's default: rows before k_risk are absent, so the new
     # plans may cross there, and the next step finds the conflict at k_risk = 1 or 2, too late
     # to resolve within a_max (the infeasible hard QPs behind the slack fallbacks). Rows before
     # k_risk are satisfied by the shifted APTs (they are apart there), so imposing them costs
     # no feasibility.
-    risk_lead: int = 15
+    risk_lead: NonNegativeInt = 15
     # Direction of the separating half-spaces: "per_step" is the paper's (Chen et al.) p_bar_i,k -
     # p_bar_j,k at every step; "held" keeps, on steps where the APTs overlap, the direction of
     # the last step where they were apart (see agents.collision.held_directions). Not the
@@ -67,32 +78,32 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # band, less the altitude rows' margins, is lower than theta_z (r'_min + 2 collision_buffer),
     # where no vertical separation the rows ask for fits (Planner._planar).
     planar_normals: bool | Literal["auto"] = "auto"
-    comm_range: float = 5.0  # neighbours farther than this are ignored (m)
-    max_neighbours: int = 12  # collision rows allocated once for this many neighbours
+    comm_range: Positive = 5.0  # neighbours farther than this are ignored (m)
+    max_neighbours: NonNegativeInt = 12  # collision rows allocated once for this many neighbours
     # State estimate: gain of the observer that corrects the previous plan's prediction by the
     # measurement (1 = plan from the raw measurement, the paper), and the deviation (m) beyond
     # which it resets to the measurement. Not the paper's default: see Planner._estimate.
-    state_filter_gain: float = 0.2
-    state_reset: float = 0.3
+    state_filter_gain: Share = 0.2
+    state_reset: Positive = 0.3
     # Solver.
     # DAQP (dense active set) is the default: OSQP misses the per-step time targets of
     # `python -m tools.bench planner`; OSQP stays supported behind agents/qp.py.
     solver: Literal["osqp", "daqp"] = "daqp"
-    time_budget_ms: float = 100.0  # over budget the ladder falls to its last rung
+    time_budget_ms: Positive = 100.0  # over budget the ladder falls to its last rung
     osqp_eps_abs: float = 1e-4
     osqp_eps_rel: float = 1e-4
     osqp_max_iter: int = 4000
-    slack_weight: float = 1e4  # penalty on slack of tube rows (rung 2)
+    slack_weight: Positive = 1e4  # penalty on slack of tube rows (rung 2)
     # Collision rows cost this many times more to violate than tube rows. 1: neither gives way
     # first. Collision rows much dearer than the wall make a block of agents meeting a narrowing
     # push its wall-side members out of the effective tube: neighbours can share a violated
     # separation, the wall does not move out of the way (measured: docs/REPRODUCTION.md).
-    collision_slack_factor: float = 1.0
+    collision_slack_factor: Positive = 1.0
     # ... except against a neighbour whose APT is stale (older than 1.5 steps) or who does not
     # cooperate (silent, dead): its rows cost this many times more (linear part; the rows are
     # scaled). Such a neighbour may not be where, or avoid us as, we assume, so its separation
     # gives way after the tube (measured: docs/BENCHMARKS.md, "Faults").
-    stale_collision_price: float = 10.0
+    stale_collision_price: PriceFactor = 10.0
     # On the slack rung of an agent outside its tube, also solve with the non-cooperative
     # neighbours' rows linearised along their direction to the agent's current position (any
     # direction is valid when the agent keeps the whole separation) and keep the plan that
@@ -120,16 +131,16 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # Step-1 separation rows cost this many times more to violate than the rest: step 1 is
     # flown before the next plan and the planned separation is judged there; a later step's
     # shortfall can still be planned away (and is sent to the neighbour, above).
-    first_step_collision_price: float = 10.0
+    first_step_collision_price: PriceFactor = 10.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
-    constraint_backoff: float = 1e-3
+    constraint_backoff: NonNegative = 1e-3
     # Tube rows (hull faces and altitude band) are tightened by this much (m), "eps" for the
     # uncertainty margin eps (3 sigma). The paper tightens only the inter-agent distance
     # (r'_min = r_min + 2 eps); without this the true centre of an agent planning along the
     # boundary from a noisy measurement is outside the effective tube about half of the time.
     # 0 is the paper. The altitude band keeps at least 1 mm of room.
-    tube_margin: float | Literal["eps"] = "eps"
+    tube_margin: NonNegative | Literal["eps"] = "eps"
     altitude_margin_share: float = 0.25  # the band is tightened by at most this share of its height
     # Collision rows from step 2 on keep this much (m) more than r'_min/2: at the next step they
     # are the step-1 rows, which the new, noisy measurement must still be able to satisfy (an
@@ -138,34 +149,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     collision_buffer: float = 0.02
 
     def __post_init__(self) -> None:
-        checks = [
-            (0 < self.h <= MAX_H, f"h must be in (0, {MAX_H:g}] s"),
-            (2 <= self.K <= MAX_K, f"K must be in 2..{MAX_K}"),
-            (self.r_phy > 0 and self.r_min > 0, "r_phy and r_min must be > 0"),
-            (0 < self.delta < 1, "delta must be in (0, 1)"),
-            (self.sigma >= 0, "sigma must be >= 0"),
-            (self.r_min_prime == "derived" or self.r_min_prime > 0, "r_min_prime must be > 0"),
-            (self.theta_z > 0, "theta_z must be > 0"),
-            (self.v_max > 0 and self.a_max > 0, "v_max and a_max must be > 0"),
-            (min(self.theta_v) > 0 and min(self.theta_u) > 0, "theta_v, theta_u must be > 0"),
-            (self.polytope_facets >= 4, "polytope_facets must be >= 4"),
-            (min(self.w_stage, self.w_terminal, self.w_u, self.w_d) >= 0, "weights >= 0"),
-            (self.activation_margin >= 0, "activation_margin must be >= 0"),
-            (self.risk_lead >= 0, "risk_lead must be >= 0"),
-            (0 < self.state_filter_gain <= 1, "state_filter_gain must be in (0, 1]"),
-            (self.state_reset > 0, "state_reset must be > 0"),
-            (self.comm_range > 0, "comm_range must be > 0"),
-            (self.max_neighbours >= 0, "max_neighbours must be >= 0"),
-            (self.time_budget_ms > 0, "time_budget_ms must be > 0"),
-            (self.slack_weight > 0 and self.collision_slack_factor > 0, "slack weights"),
-            (self.constraint_backoff >= 0, "constraint_backoff must be >= 0"),
-            (self.stale_collision_price >= 1, "stale_collision_price must be >= 1"),
-            (self.first_step_collision_price >= 1, "first_step_collision_price must be >= 1"),
-            (self.tube_margin == "eps" or self.tube_margin >= 0, "tube_margin must be >= 0"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+        check_fields(self)  # the bounds are on the fields; none spans several fields
 
     def paper_rules(self) -> PlannerConfig:
         """This config with every safety rule as the paper defines it (where our defaults differ):

@@ -18,11 +18,12 @@ import math
 import sys
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
 from swarm_runtime.config.agent import AgentConfig
+from swarm_runtime.config.constraints import NonNegative, Positive, check_fields
 from swarm_runtime.config.faults import FaultConfig
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.config.tube import TubeConfig
@@ -34,6 +35,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
+PositiveVec2 = tuple[Positive, Positive]
 
 
 class ScenarioError(ValueError):
@@ -51,7 +53,7 @@ class SegmentSpec(_Spec):
     length: float | None = None  # line (m)
     radius: float | None = None  # arc: radius of curvature of the centreline (m)
     angle: float | None = None  # arc (degrees): positive turns left (counter-clockwise)
-    tube_radius: float | None = None  # tube radius at the segment's end (m); None: unchanged
+    tube_radius: Positive | None = None  # tube radius at the segment's end (m); None: unchanged
 
     def __post_init__(self) -> None:
         line, arc = self.kind == "line", self.kind == "arc"
@@ -71,11 +73,11 @@ class SegmentSpec(_Spec):
                 "an arc needs angle = A (degrees; positive turns left, negative right), "
                 "0 < |A| <= 360",
             ),
-            (self.tube_radius is None or self.tube_radius > 0, "tube_radius must be > 0"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        check_fields(self)
 
     @property
     def arc_length(self) -> float:
@@ -91,9 +93,9 @@ class GeometrySpec(_Spec):
 
     kind: Literal["straight", "arc", "s_bend", "polyline", "segments"] = "polyline"
     waypoints: list[Vec2] = []  # polyline
-    radii: list[float] = []  # polyline: one per waypoint; others: (start, end); [] = `radius`
-    radius: float = 1.0
-    corner_radius: float | None = None  # polyline: centreline radius of every corner (m)
+    radii: list[Positive] = []  # polyline: one per waypoint; others: (start, end); [] = `radius`
+    radius: Positive = 1.0
+    corner_radius: Positive | None = None  # polyline: centreline radius of every corner (m)
     start: Vec2 = (0.0, 0.0)  # straight, s_bend, segments
     end: Vec2 = (10.0, 0.0)  # straight
     heading: float = 0.0  # segments, s_bend: initial direction (rad, counter-clockwise from +x)
@@ -106,15 +108,12 @@ class GeometrySpec(_Spec):
     angle_end: float = 1.57  # arc (rad)
     z_min: float = 0.9
     z_max: float = 1.1
-    spacing: float = 0.25  # waypoint resampling (m)
+    spacing: Positive = 0.25  # waypoint resampling (m)
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.z_max <= self.z_min:
             raise ValueError("z_max must be greater than z_min")
-        if self.radius <= 0 or any(r <= 0 for r in self.radii):
-            raise ValueError("tube radii must be > 0")
-        if not self.spacing > 0:
-            raise ValueError("spacing must be > 0")
         self._check_kind_fields()
         if self.kind == "polyline" and len(self.waypoints) < 2:
             raise ValueError("a polyline tube needs at least 2 waypoints")
@@ -150,8 +149,6 @@ class GeometrySpec(_Spec):
             raise ValueError(
                 f'corner_radius rounds the corners of kind = "polyline" (kind is "{self.kind}")'
             )
-        if self.corner_radius is not None and not self.corner_radius > 0:
-            raise ValueError("corner_radius must be > 0 (m)")
 
 
 class ObstacleSpec(_Spec, kw_only=True):
@@ -159,19 +156,18 @@ class ObstacleSpec(_Spec, kw_only=True):
 
     id: int
     shape: Literal["circle", "ellipse", "box"] = "ellipse"
-    size: Vec2 = (0.3, 0.2)  # circle (r, r); ellipse semi-axes; box half-extents
-    height: float = 2.0
+    size: PositiveVec2 = (0.3, 0.2)  # circle (r, r); ellipse semi-axes; box half-extents
+    height: Positive = 2.0
     heading: float = 0.0
-    path: list[Vec2]  # one point: constant velocity from it; more: waypoints at `speed`
+    path: Annotated[
+        list[Vec2], msgspec.Meta(min_length=1)
+    ]  # one point: constant velocity from it; more: waypoints at `speed`
     velocity: Vec2 = (0.0, 0.0)
     speed: float = 0.0
     t_start: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.path:
-            raise ValueError("an obstacle needs a path of at least one point")
-        if min(self.size) <= 0 or self.height <= 0:
-            raise ValueError("obstacle size and height must be > 0")
+        check_fields(self)
         if len(self.path) == 1 and self.speed != 0.0:
             raise ValueError(
                 "speed moves an obstacle along a path of two or more points; with a one-point "
@@ -183,22 +179,17 @@ class ObstacleSpec(_Spec, kw_only=True):
 class SwarmSpec(_Spec):
     """Where the agents start and where they leave: grids at the tube's two ends."""
 
-    agents: int = 4
-    spacing: float = 0.55  # grid spacing of start and exit slots (m), > r'_min
-    start_s: float = 0.3  # arc length of the first start row (m)
-    exit_margin: float = 0.3  # arc length from the tube end to the last exit row (m)
+    agents: Annotated[int, msgspec.Meta(ge=1)] = 4
+    spacing: Positive = 0.55  # grid spacing of start and exit slots (m), > r'_min
+    start_s: NonNegative = 0.3  # arc length of the first start row (m)
+    exit_margin: NonNegative = 0.3  # arc length from the tube end to the last exit row (m)
     # > 0: the tube gets a straight stretch past its end and the exit rows start this far past
     # the end of the geometry (tube_service.layout); 0: the exits are inside the geometry.
-    exit_beyond: float = 0.0
+    exit_beyond: NonNegative = 0.0
     altitude: float | None = None  # flight altitude; default: middle of the band
 
     def __post_init__(self) -> None:
-        if self.agents < 1:
-            raise ValueError("a swarm needs at least 1 agent")
-        if self.spacing <= 0 or self.start_s < 0 or self.exit_margin < 0:
-            raise ValueError("spacing must be > 0, start_s and exit_margin >= 0")
-        if self.exit_beyond < 0:
-            raise ValueError("exit_beyond must be >= 0 (m past the tube's end; 0: exits inside)")
+        check_fields(self)  # the bounds are on the fields; none spans several fields
 
 
 class AgentSpec(_Spec):
@@ -210,14 +201,13 @@ class AgentSpec(_Spec):
 
 
 class RunSpec(_Spec):
-    duration: float = 120.0  # timeout (s of run time)
+    duration: Positive = 120.0  # timeout (s of run time)
     seed: int = 0
-    arrival_tolerance: float = 0.15  # distance to the exit slot that counts as arrived (m)
+    arrival_tolerance: Positive = 0.15  # distance to the exit slot that counts as arrived (m)
     noise: bool = True  # measurement noise N(0, sigma^2) on what agents see
 
     def __post_init__(self) -> None:
-        if self.duration <= 0 or self.arrival_tolerance <= 0:
-            raise ValueError("duration and arrival_tolerance must be > 0")
+        check_fields(self)  # the bounds are on the fields; none spans several fields
 
 
 class Scenario(_Spec):
