@@ -20,17 +20,8 @@ from agents.apt import APT
 from agents.planner import PlanInput, Planner, PlanOutput
 from swarm_runtime.config.agent import AgentConfig
 from swarm_runtime.config.planner import PlannerConfig
-from swarm_runtime.messages import (
-    AgentState,
-    AptMsg,
-    Command,
-    Diag,
-    HullMsg,
-    apt_points,
-    apt_to_msg,
-    hull_from_msg,
-    vec,
-)
+from swarm_runtime.convert import apt_points, apt_to_msg, hull_from_msg, vec
+from swarm_runtime.messages import AgentState, AptMsg, Command, Diag, HullMsg
 from swarm_runtime.validate import apt_fits
 from swarm_runtime.world import InputSchedule, fly
 

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from swarm_runtime.config.scenario import Scenario
-from swarm_runtime.messages import AgentState, ObstacleMsg, vec
+from swarm_runtime.convert import vec
+from swarm_runtime.messages import AgentState, ObstacleMsg
 from swarm_runtime.obstacles import Obstacle
 
 

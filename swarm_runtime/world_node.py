@@ -26,17 +26,10 @@ import numpy as np
 from swarm_runtime.bus import LivelinessWatch
 from swarm_runtime.clock import Barrier, tick_ns, tick_s
 from swarm_runtime.config.scenario import Scenario
+from swarm_runtime.convert import state_arrays
 from swarm_runtime.delivery import restarts_due
 from swarm_runtime.keys import Keys, agent_process
-from swarm_runtime.messages import (
-    Ack,
-    AgentState,
-    ClockTick,
-    Command,
-    HullMsg,
-    Message,
-    state_arrays,
-)
+from swarm_runtime.messages import Ack, AgentState, ClockTick, Command, HullMsg, Message
 from swarm_runtime.node import (
     EXIT_BAD_INPUT,
     Node,

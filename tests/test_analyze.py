@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from swarm_runtime.config.scenario import resolve
+from swarm_runtime.convert import apt_to_msg
 from swarm_runtime.keys import Keys
-from swarm_runtime.messages import Diag, apt_to_msg, encode
+from swarm_runtime.messages import Diag, encode
 from tools.analyze import RunAnalyzer
 
 H = 0.2

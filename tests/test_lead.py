@@ -12,8 +12,9 @@ from agents.lead import CommandLead
 from agents.runner import AgentRunner
 from swarm_runtime.config.agent import AgentConfig
 from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.convert import hull_to_msg
 from swarm_runtime.geometry import HullConstraint
-from swarm_runtime.messages import Command, hull_to_msg
+from swarm_runtime.messages import Command
 from swarm_runtime.world import InputSchedule, World, exact_step, fly, state_msg
 
 CFG = PlannerConfig(sigma=0.0)

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from swarm_runtime.convert import apt_points, apt_to_msg, hull_from_msg, hull_to_msg, state_arrays
 from swarm_runtime.geometry import HullConstraint
 from swarm_runtime.messages import (
     MAX_ARRAY,
@@ -31,14 +32,9 @@ from swarm_runtime.messages import (
     ObstacleMsg,
     Rejections,
     TubeState,
-    apt_points,
-    apt_to_msg,
     decode,
     encode,
-    hull_from_msg,
-    hull_to_msg,
     json_schema,
-    state_arrays,
 )
 
 COMMON = {"stamp_ns": 1_000_000_123, "seq": 7}

@@ -15,8 +15,9 @@ import shapely
 
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.config.tube import ElasticConfig, HullConfig
+from swarm_runtime.convert import hull_from_msg, hull_to_msg
 from swarm_runtime.geometry import HullConstraint
-from swarm_runtime.messages import decode, encode, hull_from_msg, hull_to_msg
+from swarm_runtime.messages import decode, encode
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
 from tube_service.hull import AgentTask, HullManager

@@ -19,8 +19,9 @@ from agents.planner import PlanInput, Planner
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.config.tube import TubeConfig
+from swarm_runtime.convert import hull_from_msg, hull_to_msg
 from swarm_runtime.geometry import HullConstraint, ObstaclePath
-from swarm_runtime.messages import HullMsg, decode, encode, hull_from_msg, hull_to_msg
+from swarm_runtime.messages import HullMsg, decode, encode
 from swarm_runtime.obstacles import Obstacle
 from swarm_runtime.validate import Context, check_hull
 from tools.simulate import simulate

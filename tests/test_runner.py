@@ -7,8 +7,9 @@ import numpy as np
 from agents.runner import AgentRunner
 from swarm_runtime.config.agent import AgentConfig
 from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.convert import apt_to_msg, hull_to_msg
 from swarm_runtime.geometry import HullConstraint
-from swarm_runtime.messages import AgentState, AptMsg, HullMsg, apt_to_msg, hull_to_msg
+from swarm_runtime.messages import AgentState, AptMsg, HullMsg
 from swarm_runtime.world import state_msg
 
 CFG = PlannerConfig()

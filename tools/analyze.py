@@ -31,6 +31,7 @@ import numpy as np
 
 from swarm_runtime.clock import PHASES as LOCKSTEP_PHASES
 from swarm_runtime.config.scenario import Scenario
+from swarm_runtime.convert import apt_points
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     AgentState,
@@ -42,7 +43,6 @@ from swarm_runtime.messages import (
     ObstacleMsg,
     Rejections,
     TubeState,
-    apt_points,
 )
 from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
 from swarm_runtime.nodes import KIND_TYPES

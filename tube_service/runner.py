@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm_runtime.messages import AgentState, HullMsg, ObstacleMsg, TubeState, hull_to_msg
+from swarm_runtime.convert import hull_to_msg
+from swarm_runtime.messages import AgentState, HullMsg, ObstacleMsg, TubeState
 from swarm_runtime.obstacles import Obstacle
 from tube_service.core import TubeServiceCore, TubeUpdate
 from tube_service.tube import Tube

@@ -24,7 +24,8 @@ import numpy as np
 from agents.runner import AgentOutput
 from agents.vehicles.mavlink_bridge import MavlinkBridge
 from agents.vehicles.run_clock import RunClock
-from swarm_runtime.messages import AgentState, ClockTick, Diag, apt_to_msg, vec
+from swarm_runtime.convert import apt_to_msg, vec
+from swarm_runtime.messages import AgentState, ClockTick, Diag
 from swarm_runtime.node import Node
 
 POLL_S = 0.005  # longest sleep between bridge polls (the setpoint stream is 30 Hz)
