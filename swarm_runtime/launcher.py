@@ -26,7 +26,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
+from swarm_runtime.bus import Bus, Shutdown, exit_on_signals
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys

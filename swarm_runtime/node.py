@@ -31,13 +31,13 @@ import msgspec
 
 from swarm_runtime.bus import (
     Bus,
-    BusConfig,
     LivelinessWatch,
     Publisher,
     Shutdown,
     Subscription,
     exit_on_signals,
 )
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.clock import Inbox
 from swarm_runtime.config.faults import ProcessEvent
 from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, parse_toml

@@ -15,7 +15,8 @@ import argparse
 import sys
 import time
 
-from swarm_runtime.bus import Bus, BusConfig, exit_on_signals, poll
+from swarm_runtime.bus import Bus, exit_on_signals, poll
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, Command, Event, Rejections, encode
 

@@ -31,7 +31,8 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from swarm_runtime.bus import Bus, BusConfig, Shutdown, exit_on_signals
+from swarm_runtime.bus import Bus, Shutdown, exit_on_signals
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     Ack,

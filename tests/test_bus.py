@@ -14,9 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.bus import Bus, BusConfig, free_tcp_endpoint, poll
+from swarm_runtime.bus import Bus, poll
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import Keys, new_run_id
 from swarm_runtime.messages import AgentState, Command, Event, decode, encode
+from swarm_runtime.ports import free_tcp_endpoint
 
 PEER_SCRIPT = Path(__file__).with_name("bus_peer.py")
 JOIN_TIMEOUT = 15.0  # a cold child imports numpy, msgspec and zenoh on a shared 2-core machine

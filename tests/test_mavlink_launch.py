@@ -34,7 +34,8 @@ from launching import (
 from agents.vehicles.frames import ned_to_enu
 from agents.vehicles.mavlink_bridge import mavlink2, open_mavlink2
 from agents.vehicles.run_clock import RunClock
-from swarm_runtime.bus import Bus, BusConfig
+from swarm_runtime.bus import Bus
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.config.scenario import resolve, to_toml
 from swarm_runtime.messages import AgentState, AptMsg, Diag, Event, decode
 from swarm_runtime.ports import free_udp_port

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.bus import Bus, BusConfig, Subscription
+from swarm_runtime.bus import Bus, Subscription
+from swarm_runtime.bus_config import BusConfig
 from tools.bench.analyze import write_synthetic_log
 from tools.logs import LogMessage, open_log
 from tools.replay import ReplayOptions, replay, rewrite_key, schedule

@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 from launching import hand_started_agent, launched
 
-from swarm_runtime.bus import Bus, BusConfig
+from swarm_runtime.bus import Bus
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import ClockTick, Diag, decode
 from swarm_runtime.priority import realtime_problem, thread_policies
@@ -273,7 +274,7 @@ def test_garbage_on_every_key_is_rejected_and_the_run_completes(tmp_path: Path) 
 
 @pytest.mark.slow
 def test_an_agent_started_by_hand_joins_from_a_second_endpoint(tmp_path: Path) -> None:
-    from swarm_runtime.bus import free_tcp_endpoint
+    from swarm_runtime.ports import free_tcp_endpoint
 
     second = "tls/" + free_tcp_endpoint().split("/", 1)[1]
     args = ("corridor-swap-2", "--no-record", "--listen", "tls/127.0.0.1:0", "--listen", second,

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from swarm_runtime.bus import Bus, BusConfig
+from swarm_runtime.bus import Bus
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import Keys
 from swarm_runtime.node import tls_problems
 from swarm_runtime.security import access_control, run_credentials, secure_endpoint

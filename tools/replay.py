@@ -18,7 +18,8 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TextIO
 
-from swarm_runtime.bus import Bus, BusConfig, Publisher
+from swarm_runtime.bus import Bus, Publisher
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.keys import ROOT, validate_run_id
 from tools.logs import LogMessage, LogReader
 

@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from swarm_runtime.bus import Bus, BusConfig, Mode, TlsPaths, exit_on_signals, poll
+from swarm_runtime.bus import Bus, exit_on_signals, poll
+from swarm_runtime.bus_config import BusConfig, Mode, TlsPaths
 from swarm_runtime.keys import Keys, new_run_id
 from swarm_runtime.messages import AgentState, Rejections, encode
 from swarm_runtime.security import Rights, access_control, run_credentials

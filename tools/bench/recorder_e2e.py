@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from swarm_runtime.bus import Bus, BusConfig
+from swarm_runtime.bus import Bus
+from swarm_runtime.bus_config import BusConfig
 from swarm_runtime.config.scenario import resolve, to_toml
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import AgentState, AptMsg, encode
