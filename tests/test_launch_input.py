@@ -15,7 +15,8 @@ import pytest
 
 from swarm_runtime.config.scenario import to_toml
 from swarm_runtime.keys import Keys
-from swarm_runtime.launcher import Launcher, LaunchOutcome, LaunchPlan
+from swarm_runtime.launch_plan import LaunchPlan
+from swarm_runtime.launcher import Launcher, LaunchOutcome
 from swarm_runtime.messages import Event
 from swarm_runtime.recorder import DiskFull, Recording, record
 from tools.analyze import RunAnalyzer

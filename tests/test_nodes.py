@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
+import swarm_runtime.launch_plan as launch_plan
 import swarm_runtime.launcher as launcher
 from swarm_runtime.keys import AGENT_KINDS, Keys, agent_process
-from swarm_runtime.launcher import LaunchPlan
+from swarm_runtime.launch_plan import LaunchPlan
 from swarm_runtime.messages import Message
 from swarm_runtime.nodes import (
     AGENT,
@@ -74,7 +75,7 @@ def test_launcher_children_come_from_the_declarations(tmp_path: Path) -> None:
 
 
 def test_the_base_layer_launcher_names_no_module_above_it() -> None:
-    source = inspect.getsource(launcher)
+    source = inspect.getsource(launcher) + inspect.getsource(launch_plan)
     for upper in ('"agents"', '"tube_service"', "tools.mavlink_vehicle", '"-m", "'):
         assert upper not in source
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from swarm_runtime import priority
-from swarm_runtime.launcher import LaunchPlan
+from swarm_runtime.launch_plan import LaunchPlan
 from tools.launch import ENTRIES, realtime_problem_for
 
 

@@ -23,13 +23,8 @@ from rich.progress import BarColumn, Progress, TextColumn
 
 from swarm_runtime.config.scenario import Scenario, ScenarioError, to_toml
 from swarm_runtime.keys import Keys, new_run_id, validate_run_id
-from swarm_runtime.launcher import (
-    DEFAULT_MAVLINK_URL,
-    VEHICLE_MODES,
-    Launcher,
-    LaunchOutcome,
-    LaunchPlan,
-)
+from swarm_runtime.launch_plan import DEFAULT_MAVLINK_URL, VEHICLE_MODES, LaunchPlan
+from swarm_runtime.launcher import Launcher, LaunchOutcome
 from swarm_runtime.launcher import Progress as RunProgress
 from swarm_runtime.metrics import Metrics
 from swarm_runtime.nodes import AGENT, RECORDER, TUBE, VEHICLE, WORLD
