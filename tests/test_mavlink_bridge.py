@@ -17,12 +17,12 @@ from agents.vehicles.mavlink_bridge import (
     MavlinkBridgeError,
     MavlinkCommandRefused,
     MavlinkTimeout,
-    Plan,
     mavlink2,
     open_mavlink2,
     vehicle_system_id,
     vehicle_url,
 )
+from agents.vehicles.setpoints import Plan
 from swarm_runtime.ports import free_udp_port
 from tools.mavlink_vehicle import spawn_vehicle
 
