@@ -31,6 +31,7 @@ from swarm_runtime.config.scenario import resolve
 from swarm_runtime.keys import Keys
 from swarm_runtime.launch_plan import LaunchPlan, ProcessSpec
 from swarm_runtime.messages import AgentState, ClockTick, Event, Rejections
+from swarm_runtime.nodes import LAUNCHER
 from swarm_runtime.priority import set_normal, set_realtime
 from swarm_runtime.security import (
     TlsFiles,
@@ -172,7 +173,8 @@ class Launcher:
                 self.endpoint = self.endpoints[0]
                 bus.serve(self.keys.scenario(), self.plan.scenario_path.read_bytes())
                 bus.liveliness_token(self.keys.alive("launcher"))
-                sub = bus.subscribe(self.keys.all(), capacity=1 << 16, fifo=True)
+                (everything,) = LAUNCHER.inputs  # raw: the caller's analyzer reads it all
+                sub = bus.subscribe(everything.key(self.keys), capacity=1 << 16, fifo=True)
                 self._spawn_all()
                 self.faults.know(list(self.specs))
                 self._write_launch_file()

@@ -31,7 +31,7 @@ from swarm_runtime.node import (
     parse_node_args,
     run_node,
 )
-from swarm_runtime.nodes import KIND_TYPES
+from swarm_runtime.nodes import KIND_TYPES, RECORDER
 from swarm_runtime.recording import LogWriter
 from swarm_runtime.scene_builder import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 from swarm_runtime.validate import Guard
@@ -187,7 +187,8 @@ def body(node: Node, args: NodeArgs) -> int:
     guard = Guard.for_scenario(args.scenario, args.clock, node.keys)
     scene = SceneBuilder(planner.r_safe, planner.theta_z)
     recording = Recording(writer, node.keys, scene, guard)
-    sub = node.bus.subscribe(node.keys.all(), capacity=1 << 16, fifo=True)
+    (everything,) = RECORDER.inputs  # raw: written as sent, decoded by the key's declared type
+    sub = node.bus.subscribe(everything.key(node.keys), capacity=1 << 16, fifo=True)
     declare_alive(node)
     try:
         record(node, sub, recording)

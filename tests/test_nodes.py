@@ -18,6 +18,7 @@ from swarm_runtime.nodes import (
     CHILDREN,
     CLOCK,
     KIND_TYPES,
+    LAUNCHER,
     NODES,
     RECORDER,
     SIM,
@@ -102,3 +103,5 @@ def test_shells_subscribe_to_their_declared_inputs() -> None:
     assert world.subscriptions == [f"{p}/agent/*/state", f"{p}/agent/*/cmd", f"{p}/agent/*/hull"]
     assert sim_world.subscriptions == [f"{p}/clock/ack/*", f"{p}/agent/*/cmd", f"{p}/agent/*/hull"]
     assert {n.kind for n in NODES} >= {"agent", "tube", "world", "recorder", "launcher"}
+    for raw in (RECORDER, LAUNCHER):  # they read everything of the run, as sent
+        assert [io.key(KEYS) for io in raw.inputs] == [KEYS.all()]
