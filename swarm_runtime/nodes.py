@@ -6,7 +6,8 @@ own number, `{name}` the process's own name, `*` any one chunk, `**` everything.
 output that only some modes have says when (`when`/`unless` a mode flag, e.g. `CLOCK`). From
 these declarations come, and nowhere else is written:
 
-- each process's subscriptions (`subscribe_inputs`, called by every shell's `subscribe_inputs`),
+- each process's subscriptions (`subscribe_inputs`, called by every shell's `subscribe_inputs`;
+  the recorder and the launcher subscribe to their one raw input, everything, themselves),
 - the type each key carries (`KIND_TYPES`: the recorder's channels and schemas, the analysis),
 - the launcher's children (`CHILDREN`: which kinds it spawns, in that order, under which names,
   and which of them join the bus).
