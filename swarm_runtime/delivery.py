@@ -2,9 +2,11 @@
 
 Each process (and, in the one-process simulation, each simulated process) owns a `Receiver`.
 For every data message it receives it asks the fault model for the verdict on the directed link
-src -> dst, files the message in its inbox with the delivery time (None when lost), counts it,
-and says whether the fault should be recorded. Control traffic (clock, acks, events) is never
-faulted: the lockstep is the simulator's machinery, not a link of the swarm.
+src -> dst (never src -> src: a process hearing its own message, as an agent subscribed to
+every APT hears its own, crosses no link), files the message in its inbox with the delivery
+time (None when lost), counts it, and says whether the fault should be recorded. Control
+traffic (clock, acks, events) is never faulted: the lockstep is the simulator's machinery, not
+a link of the swarm.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ class Receiver:
         if kind not in DATA_KINDS:
             return sent_t, None
         src = source_process(kind, ident)
+        if src == self.name:  # a process's own message back to itself crosses no link
+            return sent_t, None
         v = self.model.verdict(src, self.name, kind, msg.seq, sent_t)
         self.stats.record(src, self.name, kind, v)
         return v.t, v

@@ -11,8 +11,8 @@ Layout of a file written here:
   which format it is in: the reader refuses other versions from this record alone.
 - The caller's metadata records (scenario, seed, fault profile, ...).
 - zstd-compressed chunks. One channel per key (message encoding "json"), one schema per schema
-  name (encoding "jsonschema"); both are stored inside the chunk that first uses them, so every
-  complete chunk can be decoded without the summary.
+  name (encoding "jsonschema", each declaring its `$schema` dialect); both are stored inside
+  the chunk that first uses them, so every complete chunk can be decoded without the summary.
 - On close: the summary (schemas, channels, statistics, chunk and metadata indexes) and footer.
 
 Crash safety: the file is written unbuffered, so each chunk reaches the OS in the write call that
@@ -38,6 +38,9 @@ FORMAT_VERSION = "1"  # bump when the layout above changes in a way old readers 
 FORMAT_METADATA_NAME = "tube-swarm.format"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
+# The dialect every embedded schema declares: msgspec's schemas use `$defs` (2019-09 and later),
+# and a validator that is not told guesses (a Draft-7 one rejects them).
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 _U32 = 0xFFFFFFFF
 
 
@@ -191,7 +194,8 @@ class LogWriter:
     def _open_channel(self, key: str, schema_name: str, schema: dict[str, Any]) -> _Channel:
         """One channel per key; the schema is registered once per schema name."""
         known = self._schemas.get(schema_name)
-        schema_bytes = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+        declared = {"$schema": JSON_SCHEMA_DIALECT, **schema}
+        schema_bytes = json.dumps(declared, sort_keys=True, separators=(",", ":")).encode()
         if known is None:
             schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema_bytes)
             self._schemas[schema_name] = (schema_id, schema_bytes)

@@ -525,3 +525,35 @@ def test_fault_stats_count_what_the_model_did() -> None:
     twice = again.to_dict()["links"][f"{A}->{B}"]["kinds"]["apt"]
     assert twice["delivered"] == 2 * apt["delivered"]
     assert twice["delay_max"] == apt["delay_max"]
+
+
+def test_a_process_hearing_its_own_message_crosses_no_link() -> None:
+    """An agent subscribed to every APT hears its own: no fault applies, none is counted."""
+    from swarm_runtime.delivery import Receiver
+    from swarm_runtime.keys import Keys
+    from swarm_runtime.messages import AptMsg
+
+    config = FaultConfig.from_flags(drop="1.0")
+    keys = Keys("own")
+    receiver = Receiver("agent-0", keys, FaultModel(config, run_seed=1))
+    mine = AptMsg(
+        stamp_ns=200_000_000, seq=1, agent_id=0, t0_ns=200_000_000, h=0.2, points=[(0.0, 0.0, 1.0)]
+    )
+    theirs = msgspec.structs.replace(mine, agent_id=1)
+    assert receiver.verdict(keys.apt(0), mine) == (0.2, None)
+    t, verdict = receiver.verdict(keys.apt(1), theirs)
+    assert t is None and verdict is not None  # agent 1 -> agent 0 is a link: dropped
+    assert set(receiver.stats.links) == {("agent-1", "agent-0", "apt")}
+
+
+def test_the_shorthand_faults_reach_the_log_metadata() -> None:
+    """--latency/--jitter/--drop land in the scenario's faults, which the recorder writes."""
+    from swarm_runtime.config.scenario import resolve
+    from tools.launch import fault_profile
+
+    s = resolve("corridor-swap-2")
+    assert fault_profile(s) == ""
+    flagged = msgspec.structs.replace(s, faults=FaultConfig.from_flags("200ms", "50ms", "0.1"))
+    (link,) = json.loads(fault_profile(flagged))["links"]
+    assert link["links"] == ["agent-*->agent-*"] and link["latency"] == 0.2
+    assert (link["jitter"], link["drop"]) == (0.05, 0.1)

@@ -104,8 +104,9 @@ def test_a_truncated_log_still_reads_and_says_so(
     assert info["truncated"] is True and info["note"] and info["message_count"] > 0
     assert "truncated" in _swarm("info", str(cut)).stdout.lower()
     a = _swarm("analyze", str(cut), "--json")
-    assert a.returncode in (0, 1), a.stderr  # a mission cut short may count as failed
-    assert json.loads(a.stdout)["truncated"] is True
+    assert a.returncode == 4, a.stderr  # the run went on after the log's end: incomplete
+    analysed = json.loads(a.stdout)
+    assert analysed["truncated"] is True and analysed["verdict"] == "incomplete"
 
 
 def _raw_mcap(path: Path, fmt_version: str) -> None:
@@ -229,3 +230,37 @@ def test_link_tracker_counts_duplicates_and_ignores_foreign_keys() -> None:
     assert (link.count, link.seq_first, link.seq_last, link.missing, link.duplicates) == (
         4, 1, 5, 2, 1)  # fmt: skip
     assert kinds["apt"]["missing"] == 2
+
+
+def test_each_sender_numbers_its_own_messages() -> None:
+    """Events of several sources on one key (older logs) and a restarted sender (a new session,
+    seq from 1 again) are no duplicates; a gap in one sender's numbers is still a loss."""
+    keys = Keys("src")
+    t = LinkTracker(keys, "sim")
+    for source in ("world", "agent-0", "agent-1"):
+        for seq in (1, 2, 3):
+            t.add(keys.event(), json.dumps({"seq": seq, "source": source}).encode(), seq)
+    for session, seqs in ((11, (1, 2, 3)), (12, (1, 3))):
+        for seq in seqs:
+            t.add(keys.apt(0), json.dumps({"seq": seq, "session": session}).encode(), seq)
+    _, _, links, _ = t.result()
+    by_key = {s.key: s for s in links}
+    event, apt = by_key[keys.event()], by_key[keys.apt(0)]
+    assert (event.count, event.senders, event.duplicates, event.missing) == (9, 3, 0, 0)
+    assert (apt.count, apt.senders, apt.duplicates, apt.missing, apt.expected) == (5, 2, 0, 1, 6)
+
+
+def test_a_cut_log_is_incomplete_with_its_own_exit_code(tmp_path: Path) -> None:
+    """A log that ends before its run did is no failed mission: verdict "incomplete", exit 4,
+    the metrics up to where it ends."""
+    log = write_synthetic_log(tmp_path / "whole.mcap", agents=2, duration_s=3.0, run_id="cut-t")
+    data = log.path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    whole = analyze_log(open_log(log.path))
+    assert whole.verdict == "success" and not whole.incomplete
+    result = analyze_log(open_log(cut))
+    assert result.truncated and result.verdict == "incomplete"
+    assert 0 < result.metrics.t_end_s < whole.metrics.t_end_s
+    code, err = _invoke("analyze", str(cut))
+    assert code == 4, err

@@ -13,6 +13,7 @@ from tools.bench.analyze import write_synthetic_log
 from tools.logs import open_log
 from tools.plot import PlotError, Series, clearances, plot_log, separation
 from tools.scene_replay import run_context
+from tube_service.runner import tube_from_msg
 
 DURATION_S = 4.0
 
@@ -64,9 +65,12 @@ def test_time_series_match_the_recorded_states(log: Path) -> None:
     assert d[0] == pytest.approx(manual)
     clear = clearances(series)
     assert set(clear) == {0, 1, 2}
-    # Straight tube of radius 1 (effective 0.8) along y = 0: lateral clearance 0.8 - |y|.
-    y = np.array([series.truth[t_ns][0][1] for t_ns in sorted(series.truth)])
-    assert clear[0][1] == pytest.approx(0.8 - np.abs(y), abs=1e-6)
+    # Straight tube of radius 1 (effective 0.8) along y = 0: lateral clearance 0.8 - |y|, and
+    # the altitude band's sides, as the metrics' min tube clearance counts them.
+    tube = tube_from_msg(series.tubes[0])
+    p = np.array([series.truth[t_ns][0][:3] for t_ns in sorted(series.truth)])
+    band = np.minimum(p[:, 2] - tube.z_min, tube.z_max - p[:, 2])
+    assert clear[0][1] == pytest.approx(np.minimum(0.8 - np.abs(p[:, 1]), band), abs=1e-6)
 
 
 def test_a_log_without_agent_states_has_nothing_to_plot(tmp_path: Path) -> None:

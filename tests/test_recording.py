@@ -108,7 +108,10 @@ def test_one_channel_per_key_one_schema_per_name_encodings(tmp_path: Path) -> No
     names = sorted(s.name for s in summary.schemas.values())
     assert names == ["tube_swarm.Apt", "tube_swarm.State"]
     assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-    assert json.loads(summary.schemas[1].data) in (STATE_SCHEMA, APT_SCHEMA)
+    schema = json.loads(summary.schemas[1].data)
+    # every schema declares its dialect (a validator that is not told guesses, and wrongly)
+    assert schema.pop("$schema") == "https://json-schema.org/draft/2020-12/schema"
+    assert schema in (STATE_SCHEMA, APT_SCHEMA)
     assert len(summary.channels) == 5
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
     assert {c.topic for c in summary.channels.values()} == {_key(i)[0] for i in range(5)}

@@ -8,8 +8,9 @@ from the APTs' first points, solve figures from the diagnostics, arrivals from t
 `analyze_log` is `swarm analyze`: a log's metrics by the same `RunAnalyzer` that `swarm launch`
 feeds live (so both print the same figures), plus per-key loss and latency (`LinkTracker`):
 
-- loss: every message carries its sender's per-key `seq` (1, 2, ...), so the recorded count
-  against the seq range says how many the recorder never got;
+- loss: every message carries its sender's per-key `seq` (1, 2, ...) and session, so the
+  recorded count against each sender's seq range says how many the recorder never got (a
+  restarted sender is a new session; old logs' events, all on one key, are numbered per source);
 - latency: log_time is the recorder's wall clock, publish_time the run clock. Under the sim clock
   the two are unrelated (run time advances as fast as the lockstep allows), so what is reported
   per key kind is the receive-time spread of one tick: how long after the first message of a
@@ -228,10 +229,14 @@ class _TubeTimeline:
 
 
 class _Head(msgspec.Struct):
-    """The two fields every message has that loss and latency need; the rest is skipped."""
+    """The fields every message has that loss and latency need; the rest is skipped. An event
+    also names its source: logs where every process put its events on one key number them per
+    source."""
 
     stamp_ns: int = 0
     seq: int = 0
+    session: int = 0
+    source: str = ""
 
 
 _HEAD = msgspec.json.Decoder(_Head)
@@ -241,8 +246,23 @@ _HEAD = msgspec.json.Decoder(_Head)
 class _KeyTrack:
     kind: str
     count: int = 0
-    seqs: set[int] = field(default_factory=set)
+    # per sender (session, event source): its seqs. Each sender numbers its own messages from 1,
+    # so a restarted process (a new session) or a second source on one key is no duplicate.
+    seqs: dict[tuple[int, str], set[int]] = field(default_factory=dict)
     delays_ns: list[int] = field(default_factory=list)  # log_time - stamp (offset removed later)
+
+    def add(self, sender: tuple[int, str], seq: int) -> None:
+        self.count += 1
+        self.seqs.setdefault(sender, set()).add(seq)
+
+    @property
+    def unique(self) -> int:
+        return sum(len(v) for v in self.seqs.values())
+
+    @property
+    def expected(self) -> int:
+        """Seqs each sender's range [first, last] holds, summed over the senders."""
+        return sum(max(v) - min(v) + 1 for v in self.seqs.values())
 
 
 @dataclass(frozen=True)
@@ -252,9 +272,11 @@ class KeyStats:
     key: str
     kind: str
     count: int
-    seq_first: int
+    seq_first: int  # over all senders
     seq_last: int
-    missing: int  # seqs in [first, last] never recorded
+    senders: int  # sessions (and event sources) that put on the key
+    expected: int  # seqs in each sender's [first, last], summed
+    missing: int  # of those, never recorded
     duplicates: int
     latency_p50_ms: float | None
     latency_p99_ms: float | None
@@ -272,6 +294,21 @@ class LogAnalysis:
     apt_loss: dict[int, dict[str, int]]  # per sending agent: recorded, expected, missing
     truncated: bool
     extras: dict[str, Any] = field(default_factory=dict)  # what launch adds to Metrics
+    finished: bool = True  # the world's "finished" event is in the log
+
+    @property
+    def incomplete(self) -> bool:
+        """The log ends before the run did (truncated, no "finished" event) and shows no safety
+        failure so far: the metrics are the run's up to where the log ends, and not arriving is
+        no verdict then."""
+        safety = {"agent collisions", "obstacle collisions", "tube violations"}
+        return self.truncated and not self.finished and safety.isdisjoint(self.metrics.failed)
+
+    @property
+    def verdict(self) -> str:
+        if self.incomplete:
+            return "incomplete"
+        return "success" if self.metrics.success else "failed"
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = msgspec.to_builtins(self.metrics)
@@ -285,6 +322,7 @@ class LogAnalysis:
             "apt_loss": {str(i): v for i, v in sorted(self.apt_loss.items())},
         }
         out["truncated"] = self.truncated
+        out["verdict"] = self.verdict
         return out
 
 
@@ -325,8 +363,7 @@ class LinkTracker:
         except msgspec.DecodeError:
             return  # not a message (the RunAnalyzer counts it as rejected)
         self.tracks.setdefault(key, track)
-        track.count += 1
-        track.seqs.add(head.seq)
+        track.add((head.session, head.source), head.seq)
         if self.clock == "wall":
             track.delays_ns.append(log_time_ns - head.stamp_ns)
         else:
@@ -351,7 +388,8 @@ class LinkTracker:
         return "receive-time spread of one tick per key kind (sim clock: no one-way latency)"
 
     def _link(self, key: str, t: _KeyTrack, offset: int | None) -> KeyStats:
-        first, last = (min(t.seqs), max(t.seqs)) if t.seqs else (0, 0)
+        every = set().union(*t.seqs.values()) if t.seqs else set()
+        first, last = (min(every), max(every)) if every else (0, 0)
         delays = _above(t.delays_ns, offset)
         return KeyStats(
             key=key,
@@ -359,8 +397,10 @@ class LinkTracker:
             count=t.count,
             seq_first=first,
             seq_last=last,
-            missing=(last - first + 1 - len(t.seqs)) if t.seqs else 0,
-            duplicates=t.count - len(t.seqs),
+            senders=len(t.seqs),
+            expected=t.expected,
+            missing=t.expected - t.unique,
+            duplicates=t.count - t.unique,
             latency_p50_ms=_ms(delays, 50),
             latency_p99_ms=_ms(delays, 99),
             latency_max_ms=_ms(delays, 100),
@@ -394,8 +434,7 @@ def _apt_loss(links: Iterable[KeyStats], keys: Keys) -> dict[int, dict[str, int]
     for s in links:
         if s.kind == "apt":
             agent = keys.parse(s.key).id
-            expected = s.seq_last - s.seq_first + 1 if s.count else 0
-            out[int(agent)] = {"recorded": s.count, "expected": expected, "missing": s.missing}
+            out[int(agent)] = {"recorded": s.count, "expected": s.expected, "missing": s.missing}
     return out
 
 
@@ -420,6 +459,7 @@ def analyze_log(reader: LogReader) -> LogAnalysis:
         apt_loss=_apt_loss(links, ctx.keys),
         truncated=reader.truncated,
         extras=summary_extras(analyzer),
+        finished=analyzer.finished is not None,
     )
 
 

@@ -246,6 +246,7 @@ def launch_run(
         record=log,
         timeout_s=timeout,
         command_line=shlex.join(sys.argv),
+        faults=fault_profile(explicit),
         external_agents=tuple(external_agents),
         run_dir=folder,
         phase_step_s=explicit.planner.h / explicit.swarm.agents,
@@ -271,6 +272,12 @@ def launch_run(
     if outcome.reason == "interrupted":
         return 130
     return EXIT_OK if metrics.success else EXIT_MISSION
+
+
+def fault_profile(s: Scenario) -> str:
+    """The run's injected faults as the log's metadata records them: the scenario's [faults]
+    with the --latency/--jitter/--drop shorthand already layered in, as JSON ("" for none)."""
+    return "" if s.faults.empty else msgspec.json.encode(s.faults).decode()
 
 
 def realtime_problem_for(rt_priority: int, clock: str, headroom: int = 1) -> str:

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from tools.analyze import LogAnalysis
 
 EXIT_BAD_INPUT = 2
+EXIT_INCOMPLETE = 4  # `swarm analyze`: the log ends before its run did (a truncated log)
 _out = Console()
 _err = Console(stderr=True)
 
@@ -144,7 +145,8 @@ def info(log: LogArg, as_json: JsonOpt = False) -> None:
 
 def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
     """The run's metrics from its log alone (as `swarm launch` prints them), plus message loss
-    and latency per key. Exit code 1 if the analysed mission failed, as for simulate."""
+    and latency per key. Exit code 1 if the analysed mission failed, as for simulate; 4 if the
+    log ends before the run did (truncated, no safety failure so far): verdict "incomplete"."""
     from tools.analyze import analyze_log
     from tools.report import metrics_table
 
@@ -159,9 +161,12 @@ def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
         m = result.metrics
         note = "  [red](truncated log)[/]" if result.truncated else ""
         title = f"{escape(m.scenario)}  {escape(Path(log).name)}{note}"
-        _out.print(metrics_table(m, title=title))
+        ends = f"the log ends at t = {m.t_end_s:.2f} s, before the run did"
+        why = ends if result.incomplete else ""
+        _out.print(metrics_table(m, title=title, incomplete=why))
         _out.print(links_table(result))
-    raise typer.Exit(0 if result.metrics.success else 1)
+    codes = {"success": 0, "failed": 1, "incomplete": EXIT_INCOMPLETE}
+    raise typer.Exit(codes[result.verdict])
 
 
 def replay(

@@ -5,7 +5,8 @@
   their APTs, and the obstacles' footprints;
 - min_distance.png: the smallest true inter-agent distance (ellipsoidal metric) over time, with
   the r'_min and r_min lines;
-- clearance.png: each agent's signed lateral clearance to the effective tube boundary over time;
+- clearance.png: each agent's signed clearance to the effective tube (sideways and to the
+  altitude band, as the metrics define it) over time;
 - solve_hist.png: histogram of the planners' step times (total and QP alone);
 - flight.gif: the whole flight, one frame per `frame_every_s` of run time (PillowWriter).
 
@@ -32,7 +33,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Ellipse, Polygon
 
 from swarm_runtime.messages import AgentState, Diag, Message, ObstacleMsg, TubeState
-from swarm_runtime.metrics import pairwise_min
+from swarm_runtime.metrics import pairwise_min, truth_clearance
 from swarm_runtime.scene_builder import agent_color, boundaries
 from tools.logs import LogMessage, LogReader
 from tools.scene_replay import Frame, RunContext, frames, run_context
@@ -94,9 +95,9 @@ def separation(series: Series, theta_z: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def clearances(series: Series) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Per agent: (t s, signed lateral clearance of the true centre to the effective tube's
-    boundary), the paper's "distance to the tube boundary". The altitude band is left out: its
-    +-0.1 m would cap every curve; the metrics' min tube clearance does include it."""
+    """Per agent: (t s, signed clearance of the true centre to the effective tube), altitude
+    band included: the metrics' definition (`truth_clearance`), so the curves' minimum is the
+    `min tube clearance` that `swarm analyze` reports."""
     tube_at = _tube_at(series.tubes)
     out: dict[int, tuple[list[float], list[float]]] = defaultdict(lambda: ([], []))
     for t_ns in sorted(series.truth):
@@ -105,7 +106,7 @@ def clearances(series: Series) -> dict[int, tuple[np.ndarray, np.ndarray]]:
             continue
         for i, p in series.truth[t_ns].items():
             out[i][0].append(t_ns * 1e-9)
-            out[i][1].append(float(tube.clearance(p[:2])))
+            out[i][1].append(float(truth_clearance(tube, p[:3])))
     return {i: (np.asarray(a), np.asarray(b)) for i, (a, b) in sorted(out.items())}
 
 
@@ -238,7 +239,7 @@ def plot_clearance(series: Series, path: Path) -> Path:
         ax.plot(t, c, color=agent_color(i)[:3], lw=0.9, label=f"agent {i}")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("t (s)")
-    ax.set_ylabel("clearance to effective boundary (m)")
+    ax.set_ylabel("clearance to effective tube (m)")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=6, ncol=2)
     fig.tight_layout()

@@ -43,7 +43,9 @@ def _fmt(value: object, pattern: str) -> str:
     return pattern.format(value)
 
 
-def metrics_table(m: Metrics, title: str | None = None) -> Table:
+def metrics_table(m: Metrics, title: str | None = None, incomplete: str = "") -> Table:
+    """The summary table; `incomplete`: why the verdict is "incomplete" (a log that ends before
+    its run did), "" for a run that ended."""
     paper = PAPER.get(m.scenario, {})
     # the scenario name is the user's text, not rich markup
     table = Table(title=title or f"{escape(m.scenario)}  seed {m.seed}  activation {m.activation}")
@@ -59,7 +61,9 @@ def metrics_table(m: Metrics, title: str | None = None) -> Table:
         table.add_row(f"not arrived: {i}", m.holding_why.get(str(i), ""), "")
     failed = m.failed
     verdict = "[green]success[/]" if not failed else "[red]failed:[/] " + ", ".join(failed)
-    if not m.synchronous and not m.planned_ok:
+    if incomplete:
+        verdict = f"[yellow]incomplete:[/] {escape(incomplete)}"
+    elif not m.synchronous and not m.planned_ok:
         verdict += " (planned separation not required: faults or the wall clock)"
     table.add_row("verdict", verdict, "")
     return table
