@@ -264,3 +264,23 @@ def test_a_cut_log_is_incomplete_with_its_own_exit_code(tmp_path: Path) -> None:
     assert 0 < result.metrics.t_end_s < whole.metrics.t_end_s
     code, err = _invoke("analyze", str(cut))
     assert code == 4, err
+
+
+def test_info_reads_at_80_columns_with_chunk_figures(tmp_path: Path) -> None:
+    from rich.console import Console
+
+    from tools.log_commands import info_json, info_overview, info_table
+
+    log = write_synthetic_log(tmp_path / "info.mcap", agents=2, duration_s=1.0, run_id="info-t")
+    info = open_log(log.path).info()
+    console = Console(width=80, record=True)
+    console.print(info_overview(info))
+    console.print(info_table(info))
+    text = console.export_text()
+    assert max(len(line) for line in text.splitlines()) <= 80
+    assert "channels under swarm/info-t/" in text and "│ agent/1/truth " in text
+    assert "zstd" in text and "UTC" in text and "duration" in text
+    figures = info_json(info)["chunks"]
+    assert figures["count"] >= 1 and figures["compression"] == "zstd"
+    assert 0 < figures["compressed_bytes"] < figures["uncompressed_bytes"]
+    assert info_json(info)["file_bytes"] == log.path.stat().st_size

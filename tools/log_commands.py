@@ -18,7 +18,6 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from swarm_runtime.recording import FORMAT_METADATA_NAME
 from tools.logs import LogError, LogInfo, LogReader, open_log
 
 if TYPE_CHECKING:
@@ -39,12 +38,21 @@ def info_json(info: LogInfo) -> dict[str, Any]:
         "duration_s": info.duration_s,
         "start_ns": info.start_ns,
         "end_ns": info.end_ns,
+        "start": _utc(info.start_ns),
+        "end": _utc(info.end_ns),
         "message_count": info.message_count,
         "truncated": info.truncated,
         "note": info.note,
         "profile": info.profile,
         "format_version": info.format_version,
         "software_version": info.software_version,
+        "file_bytes": info.file_bytes,
+        "chunks": {
+            "count": info.chunks.count,
+            "compression": info.chunks.compression,
+            "compressed_bytes": info.chunks.compressed_bytes,
+            "uncompressed_bytes": info.chunks.uncompressed_bytes,
+        },
         "channels": [
             {"key": c.key, "schema": c.schema, "count": c.count, "rate_hz": c.rate_hz}
             for c in info.channels
@@ -53,43 +61,108 @@ def info_json(info: LogInfo) -> dict[str, Any]:
     }
 
 
-def info_table(info: LogInfo) -> Table:
-    """The `swarm info` table: one row per key, the log's totals in the title and caption."""
+def _utc(t_ns: int) -> str:
+    """An epoch time as UTC to the millisecond (`mcap info` shows its start and end so)."""
+    from datetime import datetime, timezone
+
+    moment = datetime.fromtimestamp(t_ns // 1_000_000_000, tz=timezone.utc)
+    return f"{moment:%Y-%m-%d %H:%M:%S}.{t_ns % 1_000_000_000 // 1_000_000:03d} UTC"
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f} MB"
+
+
+def info_overview(info: LogInfo) -> Table:
+    """The log's totals, as `mcap info` gives them: times, counts, chunks and compression."""
+    run = info.metadata.get("run", {})
     state = "[bold red]TRUNCATED[/]" if info.truncated else "complete"
-    table = Table(
-        title=(
-            f"{escape(info.path.name)}: {info.message_count} messages, "
-            f"{info.duration_s:.2f} s, {state}"
-        ),
-        caption=_caption(info),
+    grid = Table.grid(padding=(0, 2))
+    grid.add_column(style="bold")
+    grid.add_column(overflow="fold")
+    grid.add_row("log", f"{escape(info.path.name)}, {state}, {_mb(info.file_bytes)}")
+    grid.add_row("run", escape(_run_line(info)))
+    grid.add_row("start", _utc(info.start_ns))
+    grid.add_row("end", _utc(info.end_ns))
+    grid.add_row("duration", f"{info.duration_s:.2f} s of log time ({run.get('clock', '?')} clock)")
+    grid.add_row("messages", f"{info.message_count} on {len(info.channels)} channels")
+    c = info.chunks
+    grid.add_row(
+        "chunks",
+        f"{c.count} ({c.compression or 'none'}): {_mb(c.compressed_bytes)} of "
+        f"{_mb(c.uncompressed_bytes)}, {c.ratio:.1f}x",
     )
-    table.add_column("key")
+    grid.add_row("faults", escape(_faults_line(info)))
+    grid.add_row("writer", escape(_caption(info)))
+    return grid
+
+
+def _run_line(info: LogInfo) -> str:
+    run, scenario = info.metadata.get("run", {}), info.metadata.get("scenario", {})
+    parts = [run.get("run_id", "?"), scenario.get("name", "?"), f"seed {run.get('seed', '?')}"]
+    if run.get("transport"):
+        parts.append(run["transport"])
+    return ", ".join(parts)
+
+
+def _faults_line(info: LogInfo) -> str:
+    """The run's injected link faults in a line: per link pattern and kinds, what was applied."""
+    profile = info.metadata.get("faults", {}).get("profile", "none")
+    if profile in ("", "none"):
+        return "none"
+    try:
+        faults = msgspec.json.decode(profile)
+    except msgspec.DecodeError:
+        return profile
+    parts = []
+    for link in faults.get("links", []):
+        units = {"latency": " s", "jitter": " s", "drop": ""}
+        what = [f"{k} {link[k]:g}{u}" for k, u in units.items() if link.get(k)]
+        where = ",".join(link.get("links", [])) + " " + ",".join(link.get("kinds", []) or ["all"])
+        parts.append(f"{where}: {', '.join(what) or 'on'}")
+    for name in ("partitions", "events"):
+        if faults.get(name):
+            parts.append(f"{len(faults[name])} {name}")
+    return "; ".join(parts) or "none"
+
+
+def info_table(info: LogInfo) -> Table:
+    """The `swarm info` channel table: one row per key, under the run's prefix."""
+    prefix = _run_prefix(info)
+    table = Table(title=f"channels under {escape(prefix) or '/'}", title_justify="left")
+    table.add_column("key", overflow="fold")
     table.add_column("schema")
     table.add_column("messages", justify="right")
-    table.add_column("rate (Hz)", justify="right")
+    table.add_column("Hz", justify="right")
     for c in info.channels:
-        table.add_row(c.key, c.schema, str(c.count), f"{c.rate_hz:.1f}")
+        key = c.key[len(prefix) :] if prefix and c.key.startswith(prefix) else c.key
+        table.add_row(escape(key), c.schema, str(c.count), f"{c.rate_hz:.1f}")
     return table
+
+
+def _run_prefix(info: LogInfo) -> str:
+    """`swarm/<run>/` when every key of the log lies under it, else ""."""
+    run_id = info.metadata.get("run", {}).get("run_id")
+    prefix = f"swarm/{run_id}/" if run_id else ""
+    keys = [c.key for c in info.channels]
+    return prefix if prefix and keys and all(k.startswith(prefix) for k in keys) else ""
 
 
 def _caption(info: LogInfo) -> str:
     parts = [f"tube-swarm {info.software_version or '?'}, format {info.format_version}"]
-    names = [n for n in info.metadata if n != FORMAT_METADATA_NAME]
-    if names:
-        parts.append("metadata: " + ", ".join(sorted(names)))
     if info.note:
         parts.append(info.note)
     return "; ".join(parts)
 
 
 def _metadata_table(info: LogInfo) -> Table:
-    table = Table(title="metadata", show_header=False)
+    table = Table(title="metadata", show_header=False, title_justify="left")
     table.add_column("record")
     table.add_column("field")
     table.add_column("value", overflow="fold")
     for name, values in sorted(info.metadata.items()):
         for k, v in sorted(values.items()):
-            shown = v if len(v) <= 120 else f"{v[:60]!r}... ({len(v)} chars)"
+            shown = v if len(v) <= 200 and "\n" not in v else f"({len(v)} chars, --json shows it)"
             table.add_row(escape(name), escape(k), escape(shown))
     return table
 
@@ -137,6 +210,7 @@ def info(log: LogArg, as_json: JsonOpt = False) -> None:
     if as_json:
         print(msgspec.json.encode(info_json(data)).decode())
         return
+    _out.print(info_overview(data))
     _out.print(info_table(data))
     _out.print(_metadata_table(data))
     if data.truncated:

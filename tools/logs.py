@@ -5,10 +5,11 @@ Two ways in. A log whose footer and summary check out (summary CRC verified) is 
 index: chunks without a wanted key are skipped, and when chunks follow each other in time (the
 recorder's case) they are decoded one at a time, each sorted inside; otherwise mcap's seeking
 reader merges them into log-time order.
-A log without a valid summary -- its recorder was killed -- is scanned record by record from the
-front: every record that lies wholly inside the file is used, the scan stops at the first one that
-does not, and the reader says `truncated=True`. Since the writer stores schemas and channels in
-the chunk that first uses them, every complete chunk decodes on its own.
+A log without a valid summary -- its recorder was killed -- is read from the front by mcap's
+`StreamReader` with its CRC checks: every record that lies wholly inside the file is used, reading
+stops at the first one that does not, and the reader says `truncated=True`. Since the writer
+stores schemas and channels in the chunk that first uses them, every complete chunk decodes on
+its own.
 
 Anything that is not a readable tube-swarm log of this format version raises `LogError` with a
 one-line reason (the CLI maps it to exit code 2); nothing here lets a parse error escape raw.
@@ -22,7 +23,7 @@ import itertools
 import os
 import struct
 import zlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TypeVar
@@ -31,8 +32,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.summary import Summary
 from zstandard import ZstdError
 
@@ -52,7 +53,6 @@ _PARSE_ERRORS = (
     ValueError,
     EOFError,
 )
-_OPCODE_NAMES = {int(op): op.name.lower() for op in Opcode}
 
 R = TypeVar("R")
 _Decoded = tuple[Schema | None, Channel, Message]
@@ -81,6 +81,31 @@ class ChannelInfo:
 
 
 @dataclass(frozen=True)
+class ChunkFigures:
+    """The log's chunks, as `mcap info` counts them: how many, how, and how well compressed."""
+
+    count: int = 0
+    compression: str = ""  # the compressions used, comma-separated ("zstd")
+    compressed_bytes: int = 0
+    uncompressed_bytes: int = 0
+
+    @property
+    def ratio(self) -> float:
+        return self.uncompressed_bytes / self.compressed_bytes if self.compressed_bytes else 0.0
+
+
+def _chunk_figures(chunks: Sequence[tuple[str, int, int]]) -> ChunkFigures:
+    """From (compression, compressed size, uncompressed size) per chunk."""
+    kinds = sorted({c or "none" for c, _, _ in chunks})
+    return ChunkFigures(
+        count=len(chunks),
+        compression=", ".join(kinds),
+        compressed_bytes=sum(n for _, n, _ in chunks),
+        uncompressed_bytes=sum(n for _, _, n in chunks),
+    )
+
+
+@dataclass(frozen=True)
 class LogInfo:
     path: Path
     duration_s: float
@@ -94,11 +119,13 @@ class LogInfo:
     format_version: str = FORMAT_VERSION
     software_version: str = ""
     note: str = ""  # for a truncated log: where and why reading stopped
+    chunks: ChunkFigures = field(default_factory=ChunkFigures)
+    file_bytes: int = 0
 
 
 @dataclass(frozen=True)
 class _ChunkRef:
-    """A complete chunk record found by the front-to-back scan of a truncated log."""
+    """A chunk of a finished log, by the summary's chunk index."""
 
     offset: int  # of the record body
     length: int
@@ -108,11 +135,25 @@ class _ChunkRef:
 
 @dataclass
 class _Scan:
-    """What the front-to-back scan of a truncated log found, before decompressing anything."""
+    """What mcap's stream reader found in a truncated log: its complete chunks (compressed) and
+    metadata records, and where and why reading stopped."""
 
-    chunks: list[_ChunkRef] = field(default_factory=list)
+    chunks: list[Chunk] = field(default_factory=list)
     metadata: list[Metadata] = field(default_factory=list)
     note: str = ""
+
+
+class _Counted:
+    """A file as the stream reader reads it, counting the bytes taken (where a record ends)."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self.pos = 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        self.pos += len(data)
+        return data
 
 
 # -- low-level record access ------------------------------------------------------------------
@@ -170,35 +211,31 @@ def _summary_is_valid(f: IO[bytes], size: int, data_start: int) -> bool:
     return actual == crc
 
 
-def _scan(f: IO[bytes], start: int, size: int, where: str) -> _Scan:
-    """Walk complete records from `start`; stop at the first incomplete one or at DataEnd."""
+def _scan(f: IO[bytes], size: int) -> _Scan:
+    """Read complete records from the front with mcap's StreamReader (chunk and data-section
+    CRCs checked); stop at the first record the file does not hold whole, or at DataEnd."""
     found = _Scan()
-    pos = start
-    while True:
-        rec = _record_at(f, pos, size)
-        if rec is None:
-            found.note = _cut_note(f, pos, size)
+    counted = _Counted(f)
+    end = 0  # where the last complete record ends
+    records = StreamReader(counted, emit_chunks=True, validate_crcs=True).records
+    try:
+        for rec in records:
+            if isinstance(rec, Chunk):
+                found.chunks.append(rec)
+            elif isinstance(rec, Metadata):
+                found.metadata.append(rec)
+            elif isinstance(rec, (DataEnd, Footer)):
+                found.note = f"data section complete, summary missing or damaged (byte {end})"
+                return found
+            end = counted.pos
+    except _PARSE_ERRORS as exc:
+        if counted.pos < size:  # a bad record inside the file, not one cut by its end
+            found.note = f"damaged record after byte {end} ({exc or type(exc).__name__})"
             return found
-        opcode, body, length = rec
-        if opcode == Opcode.CHUNK:
-            times = _read_at(f, body, 16)
-            start_ns, end_ns = struct.unpack("<QQ", times) if len(times) == 16 else (0, 0)
-            found.chunks.append(_ChunkRef(body, length, start_ns, end_ns))
-        elif opcode == Opcode.METADATA:
-            raw = _read_at(f, body, length)
-            found.metadata.append(_parse(Metadata.read, raw, "metadata", f"{where} byte {pos}"))
-        elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
-            found.note = f"data section complete, summary missing or damaged (byte {pos})"
-            return found
-        pos = body + length
-
-
-def _cut_note(f: IO[bytes], pos: int, size: int) -> str:
-    if pos >= size:
-        return f"file ends after byte {pos} with no summary"
-    head = _read_at(f, pos, 1)
-    kind = _OPCODE_NAMES.get(head[0], "unknown") if head else "unknown"
-    return f"file ends inside a {kind} record at byte {pos} ({size - pos} bytes lost)"
+    found.note = f"file ends inside a record after byte {end} ({size - end} bytes lost)"
+    if end >= size:
+        found.note = f"file ends after byte {end} with no summary"
+    return found
 
 
 # -- opening ----------------------------------------------------------------------------------
@@ -245,7 +282,7 @@ def _open(f: IO[bytes], p: Path, size: int, profile: str) -> LogReader:
         )
     data_start = f.tell()
     complete = _summary_is_valid(f, size, data_start)
-    return LogReader(p, header.profile, fmt, truncated=not complete, data_start=data_start)
+    return LogReader(p, header.profile, fmt, truncated=not complete)
 
 
 def _format_record(f: IO[bytes], p: Path, pos: int, size: int) -> Metadata:
@@ -292,7 +329,6 @@ class LogReader:
         profile: str,
         format_record: Metadata,
         truncated: bool,
-        data_start: int,
     ) -> None:
         self.path = path
         self.profile = profile
@@ -300,7 +336,6 @@ class LogReader:
         self.format_version = format_record.metadata.get("format_version", "")
         self.software_version = format_record.metadata.get("software_version", "")
         self.truncated = truncated
-        self._data_start = data_start
         self._info: LogInfo | None = None
         self._scan_result: _Scan | None = None
 
@@ -340,7 +375,8 @@ class LogReader:
                         return
                 refs = _summary_chunks(summary, wanted)
                 if _in_time_order(refs):  # the usual case: chunk by chunk, fast, lazy
-                    batches = self._decoded_chunks(f, refs, summary.schemas, summary.channels)
+                    chunks = self._read_chunks(f, refs)
+                    batches = self._decoded_chunks(chunks, summary.schemas, summary.channels)
                     yield from _emit(batches, match)
                     return
                 topics = None if wanted is None else {summary.channels[c].topic for c in wanted}
@@ -367,8 +403,11 @@ class LogReader:
             (c.topic, names.get(c.schema_id, ""), stats.channel_message_counts.get(cid, 0))
             for cid, c in summary.channels.items()
         ]
+        figures = _chunk_figures(
+            [(c.compression, c.compressed_size, c.uncompressed_size) for c in summary.chunk_indexes]
+        )
         return self._make_info(
-            stats.message_start_time, stats.message_end_time, counts, metadata, note=""
+            stats.message_start_time, stats.message_end_time, counts, metadata, "", figures
         )
 
     def _counted_info(self, metadata: list[Metadata]) -> LogInfo:
@@ -386,22 +425,23 @@ class LogReader:
     def _scanned(self) -> _Scan:
         if self._scan_result is None:
             with self.path.open("rb") as f:
-                size = os.fstat(f.fileno()).st_size
-                self._scan_result = _scan(f, self._data_start, size, str(self.path))
+                self._scan_result = _scan(f, os.fstat(f.fileno()).st_size)
         return self._scan_result
+
+    def _read_chunks(self, f: IO[bytes], refs: Sequence[_ChunkRef]) -> Iterator[tuple[Chunk, str]]:
+        for ref in refs:
+            where = f"{self.path} byte {ref.offset}"
+            yield _parse(Chunk.read, _read_at(f, ref.offset, ref.length), "chunk", where), where
 
     def _decoded_chunks(
         self,
-        f: IO[bytes],
-        refs: Sequence[_ChunkRef],
+        chunks: Iterable[tuple[Chunk, str]],
         schemas: dict[int, Schema],
         channels: dict[int, Channel],
     ) -> Iterator[list[_Decoded]]:
         """Each chunk's messages in file order; schemas and channels carry over between chunks."""
         schemas, channels = dict(schemas), dict(channels)
-        for ref in refs:
-            where = f"{self.path} byte {ref.offset}"
-            chunk = _parse(Chunk.read, _read_at(f, ref.offset, ref.length), "chunk", where)
+        for chunk, where in chunks:
             try:
                 records = breakup_chunk(chunk, validate_crc=True)
             except _PARSE_ERRORS as exc:
@@ -419,31 +459,40 @@ class LogReader:
                     out.append((schemas.get(channel.schema_id), channel, rec))
             yield out
 
+    def _scanned_chunks(self) -> Iterator[tuple[Chunk, str]]:
+        for i, chunk in enumerate(self._scanned().chunks):
+            yield chunk, f"{self.path} chunk {i + 1}"
+
     def _scanned_messages(self, match: Callable[[str], bool] | None) -> Iterator[LogMessage]:
-        chunks = self._scanned().chunks
-        with self.path.open("rb") as f:
-            batches = self._decoded_chunks(f, chunks, {}, {})
-            if not _in_time_order(chunks):  # rare: order needs every message at once
-                batches = iter([[m for batch in batches for m in batch]])
-            yield from _emit(batches, match)
+        spans = [
+            _ChunkRef(0, 0, c.message_start_time, c.message_end_time)
+            for c in self._scanned().chunks
+        ]
+        batches = self._decoded_chunks(self._scanned_chunks(), {}, {})
+        if not _in_time_order(spans):  # rare: order needs every message at once
+            batches = iter([[m for batch in batches for m in batch]])
+        yield from _emit(batches, match)
 
     def _scanned_info(self) -> LogInfo:
         counts: dict[int, list] = {}
         start = end = None
-        with self.path.open("rb") as f:
-            for batch in self._decoded_chunks(f, self._scanned().chunks, {}, {}):
-                for schema, channel, msg in batch:
-                    row = counts.setdefault(
-                        channel.id, [channel.topic, schema.name if schema else "", 0]
-                    )
-                    row[2] += 1
-                    t = msg.log_time
-                    start = t if start is None else min(start, t)
-                    end = t if end is None else max(end, t)
+        for batch in self._decoded_chunks(self._scanned_chunks(), {}, {}):
+            for schema, channel, msg in batch:
+                row = counts.setdefault(
+                    channel.id, [channel.topic, schema.name if schema else "", 0]
+                )
+                row[2] += 1
+                t = msg.log_time
+                start = t if start is None else min(start, t)
+                end = t if end is None else max(end, t)
         rows = [tuple(r) for r in counts.values()]
         scan = self._scanned()
-        metadata = [self._format_record, *scan.metadata]  # the scan starts after the format record
-        return self._make_info(start or 0, end or 0, rows, metadata, note=scan.note)
+        figures = _chunk_figures(
+            [(c.compression, len(c.data), c.uncompressed_size) for c in scan.chunks]
+        )
+        return self._make_info(
+            start or 0, end or 0, rows, scan.metadata, note=scan.note, chunks=figures
+        )
 
     def _make_info(
         self,
@@ -452,6 +501,7 @@ class LogReader:
         rows: Sequence[tuple[str, str, int]],
         metadata: list[Metadata],
         note: str,
+        chunks: ChunkFigures | None = None,
     ) -> LogInfo:
         duration = max(end - start, 0) / 1e9
         channels = [
@@ -474,6 +524,8 @@ class LogReader:
             format_version=self.format_version,
             software_version=self.software_version,
             note=note,
+            chunks=chunks or ChunkFigures(),
+            file_bytes=self.path.stat().st_size,
         )
 
 
