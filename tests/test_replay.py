@@ -181,3 +181,12 @@ def test_replay_bad_input_is_one_line_and_exit_2(log: Path, args: list[str]) -> 
     r = subprocess.run([*SWARM, "replay", *args], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_the_summary_says_put_and_names_the_limit_of_rate_zero() -> None:
+    from tools.log_commands import replay_summary
+    from tools.replay import ReplayStats
+
+    stats = ReplayStats(sent=7, loops=1, keys=3, wall_s=0.5)
+    assert replay_summary(stats, 1.0) == "put 7 messages on 3 keys in 0.50 s (1 pass)"
+    assert "may not get them all" in replay_summary(stats, 0.0)

@@ -281,11 +281,20 @@ def replay(
         raise _bad(str(exc)) from None
     except Exception as exc:  # zenoh.ZError: no endpoint answered, port taken, ...
         raise _bad(f"bus: {exc}") from None
-    print(
-        f"replayed {stats.sent} messages on {stats.keys} keys in {stats.wall_s:.2f} s "
-        f"({stats.loops} pass{'es' if stats.loops != 1 else ''})",
-        file=sys.stderr,
-    )
+    print(replay_summary(stats, rate), file=sys.stderr)
+
+
+def replay_summary(stats: Any, rate: float) -> str:
+    """What replay did, in the words that are true: it put the messages on the bus; what a
+    subscriber took in is the subscriber's to say (tools.replay, "Delivery")."""
+    passes = f"{stats.loops} pass{'es' if stats.loops != 1 else ''}"
+    line = f"put {stats.sent} messages on {stats.keys} keys in {stats.wall_s:.2f} s ({passes})"
+    if rate == 0:
+        line += (
+            "; at --rate 0 a subscriber slower than the replay may not get them all "
+            "(its queue overflows, puts do not wait for it): use a finite --rate for a lossless one"
+        )
+    return line
 
 
 def plot(

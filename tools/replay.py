@@ -8,6 +8,14 @@ live run, or feed a fresh recorder or analyzer, without the two mixing.
 The schedule (`schedule`) and the sending loop (`replay`, which takes any `publish(key, data)`)
 are plain Python and tested without a bus; `replay_on_bus` adds the Zenoh session. Publishers
 block rather than drop when a link is congested: a replay that loses messages would not be one.
+
+Delivery: what replay counts (and `swarm replay` prints) is what it put on the bus. Puts block
+only on a congested link, not on a slow subscriber: every subscriber of this runtime files
+samples into a ring from Zenoh's callback, and a subscriber that takes longer per message than
+the replay spends loses the oldest of what exceeds its ring. At recorded speed (or any rate the
+subscriber keeps up with) nothing is lost; at `--rate 0` against a slow subscriber the tail can
+be (1 to 6,810 of 29,302 messages in 4 of 7 tries on a loaded 2-core machine). Zenoh gives a
+publisher no acknowledgement per sample, so replay cannot count deliveries; it says so instead.
 """
 
 from __future__ import annotations
