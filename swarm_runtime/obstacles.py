@@ -126,7 +126,12 @@ class Obstacle:
             d = np.abs(local) - np.asarray(self.size, dtype=float)
             outside = float(np.linalg.norm(np.maximum(d, 0.0)))
             return outside + min(float(np.max(d)), 0.0)
-        poly = shapely.Polygon(self.local_vertices)  # ellipse: its inscribed polygon
+        poly = self._local_polygon  # ellipse: its inscribed polygon
         pt = shapely.Point(q)
         d = float(poly.exterior.distance(pt))
         return -d if poly.contains(pt) else d
+
+    @cached_property
+    def _local_polygon(self) -> shapely.Polygon:
+        """The footprint in its own frame, built once: metrics ask it for every agent."""
+        return shapely.Polygon(self.local_vertices)

@@ -284,3 +284,19 @@ def test_info_reads_at_80_columns_with_chunk_figures(tmp_path: Path) -> None:
     assert figures["count"] >= 1 and figures["compression"] == "zstd"
     assert 0 < figures["compressed_bytes"] < figures["uncompressed_bytes"]
     assert info_json(info)["file_bytes"] == log.path.stat().st_size
+
+
+def test_the_log_tools_import_neither_the_planner_nor_scipy() -> None:
+    """`swarm --help` and `swarm analyze` stay fast (BENCHMARKS.md): what they import."""
+    heavy = ["scipy", "agents", "tools.simulate", "tube_service.core", "matplotlib", "zenoh"]
+    code = (
+        "import json, sys, tools.cli, tools.analyze, tools.scene_replay, tools.report\n"
+        f"print(json.dumps([m for m in {heavy!r} if m in sys.modules]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and json.loads(r.stdout) == [], r.stderr
+    help_only = "import sys, tools.cli\nprint('numpy' in sys.modules, 'mcap' in sys.modules)\n"
+    r = subprocess.run(
+        [sys.executable, "-c", help_only], capture_output=True, text=True, timeout=60
+    )
+    assert r.stdout.split() == ["False", "False"], r.stderr

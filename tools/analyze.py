@@ -83,6 +83,7 @@ class RunAnalyzer:
     finished: Event | None = None
     latency: dict[str, str | int | float | bool] | None = None  # wall clock: state -> command
     messages: int = 0
+    _kinds: dict[str, str | None] = field(default_factory=dict)  # key -> its kind, parsed once
 
     @property
     def deadlines_missed(self) -> int:
@@ -114,10 +115,17 @@ class RunAnalyzer:
             "min_speed_share": float(min(d.speed_share for d in self.diags)),
         }
 
+    def _kind(self, key: str) -> str | None:
+        if key not in self._kinds:
+            try:
+                self._kinds[key] = self.keys.parse(key).kind
+            except ValueError:
+                self._kinds[key] = None
+        return self._kinds[key]
+
     def feed(self, key: str, data: bytes) -> None:
-        try:
-            kind = self.keys.parse(key).kind
-        except ValueError:
+        kind = self._kind(key)
+        if kind is None:
             return
         if kind == "clock" and not self.lockstep:  # a sim-clock run: its lockstep's ticks
             tick = self.rejections.decode(key, ClockTick, data)

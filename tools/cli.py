@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import json
 from enum import Enum, IntEnum
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import msgspec
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
-from swarm_runtime.config import scenario as scenarios
 from swarm_runtime.threads import single_threaded_blas
+
+# What a command needs is imported in the command: `swarm --help` and the log commands load
+# neither the scenario machinery nor the planner, the simulation or scipy (BENCHMARKS.md).
+if TYPE_CHECKING:
+    from swarm_runtime.config import scenario as scenarios
 
 app = typer.Typer(
     name="swarm",
@@ -58,6 +60,7 @@ def load_scenario(
 ) -> scenarios.Scenario:
     """Resolve built-in defaults -> scenario file -> `--set` overrides -> named flags; then lay
     the swarm out in the tube, so that a slot outside it is named with the file too."""
+    from swarm_runtime.config import scenario as scenarios
     from tube_service.layout import build_layout
 
     items = list(overrides or [])
@@ -98,6 +101,8 @@ def with_fault_flags(
     s: scenarios.Scenario, latency: str | None, jitter: str | None, drop: str | None
 ) -> scenarios.Scenario:
     """The scenario's [faults] with the command-line shorthand layered on top."""
+    import msgspec
+
     from swarm_runtime.config.faults import FaultConfig
 
     try:
@@ -120,6 +125,10 @@ def scenarios_list(ctx: typer.Context) -> None:
     """List the built-in scenarios (a path to your own TOML works wherever a name does)."""
     if ctx.invoked_subcommand is not None:
         return
+    from rich.table import Table
+
+    from swarm_runtime.config import scenario as scenarios
+
     table = Table(title="built-in scenarios")
     table.add_column("name")
     table.add_column("agents", justify="right")
@@ -136,6 +145,8 @@ def scenarios_show(
     overrides: SetOption = None,
 ) -> None:
     """Print the fully resolved scenario as TOML."""
+    from swarm_runtime.config import scenario as scenarios
+
     print(scenarios.to_toml(load_scenario(name, overrides)), end="")
 
 
@@ -183,6 +194,9 @@ def simulate(
     overrides: SetOption = None,
 ) -> None:
     """Run a scenario in one process (the paper's synchronous scheme) and print its metrics."""
+    import msgspec
+
+    from swarm_runtime.config import scenario as scenarios
     from tools.report import metrics_table
     from tools.simulate import simulate as run_simulation
 

@@ -18,10 +18,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from tools.logs import LogError, LogInfo, LogReader, open_log
-
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the reader (mcap, zstd) is imported by the commands: `swarm --help` skips it
     from tools.analyze import LogAnalysis
+    from tools.logs import LogInfo, LogReader
 
 EXIT_BAD_INPUT = 2
 EXIT_INCOMPLETE = 4  # `swarm analyze`: the log ends before its run did (a truncated log)
@@ -190,6 +189,8 @@ def _bad(message: str) -> typer.Exit:
 
 
 def _open(path: str) -> LogReader:
+    from tools.logs import LogError, open_log
+
     try:
         return open_log(path)
     except LogError as exc:
@@ -202,6 +203,8 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
 
 def info(log: LogArg, as_json: JsonOpt = False) -> None:
     """Duration, channels with counts and rates, metadata; says if the log is truncated."""
+    from tools.logs import LogError
+
     reader = _open(log)
     try:
         data = reader.info()
@@ -222,6 +225,7 @@ def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
     and latency per key. Exit code 1 if the analysed mission failed, as for simulate; 4 if the
     log ends before the run did (truncated, no safety failure so far): verdict "incomplete"."""
     from tools.analyze import analyze_log
+    from tools.logs import LogError
     from tools.report import metrics_table
 
     reader = _open(log)
@@ -266,6 +270,7 @@ def replay(
 ) -> None:
     """Republish a log onto Zenoh with its recorded timing (prints the endpoint it listens on)."""
     from swarm_runtime.bus import exit_on_signals
+    from tools.logs import LogError
     from tools.replay import ReplayOptions, bus_config, replay_on_bus
 
     reader = _open(log)
@@ -308,6 +313,7 @@ def plot(
     ] = 0.2,
 ) -> None:
     """The paper's figures from a log: snapshots, separation, tube clearance, solve times, GIF."""
+    from tools.logs import LogError
     from tools.plot import PlotError, plot_log
 
     reader = _open(log)

@@ -8,14 +8,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swarm_runtime.convert import hull_to_msg
 from swarm_runtime.messages import AgentState, HullMsg, ObstacleMsg, TubeState
 from swarm_runtime.obstacles import Obstacle
-from tube_service.core import TubeServiceCore, TubeUpdate
 from tube_service.tube import Tube
+
+if TYPE_CHECKING:  # annotations only: the log tools convert messages without the core's scipy
+    from tube_service.core import TubeServiceCore, TubeUpdate
 
 TUBE_STATE_EVERY = 5  # steps between tube/state messages when the tube does not change
 

@@ -10,7 +10,6 @@ import math
 from typing import Annotated, Literal
 
 import msgspec
-from scipy.special import erfinv
 
 from swarm_runtime.config.constraints import (
     NonNegative,
@@ -179,6 +178,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     @property
     def eps(self) -> float:
         """Uncertainty margin eps = sqrt(2) sigma erfinv(1 - delta) (3 sigma at delta = 0.0027)."""
+        from scipy.special import erfinv  # here: reading a scenario needs no scipy
+
         return math.sqrt(2.0) * self.sigma * float(erfinv(1.0 - self.delta))
 
     @property

@@ -1,21 +1,27 @@
-"""`python -m tools.bench analyze [--json] [--duration S] [--agents N] [--repeat R]`: how long
-`swarm analyze` takes on a 60 s, 12-agent log (target: <= 1 s).
+"""`python -m tools.bench analyze [--json] [--duration S] [--agents N] [--repeat R] [--log F]`:
+how long `swarm analyze` takes on a 60 s, 12-agent log, in-process and as the whole command
+(target: <= 1 s), and `swarm --help` (target: <= 0.3 s).
 
 The log is synthetic but has the runtime's message mix, written by the recorder's own
 `Recording` (so it has the scene channel too): per 0.2 s planning step two clock ticks, every
 agent's measured and true state, hull, APT (K = 15 points), command, diagnostics and ack, the
 tube's ack, one obstacle, and a tube state every fifth step; arrival and finish events at the
 end. Every payload is a real message struct through `encode`, so the analyzer decodes and
-validates exactly what it would in a real log. What is timed is `analyze_log` (the RunAnalyzer
-pass plus loss and latency), from opening the file to the finished figures; the median of
-`--repeat` runs is reported (the machine may be shared).
+validates exactly what it would in a real log. `--log` times a real log instead (the figure of
+BENCHMARKS.md is a 12-agent faulted launch's). Timed: `analyze_log` (the RunAnalyzer pass plus
+loss and latency), from opening the file to the finished figures; and, as a user meets them,
+`swarm analyze LOG` and `swarm --help` as subprocesses (`python -m tools.cli`: interpreter start,
+imports, reading, output). The median of `--repeat` runs is reported (the machine may be shared).
 """
 
 from __future__ import annotations
 
 import argparse
 import random
+import resource
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -47,6 +53,7 @@ from swarm_runtime.scene_builder import SceneBuilder
 from tools.logs import open_log
 
 TARGET_S = 1.0
+HELP_TARGET_S = 0.3
 H_NS = 200_000_000  # planning step
 K = 15
 TUBE_LENGTH, TUBE_RADIUS = 20.0, 1.0
@@ -206,6 +213,8 @@ def run(as_json: bool, argv: list[str]) -> dict:
             result = analyze_log(open_log(path))
             times.append(time.perf_counter() - t)
         size = path.stat().st_size
+        command = _command_times(["analyze", str(path)], args.repeat, ok=(0, 1, 4))
+    helps = _command_times(["--help"], args.repeat, ok=(0,))
     median = statistics.median(times)
     out = {
         "log": args.log or "synthetic",
@@ -221,6 +230,15 @@ def run(as_json: bool, argv: list[str]) -> dict:
         "repeat": len(times),
         "target_s": TARGET_S,
         "within_target": median <= TARGET_S,
+        "command_analyze_median_s": round(statistics.median(command[0]), 3),
+        "command_analyze_min_s": round(min(command[0]), 3),
+        "command_analyze_cpu_s": round(statistics.median(command[1]), 3),
+        "command_within_target": statistics.median(command[0]) <= TARGET_S,
+        "command_help_median_s": round(statistics.median(helps[0]), 3),
+        "command_help_min_s": round(min(helps[0]), 3),
+        "command_help_cpu_s": round(statistics.median(helps[1]), 3),
+        "help_target_s": HELP_TARGET_S,
+        "help_within_target": statistics.median(helps[0]) <= HELP_TARGET_S,
     }
     if not as_json:
         table = Table(title="swarm analyze on a recorded run (median of runs; shared machine)")
@@ -230,3 +248,25 @@ def run(as_json: bool, argv: list[str]) -> dict:
             table.add_row(k, str(v))
         Console().print(table)
     return out
+
+
+def _command_times(
+    args: list[str], repeat: int, ok: tuple[int, ...]
+) -> tuple[list[float], list[float]]:
+    """Wall and CPU (user + system) times of `swarm ARGS` as a subprocess, `repeat` times (the
+    first run warms the page cache and is not counted). On a shared machine the CPU time is the
+    figure that does not count the neighbours' load."""
+    argv = [sys.executable, "-m", "tools.cli", *args]
+    walls, cpus = [], []
+    for i in range(max(1, repeat) + 1):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        done = subprocess.run(argv, capture_output=True, timeout=120)
+        elapsed = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if done.returncode not in ok:
+            raise RuntimeError(f"swarm {' '.join(args)}: exit {done.returncode}: {done.stderr!r}")
+        if i > 0:
+            walls.append(elapsed)
+            cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return walls, cpus
