@@ -2,11 +2,13 @@
 
     python -m swarm_runtime.recorder --run RUN --connect ENDPOINT --scenario FILE --out run.mcap
 
-One channel per key, the message's JSON schema embedded, log_time = receive time (wall clock,
-ns since the epoch), publish_time = the message's run-clock stamp. Payloads are validated before
-they are written: what fails validation is counted per key (and written to the metadata at the
-end), not recorded, because a channel holds one schema. The resolved scenario, seed, fault
-profile, software version and command line are MCAP metadata.
+One channel per key (its topic the key less `swarm/<run>`), the message's JSON schema embedded.
+Times: under the sim clock log_time = publish_time = the message's run-clock stamp anchored at
+the recorder's wall-clock start (metadata run/time_anchor_ns), so the log's axis is run time with
+a date; under the wall clock log_time = receive time (ns since the epoch), publish_time = stamp.
+Payloads are validated before they are written: what fails validation is counted per key (and
+written to the metadata at the end), not recorded, because a channel holds one schema. The
+resolved scenario, seed, fault profile, software version and command line are MCAP metadata.
 """
 
 from __future__ import annotations
@@ -89,6 +91,7 @@ class Recording:
         keys: Keys,
         scene: SceneBuilder | None = None,
         guard: Guard | None = None,
+        anchor_ns: int | None = None,
     ) -> None:
         self.writer = writer
         self.keys = keys
@@ -103,6 +106,13 @@ class Recording:
         self._last_stamp: int | None = None
         self._last_received = 0
         self.scene_errors = 0
+        self.anchor_ns = anchor_ns  # sim clock: log time = anchor + stamp; None: receive time
+
+    def _times(self, stamp_ns: int, received_ns: int) -> tuple[int, int]:
+        """(log_time, publish_time) of a message stamped `stamp_ns`, received `received_ns`."""
+        if self.anchor_ns is None:
+            return received_ns, stamp_ns
+        return self.anchor_ns + stamp_ns, self.anchor_ns + stamp_ns
 
     def add(self, key: str, data: bytes, received_ns: int) -> None:
         kind = message_type(self.keys, key)
@@ -114,7 +124,8 @@ class Recording:
             if reason is not None:
                 self._refuse(key, reason.partition(":")[0])
                 return
-            self._write(key, kind.__name__, self._schemas[kind], data, received_ns, msg.stamp_ns)
+            log_ns, publish_ns = self._times(msg.stamp_ns, received_ns)
+            self._write(key, kind.__name__, self._schemas[kind], data, log_ns, publish_ns)
         except DecodeError as exc:
             self._refuse(key, exc.kind)
             return
@@ -157,8 +168,9 @@ class Recording:
 
     def _write_scene(self, t_ns: int, received_ns: int) -> None:
         assert self.scene is not None
-        data = self.scene.encode(t_ns)
-        self._write(self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, received_ns, t_ns)
+        log_ns, publish_ns = self._times(t_ns, received_ns)
+        data = self.scene.encode(t_ns, shown_ns=log_ns)
+        self._write(self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, log_ns, publish_ns)
 
     def close(self) -> None:
         if self.scene is not None and self._last_stamp is not None:
@@ -178,15 +190,19 @@ class Recording:
 def body(node: Node, args: NodeArgs) -> int:
     out = Path(args.extra.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    metadata = run_metadata(args)
+    anchor = time.time_ns() if args.clock == "sim" else None  # run time 0 on the log's axis
+    if anchor is not None:
+        metadata["run"]["time_anchor_ns"] = str(anchor)
     try:
-        writer = LogWriter(out, run_metadata(args))
+        writer = LogWriter(out, metadata, key_prefix=node.keys.prefix)
     except (OSError, ValueError) as exc:
         print(f"{NAME}: cannot write {out}: {exc}", file=sys.stderr)
         return EXIT_FAULT
     planner = args.scenario.planner
     guard = Guard.for_scenario(args.scenario, args.clock, node.keys)
     scene = SceneBuilder(planner.r_safe, planner.theta_z)
-    recording = Recording(writer, node.keys, scene, guard)
+    recording = Recording(writer, node.keys, scene, guard, anchor_ns=anchor)
     (everything,) = RECORDER.inputs  # raw: written as sent, decoded by the key's declared type
     sub = node.bus.subscribe(everything.key(node.keys), capacity=1 << 16, fifo=True)
     declare_alive(node)

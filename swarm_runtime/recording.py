@@ -7,10 +7,13 @@ Layout of a file written here:
 
 - Header with profile `tube-swarm` and a library string naming the software and format versions.
 - Right after it, the reserved metadata record `FORMAT_METADATA_NAME` (format version, software
-  version). It is written before any message so that even a file whose writer was killed says
-  which format it is in: the reader refuses other versions from this record alone.
+  version, the key prefix the topics are relative to). It is written before any message so that
+  even a file whose writer was killed says which format it is in: the reader refuses other
+  versions from this record alone.
 - The caller's metadata records (scenario, seed, fault profile, ...).
-- zstd-compressed chunks. One channel per key (message encoding "json"), one schema per schema
+- zstd-compressed chunks. One channel per key, its topic the key less the run's prefix
+  (`swarm/<run>/agent/3/state` is topic `/agent/3/state`, so a saved Foxglove layout fits every
+  run; the run id is metadata) (message encoding "json"), one schema per schema
   name (encoding "jsonschema", each declaring its `$schema` dialect); both are stored inside
   the chunk that first uses them, so every complete chunk can be decoded without the summary.
 - On close: the summary (schemas, channels, statistics, chunk and metadata indexes) and footer.
@@ -34,7 +37,10 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 import swarm_runtime
 
 PROFILE = "tube-swarm"
-FORMAT_VERSION = "1"  # bump when the layout above changes in a way old readers cannot follow
+FORMAT_VERSION = "2"  # bump when the layout above changes in a way old readers cannot follow
+# Format 1: topics are whole keys, log_time is always receive time. Format 2: topics are relative
+# to `key_prefix` (in the format record), and a sim-clock log's times are anchored run time.
+READABLE_FORMATS = ("1", "2")
 FORMAT_METADATA_NAME = "tube-swarm.format"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -109,7 +115,9 @@ class LogWriter:
     the software and format versions are added automatically under `FORMAT_METADATA_NAME`.
     `chunk_size` is the uncompressed size at which a chunk is closed; `max_chunk_age_s` also
     closes a chunk once its first message is that old (wall time), so that at low message rates
-    a crash still loses at most that much. None disables the age limit.
+    a crash still loses at most that much. None disables the age limit. `key_prefix`: what
+    `write` strips off the front of every key to make its topic ("swarm/<run>": topic
+    "/agent/3/state"); the reader puts it back.
     """
 
     def __init__(
@@ -119,6 +127,7 @@ class LogWriter:
         chunk_size: int = 256 * 1024,
         profile: str = PROFILE,
         max_chunk_age_s: float | None = 1.0,
+        key_prefix: str = "",
     ) -> None:
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
@@ -127,6 +136,7 @@ class LogWriter:
         for name, values in metadata.items():
             _check_metadata(name, values)
         self.path = Path(path)
+        self.key_prefix = key_prefix
         self._sink = _UnbufferedSink(self.path)
         self._writer = Writer(self._sink, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._channels: dict[str, _Channel] = {}
@@ -144,6 +154,7 @@ class LogWriter:
                 "format_version": FORMAT_VERSION,
                 "software_version": swarm_runtime.__version__,
                 "profile": profile,
+                "key_prefix": key_prefix,
             },
         )
         for name, values in metadata.items():
@@ -203,10 +214,17 @@ class LogWriter:
             raise ValueError(f"schema {schema_name!r} registered before with another definition")
         else:
             schema_id = known[0]
-        channel_id = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id)
+        channel_id = self._writer.register_channel(self.topic(key), MESSAGE_ENCODING, schema_id)
         chan = _Channel(channel_id, schema_name)
         self._channels[key] = chan
         return chan
+
+    def topic(self, key: str) -> str:
+        """The MCAP topic of a key: the key less the prefix (whole if it lies elsewhere)."""
+        prefix = self.key_prefix
+        if prefix and key.startswith(prefix + "/"):
+            return key[len(prefix) :]
+        return key
 
     def _chunk_written(self) -> None:
         self.messages_flushed = self.messages_written

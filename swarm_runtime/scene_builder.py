@@ -193,15 +193,19 @@ class SceneBuilder:
         elif isinstance(msg, ObstacleMsg):
             _keep_newest(self.obstacles, msg.obstacle_id, msg)
 
-    def scene(self, t_ns: int) -> Json:
-        """The SceneUpdate at run time t_ns (a dict ready for JSON)."""
+    def scene(self, t_ns: int, shown_ns: int | None = None) -> Json:
+        """The SceneUpdate at run time t_ns (a dict ready for JSON), its timestamps `shown_ns`
+        (the scene message's log time, on the log's axis; default t_ns)."""
         entities = [*self._tube_entities(t_ns), *self._agent_entities(t_ns)]
         entities += [self._obstacle(t_ns, o) for _, o in sorted(self.obstacles.items())]
-        deletions = [{"timestamp": _time(t_ns), "type": 1, "id": ""}]  # ALL older than t_ns
+        stamp = _time(t_ns if shown_ns is None else shown_ns)
+        for entity in entities:
+            entity["timestamp"] = stamp
+        deletions = [{"timestamp": stamp, "type": 1, "id": ""}]  # ALL older than this scene
         return {"deletions": deletions, "entities": entities}
 
-    def encode(self, t_ns: int) -> bytes:
-        return msgspec.json.encode(self.scene(t_ns))
+    def encode(self, t_ns: int, shown_ns: int | None = None) -> bytes:
+        return msgspec.json.encode(self.scene(t_ns, shown_ns))
 
     # -- entities ------------------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from swarm_runtime.keys import Keys
@@ -59,7 +60,8 @@ def test_analyze_of_a_launch_log_equals_the_launch_summary(launched: tuple[Path,
     assert all(v["missing"] == 0 for v in links["apt_loss"].values())
     kinds = links["per_kind"]
     assert {"apt", "truth", "hull", "diag", "clock"} <= set(kinds)
-    assert all(k["p50_ms"] is not None and k["p50_ms"] >= 0 for k in kinds.values())
+    # a sim-clock log's time is run time: no receive times, so no latency figures
+    assert links["latency"].startswith("none") and all(k["p50_ms"] is None for k in kinds.values())
 
 
 def test_info_json_lists_channels_metadata_and_the_scene(launched: tuple[Path, dict]) -> None:
@@ -67,9 +69,17 @@ def test_info_json_lists_channels_metadata_and_the_scene(launched: tuple[Path, d
     r = _swarm("info", str(log), "--json")
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
-    assert info["truncated"] is False and info["format_version"] == "1"
+    assert info["truncated"] is False and info["format_version"] == "2"
     assert info["message_count"] == sum(c["count"] for c in info["channels"])
     run_id = info["metadata"]["run"]["run_id"]
+    # The log's axis is run time (sim clock): its duration is the flight's, not the wall's.
+    assert abs(info["duration_s"] - summary["t_end_s"]) <= 0.2
+    assert info["start_ns"] == int(info["metadata"]["run"]["time_anchor_ns"])
+    # Topics carry no run id (a saved Foxglove layout fits every run); the reader's keys do.
+    with log.open("rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert "/scene" in topics and "/agent/0/state" in topics
+    assert not any(run_id in t for t in topics)
     assert info["metadata"]["scenario"]["name"] == "corridor-swap-2"
     by_key = {c["key"]: c for c in info["channels"]}
     scene = by_key[f"swarm/{run_id}/scene"]

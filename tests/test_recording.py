@@ -32,7 +32,7 @@ from swarm_runtime.keys import Keys
 from swarm_runtime.messages import Event, decode, encode
 from swarm_runtime.recorder import DRAIN_MAX_S, Recording, record
 from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE, LogWriter
-from tools.log_commands import info_table
+from tools.log_commands import info_overview, info_table
 from tools.logs import LogError, LogMessage, open_log
 
 STATE_SCHEMA = {"type": "object", "properties": {"seq": {"type": "integer"}}}
@@ -221,13 +221,13 @@ def test_info_table_renders_keys_counts_and_truncation(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     _write_log(path, 50)
     console = Console(record=True, width=140, file=io.StringIO())
-    console.print(info_table(open_log(path).info()))
+    console.print(info_overview(open_log(path).info()), info_table(open_log(path).info()))
     text = console.export_text()
     assert "swarm/t/agent/3/apt" in text and "tube_swarm.Apt" in text and "complete" in text
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) - 100])
-    console.print(info_table(open_log(cut).info()))
+    console.print(info_overview(open_log(cut).info()))
     assert "TRUNCATED" in console.export_text()
 
 
@@ -271,8 +271,8 @@ def _raw_log(path: Path, profile: str, fmt: dict[str, str] | None) -> None:
 
 def test_other_version_profile_or_writer_is_refused(tmp_path: Path) -> None:
     newer = tmp_path / "newer.mcap"
-    _raw_log(newer, PROFILE, {"format_version": "2", "software_version": "9.0.0"})
-    with pytest.raises(LogError, match=r"format version '2'.*9\.0\.0"):
+    _raw_log(newer, PROFILE, {"format_version": "9", "software_version": "9.0.0"})
+    with pytest.raises(LogError, match=r"format version '9'.*9\.0\.0"):
         open_log(newer)
     ros = tmp_path / "ros.mcap"
     _raw_log(ros, "ros2", {"format_version": FORMAT_VERSION})

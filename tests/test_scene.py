@@ -222,11 +222,17 @@ def test_recorder_writes_the_scene_at_5_hz_and_a_rebuild_gives_the_same_bytes(
     ctx = run_context(reader)
     recorded = list(recorded_scenes(reader, ctx.keys))
     assert recorded and all(m.schema_name == SCENE_SCHEMA_NAME for m in recorded)
-    stamps = [m.publish_time_ns for m in recorded]
+    # a sim-clock log: publish and log time are run time anchored at the run's start
+    assert ctx.anchor_ns is not None and ctx.anchor_ns > 1_700_000_000_000_000_000
+    stamps = [m.publish_time_ns - ctx.anchor_ns for m in recorded]
     assert stamps == list(range(0, 4_000_000_001, SCENE_PERIOD_NS))  # 5 Hz, and the final one
+    assert all(m.log_time_ns == m.publish_time_ns for m in recorded)
     rebuilt = list(scenes(reader, ctx))
     assert [(m.publish_time_ns, m.log_time_ns, m.data) for m in recorded] == rebuilt
-    last = _entities(json.loads(recorded[-1].data))
+    scene = json.loads(recorded[-1].data)  # its timestamps are on the log's axis too (a date)
+    shown = scene["entities"][0]["timestamp"]
+    assert shown["sec"] * 10**9 + shown["nsec"] == recorded[-1].log_time_ns
+    last = _entities(scene)
     assert {"tube", "agent/0", "agent/1", "agent/2", "obstacle/0"} <= set(last)
     # Frames carry the same state: every agent, its hull and APT, at the frame's time.
     fr = list(frames(reader, ctx))

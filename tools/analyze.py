@@ -11,10 +11,11 @@ feeds live (so both print the same figures), plus per-key loss and latency (`Lin
 - loss: every message carries its sender's per-key `seq` (1, 2, ...) and session, so the
   recorded count against each sender's seq range says how many the recorder never got (a
   restarted sender is a new session; old logs' events, all on one key, are numbered per source);
-- latency: log_time is the recorder's wall clock, publish_time the run clock. Under the sim clock
-  the two are unrelated (run time advances as fast as the lockstep allows), so what is reported
-  per key kind is the receive-time spread of one tick: how long after the first message of a
-  kind stamped t the last one arrived. Under the wall clock run time starts at 0 when the world
+- latency: under the sim clock a log's time is run time (log_time = anchor + stamp), and there
+  is no one-way latency to report (run time advances as fast as the lockstep allows); for older
+  logs, whose log_time was receive time, what is reported per key kind is the receive-time spread
+  of one tick: how long after the first message of a kind stamped t the last one arrived.
+  Under the wall clock run time starts at 0 when the world
   starts, so log_time - stamp is latency plus one constant offset; the offset is estimated as the
   smallest (log_time - stamp) over all messages and latency is reported above it (a lower bound
   on the true one-way delay distribution, exact in its spread).
@@ -351,9 +352,11 @@ def _ms(values: np.ndarray, q: float) -> float | None:
 class LinkTracker:
     """Collects, per key, the seqs recorded and the receive times against the stamps."""
 
-    def __init__(self, keys: Keys, clock: str) -> None:
+    def __init__(self, keys: Keys, clock: str, receive_times: bool = True) -> None:
         self.keys = keys
         self.clock = clock
+        # False: log_time is anchored run time (a sim-clock log of format 2), no receive times
+        self.receive_times = receive_times
         self.tracks: dict[str, _KeyTrack] = {}
         # sim clock: (kind, stamp) -> [first, last] receive time of that tick's messages
         self._ticks: dict[tuple[str, int], list[int]] = {}
@@ -374,7 +377,7 @@ class LinkTracker:
         track.add((head.session, head.source), head.seq)
         if self.clock == "wall":
             track.delays_ns.append(log_time_ns - head.stamp_ns)
-        else:
+        elif self.receive_times:
             span = self._ticks.get((track.kind, head.stamp_ns))
             if span is None:
                 self._ticks[(track.kind, head.stamp_ns)] = [log_time_ns, log_time_ns]
@@ -393,6 +396,8 @@ class LinkTracker:
     def _latency_kind(self) -> str:
         if self.clock == "wall":
             return "log_time - stamp above the smallest such offset of the log"
+        if not self.receive_times:
+            return "none: under the sim clock the log's time is run time (no receive times)"
         return "receive-time spread of one tick per key kind (sim clock: no one-way latency)"
 
     def _link(self, key: str, t: _KeyTrack, offset: int | None) -> KeyStats:
@@ -452,7 +457,7 @@ def analyze_log(reader: LogReader) -> LogAnalysis:
 
     ctx = run_context(reader)
     analyzer = RunAnalyzer(ctx.scenario, ctx.keys)
-    tracker = LinkTracker(ctx.keys, ctx.clock)
+    tracker = LinkTracker(ctx.keys, ctx.clock, receive_times=ctx.anchor_ns is None)
     for m in reader.messages():
         analyzer.feed(m.key, m.data)
         tracker.add(m.key, m.data, m.log_time_ns)

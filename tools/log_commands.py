@@ -83,7 +83,7 @@ def info_overview(info: LogInfo) -> Table:
     grid.add_row("run", escape(_run_line(info)))
     grid.add_row("start", _utc(info.start_ns))
     grid.add_row("end", _utc(info.end_ns))
-    grid.add_row("duration", f"{info.duration_s:.2f} s of log time ({run.get('clock', '?')} clock)")
+    grid.add_row("duration", f"{info.duration_s:.2f} s {_axis(run)}")
     grid.add_row("messages", f"{info.message_count} on {len(info.channels)} channels")
     c = info.chunks
     grid.add_row(
@@ -94,6 +94,17 @@ def info_overview(info: LogInfo) -> Table:
     grid.add_row("faults", escape(_faults_line(info)))
     grid.add_row("writer", escape(_caption(info)))
     return grid
+
+
+def _axis(run: dict[str, str]) -> str:
+    """What the log's time axis is: run time (sim clock, anchored; its rates are per run
+    second) or the recorder's receive time (the wall clock, where the two keep pace; older
+    sim-clock logs, where they do not)."""
+    if "time_anchor_ns" in run:
+        return "of run time (sim clock; rates per run second)"
+    if run.get("clock") == "wall":
+        return "of receive time (wall clock)"
+    return f"of receive time ({run.get('clock', '?')} clock, a log of format 1)"
 
 
 def _run_line(info: LogInfo) -> str:

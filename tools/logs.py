@@ -37,7 +37,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.summary import Summary
 from zstandard import ZstdError
 
-from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE
+from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE, READABLE_FORMATS
 
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
@@ -274,11 +274,11 @@ def _open(f: IO[bytes], p: Path, size: int, profile: str) -> LogReader:
         raise LogError(f"{p}: a log of profile {header.profile!r}, not a {profile} log")
     fmt = _format_record(f, p, body + length, size)
     version = fmt.metadata.get("format_version", "")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_FORMATS:
         software = fmt.metadata.get("software_version", "?")
         raise LogError(
             f"{p}: a log of format version {version!r} (tube-swarm {software}); "
-            f"this reader reads format {FORMAT_VERSION}"
+            f"this reader reads formats {', '.join(READABLE_FORMATS)}"
         )
     data_start = f.tell()
     complete = _summary_is_valid(f, size, data_start)
@@ -336,8 +336,19 @@ class LogReader:
         self.format_version = format_record.metadata.get("format_version", "")
         self.software_version = format_record.metadata.get("software_version", "")
         self.truncated = truncated
+        # format 2: topics are relative to this prefix (`/agent/3/state`); keys are whole again
+        self.key_prefix = format_record.metadata.get("key_prefix", "")
+        self._keys: dict[str, str] = {}
         self._info: LogInfo | None = None
         self._scan_result: _Scan | None = None
+
+    def key(self, topic: str) -> str:
+        """The bus key of a recorded topic (the topic itself in a format-1 log)."""
+        key = self._keys.get(topic)
+        if key is None:
+            prefixed = self.key_prefix and topic.startswith("/")
+            key = self._keys[topic] = self.key_prefix + topic if prefixed else topic
+        return key
 
     @property
     def note(self) -> str:
@@ -370,18 +381,20 @@ class LogReader:
                     raise LogError(f"{self.path}: no summary")
                 wanted = None
                 if match is not None:
-                    wanted = {cid for cid, c in summary.channels.items() if match(c.topic)}
+                    wanted = {
+                        cid for cid, c in summary.channels.items() if match(self.key(c.topic))
+                    }
                     if not wanted:
                         return
                 refs = _summary_chunks(summary, wanted)
                 if _in_time_order(refs):  # the usual case: chunk by chunk, fast, lazy
                     chunks = self._read_chunks(f, refs)
                     batches = self._decoded_chunks(chunks, summary.schemas, summary.channels)
-                    yield from _emit(batches, match)
+                    yield from _emit(batches, match, self.key)
                     return
                 topics = None if wanted is None else {summary.channels[c].topic for c in wanted}
                 for schema, channel, msg in reader.iter_messages(topics, log_time_order=True):
-                    yield _log_message(channel, schema, msg)
+                    yield _log_message(self.key(channel.topic), schema, msg)
             except _PARSE_ERRORS as exc:
                 raise LogError(f"{self.path}: damaged log ({exc or type(exc).__name__})") from exc
 
@@ -400,7 +413,11 @@ class LogReader:
         stats = summary.statistics
         names = {sid: s.name for sid, s in summary.schemas.items()}
         counts = [
-            (c.topic, names.get(c.schema_id, ""), stats.channel_message_counts.get(cid, 0))
+            (
+                self.key(c.topic),
+                names.get(c.schema_id, ""),
+                stats.channel_message_counts.get(cid, 0),
+            )
             for cid, c in summary.channels.items()
         ]
         figures = _chunk_figures(
@@ -471,7 +488,7 @@ class LogReader:
         batches = self._decoded_chunks(self._scanned_chunks(), {}, {})
         if not _in_time_order(spans):  # rare: order needs every message at once
             batches = iter([[m for batch in batches for m in batch]])
-        yield from _emit(batches, match)
+        yield from _emit(batches, match, self.key)
 
     def _scanned_info(self) -> LogInfo:
         counts: dict[int, list] = {}
@@ -479,7 +496,7 @@ class LogReader:
         for batch in self._decoded_chunks(self._scanned_chunks(), {}, {}):
             for schema, channel, msg in batch:
                 row = counts.setdefault(
-                    channel.id, [channel.topic, schema.name if schema else "", 0]
+                    channel.id, [self.key(channel.topic), schema.name if schema else "", 0]
                 )
                 row[2] += 1
                 t = msg.log_time
@@ -550,18 +567,21 @@ def _in_time_order(refs: Sequence[_ChunkRef]) -> bool:
 
 
 def _emit(
-    batches: Iterator[list[_Decoded]], match: Callable[[str], bool] | None
+    batches: Iterator[list[_Decoded]],
+    match: Callable[[str], bool] | None,
+    key_of: Callable[[str], str],
 ) -> Iterator[LogMessage]:
     for batch in batches:
         batch.sort(key=lambda t: t[2].log_time)  # stable: ties stay in file order
         for schema, channel, msg in batch:
-            if match is None or match(channel.topic):
-                yield _log_message(channel, schema, msg)
+            key = key_of(channel.topic)
+            if match is None or match(key):
+                yield _log_message(key, schema, msg)
 
 
-def _log_message(channel: Channel, schema: Schema | None, msg: Message) -> LogMessage:
+def _log_message(key: str, schema: Schema | None, msg: Message) -> LogMessage:
     return LogMessage(
-        key=channel.topic,
+        key=key,
         schema_name=schema.name if schema is not None else "",
         data=msg.data,
         log_time_ns=msg.log_time,

@@ -42,6 +42,9 @@ class RunContext:
     scenario: Scenario
     keys: Keys
     clock: str  # "sim" or "wall"
+    # A sim-clock log's time axis: log_time = anchor + run time. None: log_time is receive time
+    # (the wall clock, and logs of format 1).
+    anchor_ns: int | None = None
 
 
 def run_context(reader: LogReader) -> RunContext:
@@ -62,7 +65,11 @@ def run_context(reader: LogReader) -> RunContext:
         raise LogError(f"{label}: not valid TOML: {exc}") from exc
     except (ScenarioError, ValueError) as exc:
         raise LogError(f"{reader.path}: unusable run metadata: {exc}") from exc
-    return RunContext(scenario, keys, meta.get("run", {}).get("clock", "sim"))
+    run = meta.get("run", {})
+    anchor = run.get("time_anchor_ns")
+    if anchor is not None and not anchor.isdigit():
+        raise LogError(f"{reader.path}: unusable run metadata: time_anchor_ns {anchor!r}")
+    return RunContext(scenario, keys, run.get("clock", "sim"), int(anchor) if anchor else None)
 
 
 def decoded(reader: LogReader, keys: Keys) -> Iterator[tuple[LogMessage, str, Message]]:
@@ -145,10 +152,15 @@ def frames(
 def scenes(
     reader: LogReader, ctx: RunContext | None = None, period_ns: int = SCENE_PERIOD_NS
 ) -> Iterator[tuple[int, int, bytes]]:
-    """(run time, log time, SceneUpdate JSON bytes): what the recorder writes on the scene key."""
+    """(publish time, log time, SceneUpdate JSON bytes): what the recorder writes on the scene
+    key (on an anchored log both times are the anchored run time, as the scene's timestamps)."""
     ctx = ctx or run_context(reader)
+    anchor = ctx.anchor_ns
     for builder, t_ns, log_ns in _walk(reader, ctx, period_ns):
-        yield t_ns, log_ns, builder.encode(t_ns)
+        if anchor is not None:
+            yield anchor + t_ns, anchor + t_ns, builder.encode(t_ns, anchor + t_ns)
+        else:
+            yield t_ns, log_ns, builder.encode(t_ns, log_ns)
 
 
 def recorded_scenes(reader: LogReader, keys: Keys) -> Iterator[LogMessage]:

@@ -57,6 +57,7 @@ HELP_TARGET_S = 0.3
 H_NS = 200_000_000  # planning step
 K = 15
 TUBE_LENGTH, TUBE_RADIUS = 20.0, 1.0
+ANCHOR_NS = 1_800_000_000_000_000_000  # a sim-clock log's run time 0 on its axis (2027-01-15)
 
 
 @dataclass
@@ -151,11 +152,15 @@ def write_synthetic_log(
                 "command_line": "tools.bench analyze"},
         "faults": {"profile": "none"},
     }  # fmt: skip
+    anchor = ANCHOR_NS if clock == "sim" else None  # as the recorder: sim-clock logs run time
+    if anchor is not None:
+        metadata["run"]["time_anchor_ns"] = str(anchor)
     steps = round(duration_s * 1e9 / H_NS)
     log = SyntheticLog(Path(path), run_id, agents, steps)
     planner = scenario.planner
-    with LogWriter(Path(path), metadata) as writer:
-        rec = Recording(writer, keys, SceneBuilder(planner.r_safe, planner.theta_z))
+    with LogWriter(Path(path), metadata, key_prefix=keys.prefix) as writer:
+        scene = SceneBuilder(planner.r_safe, planner.theta_z)
+        rec = Recording(writer, keys, scene, anchor_ns=anchor)
         w = _Writer(rec, log, clock, random.Random(seed))
         for step in range(steps + 1):
             _step(w, keys, step, agents, drop_apt)
