@@ -37,12 +37,18 @@ def run_launch(
 
 def _payloads(path: Path) -> dict[str, list[bytes]]:
     """Every payload per key, in order; without the sender's session (random per process
-    start) and the diagnostics' wall-time fields."""
+    start), the diagnostics' wall-time fields and the scene's timestamps (on the log's axis:
+    run time anchored at each launch's own wall-clock start)."""
     out: dict[str, list[bytes]] = {}
     for m in open_log(path).messages():
         key = m.key.split("/", 2)[2]  # drop swarm/<run>/
         data = m.data
-        if not key.endswith("scene"):
+        if key == "scene":
+            d = json.loads(data)
+            for item in (*d["entities"], *d["deletions"]):
+                item.pop("timestamp")
+            data = json.dumps(d, sort_keys=True).encode()
+        else:
             d = json.loads(data)
             d.pop("session", None)
             if key.endswith("/diag"):
