@@ -18,8 +18,10 @@ one-line reason (the CLI maps it to exit code 2); nothing here lets a parse erro
 from __future__ import annotations
 
 import fnmatch
+import heapq
 import io
 import itertools
+import math
 import os
 import struct
 import zlib
@@ -387,14 +389,9 @@ class LogReader:
                     if not wanted:
                         return
                 refs = _summary_chunks(summary, wanted)
-                if _in_time_order(refs):  # the usual case: chunk by chunk, fast, lazy
-                    chunks = self._read_chunks(f, refs)
-                    batches = self._decoded_chunks(chunks, summary.schemas, summary.channels)
-                    yield from _emit(batches, match, self.key)
-                    return
-                topics = None if wanted is None else {summary.channels[c].topic for c in wanted}
-                for schema, channel, msg in reader.iter_messages(topics, log_time_order=True):
-                    yield _log_message(self.key(channel.topic), schema, msg)
+                chunks = self._read_chunks(f, refs)
+                batches = self._decoded_chunks(chunks, summary.schemas, summary.channels)
+                yield from _emit(_ordered(batches, refs), match, self.key)
             except _PARSE_ERRORS as exc:
                 raise LogError(f"{self.path}: damaged log ({exc or type(exc).__name__})") from exc
 
@@ -486,9 +483,7 @@ class LogReader:
             for c in self._scanned().chunks
         ]
         batches = self._decoded_chunks(self._scanned_chunks(), {}, {})
-        if not _in_time_order(spans):  # rare: order needs every message at once
-            batches = iter([[m for batch in batches for m in batch]])
-        yield from _emit(batches, match, self.key)
+        yield from _emit(_ordered(batches, spans), match, self.key)
 
     def _scanned_info(self) -> LogInfo:
         counts: dict[int, list] = {}
@@ -566,17 +561,42 @@ def _in_time_order(refs: Sequence[_ChunkRef]) -> bool:
     return all(b.start_ns >= a.end_ns for a, b in itertools.pairwise(refs))
 
 
+def _ordered(batches: Iterator[list[_Decoded]], refs: Sequence[_ChunkRef]) -> Iterator[_Decoded]:
+    """The chunks' messages (in file order, `refs` their spans) in log-time order, ties in file
+    order, holding no more than the chunks that overlap in time.
+
+    Chunks that follow each other in time are sorted one by one. Where they overlap (a sim-clock
+    log's time is the messages' stamps, and a chunk may close in the middle of a tick), a
+    message is let out once no later chunk can start before it."""
+    if _in_time_order(refs):  # the usual case: chunk by chunk, fast, lazy
+        for batch in batches:
+            batch.sort(key=lambda t: t[2].log_time)  # stable: ties stay in file order
+            yield from batch
+        return
+    later = [math.inf] * (len(refs) + 1)  # the earliest start of the chunks after each one
+    for i in range(len(refs) - 1, -1, -1):
+        later[i] = min(later[i + 1], refs[i].start_ns)
+    pending: list[tuple[int, int, _Decoded]] = []
+    n = 0
+    for i, batch in enumerate(batches):
+        for d in batch:
+            heapq.heappush(pending, (d[2].log_time, n, d))
+            n += 1
+        while pending and pending[0][0] < later[i + 1]:
+            yield heapq.heappop(pending)[2]
+    while pending:
+        yield heapq.heappop(pending)[2]
+
+
 def _emit(
-    batches: Iterator[list[_Decoded]],
+    decoded: Iterator[_Decoded],
     match: Callable[[str], bool] | None,
     key_of: Callable[[str], str],
 ) -> Iterator[LogMessage]:
-    for batch in batches:
-        batch.sort(key=lambda t: t[2].log_time)  # stable: ties stay in file order
-        for schema, channel, msg in batch:
-            key = key_of(channel.topic)
-            if match is None or match(key):
-                yield _log_message(key, schema, msg)
+    for schema, channel, msg in decoded:
+        key = key_of(channel.topic)
+        if match is None or match(key):
+            yield _log_message(key, schema, msg)
 
 
 def _log_message(key: str, schema: Schema | None, msg: Message) -> LogMessage:
