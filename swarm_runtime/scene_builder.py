@@ -3,7 +3,8 @@
 Pure (no Zenoh, no tube_service): `SceneBuilder` keeps the newest message of every kind it is fed
 and `scene(t_ns)` turns them into one SceneUpdate dict in Foxglove's JSON encoding, so that a log
 opened in Foxglove's 3D panel shows the flight. The recorder calls it every `SCENE_PERIOD_NS` of
-run time and writes the result on `swarm/<run>/scene` with schema name `SCENE_SCHEMA_NAME`.
+run time and writes the result on `swarm/<run>/scene` (topic `/scene`) with schema name
+`SCENE_SCHEMA_NAME`.
 
 What is drawn (frame "world", z up):
 
@@ -11,10 +12,12 @@ What is drawn (frame "world", z up):
   where agent centres may be) of the current, possibly deformed, tube as line strips, the
   effective region as a translucent floor of triangles at z_min, and the nominal (first seen,
   undeformed) wall in grey;
-- each agent's local hull as a line loop of its vertices at the middle of its altitude band;
-- each agent as its safety ellipsoid: a sphere of diameter r'_min horizontally and
-  theta_z * r'_min vertically (two agents touch exactly when their ellipsoidal distance is r'_min);
-- each agent's APT as a line strip;
+- each agent's local hull as a line loop of its vertices at the middle of its altitude band, an
+  entity of its own (`hull/<i>`, to toggle apart from the agents);
+- each agent (entity `agent/<i>`) as its safety ellipsoid: a sphere of diameter r'_min
+  horizontally and theta_z * r'_min vertically (two agents touch exactly when their ellipsoidal
+  distance is r'_min), in its own colour (`agent_color`: 36 distinct, none near the obstacles'
+  red), with its id as a label above it and its APT as a line strip;
 - obstacles as cylinders (circle, ellipse) or cubes (box) of their footprint and height,
   extrapolated at their reported velocity to the scene time.
 
@@ -24,7 +27,9 @@ agent or obstacle that stops reporting disappears) and seeking in Foxglove shows
 
 from __future__ import annotations
 
+import colorsys
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import msgspec
@@ -51,21 +56,20 @@ EFFECTIVE: Color = (0.15, 0.35, 0.85, 0.55)
 NOMINAL: Color = (0.55, 0.55, 0.55, 0.6)
 HULL: Color = (0.1, 0.65, 0.3, 0.9)
 OBSTACLE: Color = (0.85, 0.2, 0.15, 0.75)
-_PALETTE: tuple[Color, ...] = (
-    (0.12, 0.47, 0.71, 0.8),
-    (1.0, 0.5, 0.05, 0.8),
-    (0.17, 0.63, 0.17, 0.8),
-    (0.84, 0.15, 0.16, 0.8),
-    (0.58, 0.4, 0.74, 0.8),
-    (0.55, 0.34, 0.29, 0.8),
-    (0.89, 0.47, 0.76, 0.8),
-    (0.5, 0.5, 0.5, 0.8),
-    (0.74, 0.74, 0.13, 0.8),
-    (0.09, 0.75, 0.81, 0.8),
+AGENT_ALPHA = 0.85
+# 36 agent colours: 12 hues kept off the obstacles' red (hue 0.10-0.90 of the circle), at three
+# lightnesses; consecutive ids are 5 hues apart, so neighbours in a formation differ at a glance.
+_HUES = tuple(0.10 + k * 0.80 / 11 for k in range(12))
+_LEVELS = ((0.45, 0.85), (0.30, 0.90), (0.68, 0.80))  # (lightness, saturation)
+_PALETTE: tuple[Color, ...] = tuple(
+    (*colorsys.hls_to_rgb(_HUES[i * 5 % 12], *_LEVELS[i // 12]), AGENT_ALPHA) for i in range(36)
 )
+LABEL: Color = (1.0, 1.0, 1.0, 1.0)
 
 
 def agent_color(i: int) -> Color:
+    """Agent i's colour in the scene and the figures: distinct for 36 agents, none near the
+    obstacles' red."""
     return _PALETTE[i % len(_PALETTE)]
 
 
@@ -114,6 +118,18 @@ def _points(xy: np.ndarray, z: float | np.ndarray) -> list[Json]:
 
 
 LINE_STRIP, LINE_LOOP = 0, 1
+
+
+def _label(text: str, p: Sequence[float], height: float) -> Json:
+    """An id label just above an agent, facing the camera at a fixed size on screen."""
+    return {
+        "pose": _pose(p[0], p[1], p[2] + 0.5 * height + 0.05),
+        "billboard": True,
+        "font_size": 14.0,
+        "scale_invariant": True,
+        "color": _color(LABEL),
+        "text": text,
+    }
 
 
 def _line(kind: int, points: list[Json], color: Color, thickness: float = 0.02) -> Json:
@@ -244,16 +260,17 @@ class SceneBuilder:
                     "size": {"x": d, "y": d, "z": self.theta_z * d},
                     "color": _color(agent_color(i)),
                 })  # fmt: skip
+                prims["texts"] = [_label(str(i), pos.p, self.theta_z * d)]
             apt = self.apts.get(i)
             if apt is not None and apt.points:
                 pts = [{"x": p[0], "y": p[1], "z": p[2]} for p in apt.points]
                 prims["lines"].append(_line(LINE_STRIP, pts, agent_color(i), 0.015))
+            out.append(_entity(t_ns, f"agent/{i}", **prims))
             hull = self.hulls.get(i)
-            if hull is not None and hull.vertices:
+            if hull is not None and hull.vertices:  # its own entity: toggled apart from agents
                 z = 0.5 * (hull.z_min + hull.z_max)
                 loop = _points(np.asarray(hull.vertices, dtype=float), z)
-                prims["lines"].append(_line(LINE_LOOP, loop, HULL, 0.02))
-            out.append(_entity(t_ns, f"agent/{i}", **prims))
+                out.append(_entity(t_ns, f"hull/{i}", lines=[_line(LINE_LOOP, loop, HULL, 0.02)]))
         return out
 
     def _obstacle(self, t_ns: int, o: ObstacleMsg) -> Json:
@@ -316,8 +333,8 @@ def _array(items: Json) -> Json:
 
 
 def scene_schema() -> Json:
-    """JSON Schema of foxglove.SceneUpdate for the primitives this module writes (arrows, texts
-    and models are declared as arrays and always written empty)."""
+    """JSON Schema of foxglove.SceneUpdate for the primitives this module writes (arrows and
+    models are declared as arrays and always written empty)."""
     num, integer = {"type": "number"}, {"type": "integer"}
     vec3 = _obj({"x": num, "y": num, "z": num}, "foxglove.Vector3")
     point3 = _obj({"x": num, "y": num, "z": num}, "foxglove.Point3")
@@ -339,12 +356,17 @@ def scene_schema() -> Json:
         "foxglove.TriangleListPrimitive",
     )  # fmt: skip
     cylinder = _obj({**shaped, "bottom_scale": num, "top_scale": num}, "foxglove.CylinderPrimitive")
+    text = _obj(
+        {"pose": pose, "billboard": {"type": "boolean"}, "font_size": num,
+         "scale_invariant": {"type": "boolean"}, "color": color, "text": {"type": "string"}},
+        "foxglove.TextPrimitive",
+    )  # fmt: skip
     entity = _obj(
         {
             "timestamp": time_, "frame_id": {"type": "string"}, "id": {"type": "string"},
             "lifetime": duration, "frame_locked": {"type": "boolean"},
             "metadata": _array(_obj({"key": {"type": "string"}, "value": {"type": "string"}})),
-            "arrows": _array({"type": "object"}), "texts": _array({"type": "object"}),
+            "arrows": _array({"type": "object"}), "texts": _array(text),
             "models": _array({"type": "object"}),
             "cubes": _array(_obj(shaped, "foxglove.CubePrimitive")),
             "spheres": _array(_obj(shaped, "foxglove.SpherePrimitive")),

@@ -27,10 +27,12 @@ from swarm_runtime.messages import (
 from swarm_runtime.recorder import Recording
 from swarm_runtime.recording import LogWriter
 from swarm_runtime.scene_builder import (
+    OBSTACLE,
     SCENE_PERIOD_NS,
     SCENE_SCHEMA_NAME,
     SceneBuilder,
     SceneClock,
+    agent_color,
     boundaries,
     scene_schema,
 )
@@ -108,7 +110,8 @@ def _full_builder() -> SceneBuilder:
 def test_scene_holds_every_kind_of_entity_with_the_right_geometry() -> None:
     scene = _full_builder().scene(1_500_000_000)
     ents = _entities(scene)
-    assert set(ents) == {"tube", "tube/nominal", "agent/0", "agent/1", "obstacle/3", "obstacle/4"}
+    assert set(ents) == {"tube", "tube/nominal", "agent/0", "agent/1", "hull/0", "obstacle/3",
+                         "obstacle/4"}  # fmt: skip
     assert scene["deletions"] == [{"timestamp": {"sec": 1, "nsec": 500_000_000}, "type": 1,
                                    "id": ""}]  # fmt: skip
     for e in ents.values():
@@ -119,8 +122,12 @@ def test_scene_holds_every_kind_of_entity_with_the_right_geometry() -> None:
     assert sphere["size"] == {"x": R_SAFE, "y": R_SAFE, "z": THETA_Z * R_SAFE}
     assert sphere["pose"]["position"] == {"x": 0.5, "y": 0.2, "z": 1.0}
     assert ents["agent/1"]["spheres"][0]["pose"]["position"]["x"] == 1.5
-    apt, hull = ents["agent/0"]["lines"]
+    (apt,) = ents["agent/0"]["lines"]
     assert apt["type"] == 0 and [p["x"] for p in apt["points"]] == [0.6, 0.7]
+    (label,) = ents["agent/0"]["texts"]  # its id, above the ellipsoid, facing the camera
+    assert label["text"] == "0" and label["billboard"] and label["scale_invariant"]
+    assert label["pose"]["position"]["z"] > 1.0 + THETA_Z * R_SAFE / 2
+    (hull,) = ents["hull/0"]["lines"]  # the hull: an entity of its own, to toggle
     assert hull["type"] == 1  # a loop: closed polygon of the hull's vertices
     assert [(p["x"], p["y"], p["z"]) for p in hull["points"]] == [
         (2.0, -0.8, 1.0), (2.0, 0.8, 1.0), (0.0, 0.8, 1.0), (0.0, -0.8, 1.0)]  # fmt: skip
@@ -265,3 +272,10 @@ def test_a_drawing_error_costs_the_scene_not_the_recording(tmp_path: Path) -> No
     assert rec.scene_errors >= 1
     reader = open_log(tmp_path / "x.mcap")
     assert [msgspec.json.decode(m.data)["seq"] for m in reader.messages()] == [1, 1, 1, 1]
+
+
+def test_agent_colours_are_distinct_for_36_agents_and_apart_from_the_obstacles() -> None:
+    colours = [agent_color(i)[:3] for i in range(36)]
+    pairs = [math.dist(a, b) for i, a in enumerate(colours) for b in colours[i + 1 :]]
+    assert min(pairs) > 0.15  # RGB distance: agents 0/10, 1/11 no longer share one
+    assert min(math.dist(c, OBSTACLE[:3]) for c in colours) > 0.3
