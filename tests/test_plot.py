@@ -85,3 +85,15 @@ def test_a_log_without_agent_states_has_nothing_to_plot(tmp_path: Path) -> None:
     with pytest.raises(PlotError, match="no agent states"):
         plot_log(open_log(path), tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_a_truncated_log_is_plotted_up_to_its_end(log: Path, tmp_path: Path) -> None:
+    """Every figure of a cut log is written (each marked as truncated), up to where it ends."""
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    reader = open_log(cut)
+    assert reader.truncated
+    files = plot_log(reader, tmp_path / "figs", animation=False)
+    assert {f.name for f in files} == {"snapshots.png", "min_distance.png", "clearance.png",
+                                       "solve_hist.png"}  # fmt: skip

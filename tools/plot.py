@@ -29,6 +29,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.animation import PillowWriter
 from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Ellipse, Polygon
 
@@ -169,6 +170,7 @@ def _legend() -> list[Line2D]:
         Line2D([], [], color="tab:blue", lw=1.2, label="tube wall"),
         Line2D([], [], color="tab:blue", lw=0.8, ls="--", label="effective boundary"),
         Line2D([], [], color="0.6", lw=0.8, ls=":", label="nominal wall"),
+        Line2D([], [], color="0.3", marker="o", ls="", label="agent (r'_min / 2)"),
         Line2D([], [], color="0.3", lw=0.8, label="local hull / APT"),
         Line2D([], [], color="tab:red", lw=4, alpha=0.45, label="obstacle"),
     ]
@@ -195,7 +197,19 @@ def _snapshot_frames(all_frames: list[Frame], n: int = SNAPSHOTS) -> list[Frame]
     return [all_frames[i] for i in idx]
 
 
-def plot_snapshots(all_frames: list[Frame], r_safe: float, path: Path, title: str) -> Path:
+def _finish(fig: Figure, path: Path, note: str) -> Path:
+    """Lay out, mark a truncated log's figure as such (`note`), write and close."""
+    if note:
+        fig.text(0.01, 0.005, note, color="tab:red", fontsize=7, ha="left", va="bottom")
+    fig.tight_layout(rect=(0, 0.03 if note else 0, 1, 1))
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_snapshots(
+    all_frames: list[Frame], r_safe: float, path: Path, title: str, note: str = ""
+) -> Path:
     chosen = _snapshot_frames(all_frames)
     xlim, ylim = _limits(all_frames)
     wide = (xlim[1] - xlim[0]) >= (ylim[1] - ylim[0])
@@ -207,15 +221,12 @@ def plot_snapshots(all_frames: list[Frame], r_safe: float, path: Path, title: st
         ax.set_ylim(*ylim)
         ax.set_ylabel("y (m)")
     np.atleast_1d(axes)[-1].set_xlabel("x (m)")
-    np.atleast_1d(axes)[0].legend(handles=_legend(), loc="upper right", fontsize=6, ncol=5)
+    np.atleast_1d(axes)[0].legend(handles=_legend(), loc="upper right", fontsize=6, ncol=6)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _finish(fig, path, note)
 
 
-def plot_separation(series: Series, ctx: RunContext, path: Path) -> Path:
+def plot_separation(series: Series, ctx: RunContext, path: Path, note: str = "") -> Path:
     cfg = ctx.scenario.planner
     t, d = separation(series, cfg.theta_z)
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -224,31 +235,27 @@ def plot_separation(series: Series, ctx: RunContext, path: Path) -> Path:
     ax.axhline(cfg.r_min, color="tab:red", ls=":", label="r_min")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("min inter-agent distance (m)")
+    ax.set_title("smallest true distance between agents (ellipsoidal metric)", fontsize=9)
     ax.set_ylim(bottom=0)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _finish(fig, path, note)
 
 
-def plot_clearance(series: Series, path: Path) -> Path:
+def plot_clearance(series: Series, path: Path, note: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for i, (t, c) in clearances(series).items():
         ax.plot(t, c, color=agent_color(i)[:3], lw=0.9, label=f"agent {i}")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("clearance to effective tube (m)")
+    ax.set_title("clearance of each agent's true centre (sideways and altitude band)", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    ax.legend(loc="upper right", fontsize=6, ncol=max(2, len(ax.lines) // 8))
+    return _finish(fig, path, note)
 
 
-def plot_solve_hist(series: Series, path: Path) -> Path:
+def plot_solve_hist(series: Series, path: Path, note: str = "") -> Path:
     total = np.array([d.total_ms for d in series.diags])
     qp = np.array([d.solve_ms for d in series.diags])
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -259,15 +266,13 @@ def plot_solve_hist(series: Series, path: Path) -> Path:
         ax.legend(fontsize=8)
     ax.set_xlabel("solve time (ms)")
     ax.set_ylabel("planning steps")
+    ax.set_title("planner step times, all agents", fontsize=9)
     ax.set_yscale("log")
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _finish(fig, path, note)
 
 
 def plot_animation(
-    all_frames: list[Frame], r_safe: float, path: Path, frame_every_s: float
+    all_frames: list[Frame], r_safe: float, path: Path, frame_every_s: float, note: str = ""
 ) -> Path:
     step = max(1, int(np.ceil(len(all_frames) / MAX_GIF_FRAMES)))
     chosen = all_frames[::step]
@@ -279,6 +284,10 @@ def plot_animation(
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(handles=_legend(), loc="upper right", fontsize=6, ncol=3)  # kept across frames
+    if note:
+        fig.text(0.01, 0.01, note, color="tab:red", fontsize=7, ha="left", va="bottom")
     fps = max(1, round(1.0 / (frame_every_s * step)))
     writer = PillowWriter(fps=fps)
     with writer.saving(fig, str(path), dpi=80):
@@ -309,12 +318,17 @@ def plot_log(
     out.mkdir(parents=True, exist_ok=True)
     r_safe = ctx.scenario.planner.r_safe
     title = f"{ctx.scenario.name}  run {ctx.keys.run_id}"
+    end = all_frames[-1].t_ns * 1e-9
+    note = (
+        f"truncated log: it ends at t = {end:.1f} s, before the run did" if reader.truncated else ""
+    )
     files = [
-        plot_snapshots(all_frames, r_safe, out / "snapshots.png", title),
-        plot_separation(series, ctx, out / "min_distance.png"),
-        plot_clearance(series, out / "clearance.png"),
-        plot_solve_hist(series, out / "solve_hist.png"),
+        plot_snapshots(all_frames, r_safe, out / "snapshots.png", title, note),
+        plot_separation(series, ctx, out / "min_distance.png", note),
+        plot_clearance(series, out / "clearance.png", note),
+        plot_solve_hist(series, out / "solve_hist.png", note),
     ]
     if animation:
-        files.append(plot_animation(all_frames, r_safe, out / "flight.gif", frame_every_s))
+        gif = out / "flight.gif"
+        files.append(plot_animation(all_frames, r_safe, gif, frame_every_s, note))
     return files
