@@ -310,3 +310,19 @@ def test_the_log_tools_import_neither_the_planner_nor_scipy() -> None:
         [sys.executable, "-c", help_only], capture_output=True, text=True, timeout=60
     )
     assert r.stdout.split() == ["False", "False"], r.stderr
+
+
+def test_the_shipped_foxglove_layout_names_topics_every_run_has(tmp_path: Path) -> None:
+    """docs/foxglove/tube-swarm-layout.json opens any run: it names topics, not run ids."""
+    import re
+
+    layout = Path(__file__).parent.parent / "docs" / "foxglove" / "tube-swarm-layout.json"
+    text = layout.read_text()
+    config = json.loads(text)
+    named = {t for t in config["configById"]["3D!scene"]["topics"]}
+    named |= {m.group(1) for m in re.finditer(r'"(/[a-z_]+(?:/[0-9a-z_]+)*)(?:\.|")', text)}
+    log = write_synthetic_log(tmp_path / "any.mcap", agents=4, duration_s=0.4, run_id="layout-t")
+    with log.path.open("rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/scene", "/agent/0/diag", "/agent/3/truth", "/event"} <= named
+    assert named <= topics, named - topics
