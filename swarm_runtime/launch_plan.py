@@ -48,6 +48,7 @@ class LaunchPlan:
     faults: str = ""
     external_agents: tuple[int, ...] = ()  # not spawned: they join by hand (`swarm agent`)
     extra_world_args: tuple[str, ...] = ()
+    recorder_args: tuple[str, ...] = ()  # e.g. the live view's --foxglove PORT
     run_dir: Path | None = None  # launch.json (endpoints, pids) and logs/ (children's stderr)
     # Wall clock: agent i's timer starts i x this late, so the agents' planning steps (and their
     # solves on few cores) spread over the period instead of all landing on one measurement.
@@ -141,7 +142,8 @@ class LaunchPlan:
         if self.record is None:
             return []
         argv = [*self.run_module(RECORDER), *common, "--out", str(self.record),
-                "--command-line", self.command_line, "--faults", self.faults]  # fmt: skip
+                "--command-line", self.command_line, "--faults", self.faults,
+                *self.recorder_args]  # fmt: skip
         return [ProcessSpec(RECORDER.name, argv)]
 
     def _agents(self, common: list[str], urls: dict[int, str]) -> list[ProcessSpec]:

@@ -22,6 +22,7 @@ from pathlib import Path
 import swarm_runtime
 from swarm_runtime.bus import Shutdown
 from swarm_runtime.keys import Keys
+from swarm_runtime.live import LiveView, LiveViewError
 from swarm_runtime.messages import DecodeError, Message, decode, json_schema
 from swarm_runtime.node import (
     EXIT_FAULT,
@@ -92,6 +93,7 @@ class Recording:
         scene: SceneBuilder | None = None,
         guard: Guard | None = None,
         anchor_ns: int | None = None,
+        live: LiveView | None = None,
     ) -> None:
         self.writer = writer
         self.keys = keys
@@ -107,6 +109,7 @@ class Recording:
         self._last_received = 0
         self.scene_errors = 0
         self.anchor_ns = anchor_ns  # sim clock: log time = anchor + stamp; None: receive time
+        self.live = live  # `swarm launch --foxglove`: what is written is also served live
 
     def _times(self, stamp_ns: int, received_ns: int) -> tuple[int, int]:
         """(log_time, publish_time) of a message stamped `stamp_ns`, received `received_ns`."""
@@ -147,14 +150,19 @@ class Recording:
         tag = f"{key} {reason}"
         self.reasons[tag] = self.reasons.get(tag, 0) + 1
 
-    def _write(self, *args: object) -> None:
-        """writer.write, with a full file system named (DiskFull) instead of a bare OSError."""
+    def _write(
+        self, key: str, name: str, schema: dict, data: bytes, log_ns: int, publish_ns: int
+    ) -> None:
+        """writer.write, with a full file system named (DiskFull) instead of a bare OSError;
+        then the live view's copy."""
         try:
-            self.writer.write(*args)  # type: ignore[arg-type]
+            self.writer.write(key, name, schema, data, log_ns, publish_ns)
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
                 raise DiskFull(str(exc)) from exc
             raise
+        if self.live is not None:
+            self.live.log(key, name, schema, data, log_ns)
 
     def _scene_step(self, key: str, msg: Message, received_ns: int) -> None:
         assert self.scene is not None
@@ -202,7 +210,8 @@ def body(node: Node, args: NodeArgs) -> int:
     planner = args.scenario.planner
     guard = Guard.for_scenario(args.scenario, args.clock, node.keys)
     scene = SceneBuilder(planner.r_safe, planner.theta_z)
-    recording = Recording(writer, node.keys, scene, guard, anchor_ns=anchor)
+    live = _live_view(args.extra.foxglove, node.keys.prefix)
+    recording = Recording(writer, node.keys, scene, guard, anchor_ns=anchor, live=live)
     (everything,) = RECORDER.inputs  # raw: written as sent, decoded by the key's declared type
     sub = node.bus.subscribe(everything.key(node.keys), capacity=1 << 16, fifo=True)
     declare_alive(node)
@@ -210,7 +219,24 @@ def body(node: Node, args: NodeArgs) -> int:
         record(node, sub, recording)
     except DiskFull as exc:
         return disk_full(node, out, exc, guard.now_ns or 0)
+    finally:
+        if live is not None:
+            live.close()
     return EXIT_OK
+
+
+def _live_view(port: int | None, key_prefix: str) -> LiveView | None:
+    """The Foxglove WebSocket server of `--foxglove PORT`; a port it cannot take is said on
+    stderr and the run goes on recorded, unwatched."""
+    if port is None:
+        return None
+    try:
+        live = LiveView(port, key_prefix)
+    except LiveViewError as exc:
+        print(f"{NAME}: no live view: {exc}", file=sys.stderr)
+        return None
+    print(f"{NAME}: live view for Foxglove at {live.url}", file=sys.stderr, flush=True)
+    return live
 
 
 def record(node: Node, sub: object, recording: Recording) -> None:
@@ -281,6 +307,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="MCAP file to write")
     parser.add_argument("--command-line", default="", help="the launch command, for metadata")
     parser.add_argument("--faults", default="", help="fault profile (JSON), for metadata")
+    parser.add_argument(
+        "--foxglove", type=int, default=None, metavar="PORT", help="also serve it live (Foxglove)"
+    )
     args = parse_node_args(parser, argv)
     return run_node(NAME, args, body)
 

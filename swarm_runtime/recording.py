@@ -50,6 +50,20 @@ JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 _U32 = 0xFFFFFFFF
 
 
+def schema_bytes(schema: dict[str, Any]) -> bytes:
+    """A message's JSON schema as every channel embeds it (the log's and the live view's): its
+    dialect declared, keys sorted, compact."""
+    declared = {"$schema": JSON_SCHEMA_DIALECT, **schema}
+    return json.dumps(declared, sort_keys=True, separators=(",", ":")).encode()
+
+
+def relative_topic(key: str, prefix: str) -> str:
+    """The topic of a key: the key less the prefix (`/agent/3/state`), whole if elsewhere."""
+    if prefix and key.startswith(prefix + "/"):
+        return key[len(prefix) :]
+    return key
+
+
 class _UnbufferedSink:
     """A write-through file for mcap's Writer: every `write` goes straight to the OS.
 
@@ -205,12 +219,11 @@ class LogWriter:
     def _open_channel(self, key: str, schema_name: str, schema: dict[str, Any]) -> _Channel:
         """One channel per key; the schema is registered once per schema name."""
         known = self._schemas.get(schema_name)
-        declared = {"$schema": JSON_SCHEMA_DIALECT, **schema}
-        schema_bytes = json.dumps(declared, sort_keys=True, separators=(",", ":")).encode()
+        data = schema_bytes(schema)
         if known is None:
-            schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema_bytes)
-            self._schemas[schema_name] = (schema_id, schema_bytes)
-        elif known[1] != schema_bytes:
+            schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, data)
+            self._schemas[schema_name] = (schema_id, data)
+        elif known[1] != data:
             raise ValueError(f"schema {schema_name!r} registered before with another definition")
         else:
             schema_id = known[0]
@@ -220,11 +233,7 @@ class LogWriter:
         return chan
 
     def topic(self, key: str) -> str:
-        """The MCAP topic of a key: the key less the prefix (whole if it lies elsewhere)."""
-        prefix = self.key_prefix
-        if prefix and key.startswith(prefix + "/"):
-            return key[len(prefix) :]
-        return key
+        return relative_topic(key, self.key_prefix)
 
     def _chunk_written(self) -> None:
         self.messages_flushed = self.messages_written

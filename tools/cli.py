@@ -112,6 +112,14 @@ def with_fault_flags(
     return msgspec.structs.replace(s, faults=s.faults.overridden_by(flags))
 
 
+FoxgloveOption = Annotated[
+    int | None,
+    typer.Option(
+        metavar="PORT",
+        help="Serve the run live over the Foxglove WebSocket protocol on loopback at PORT "
+        "(Foxglove's usual one: 8765; 0: any free port); the same channels as the log.",
+    ),
+]
 SetOption = Annotated[
     list[str] | None,
     typer.Option(
@@ -282,6 +290,7 @@ def launch(
             "may publish anything). Default: mutual TLS with a per-run CA and per-process rights.",
         ),
     ] = False,
+    foxglove: FoxgloveOption = None,
 ) -> None:
     """Launch the swarm: every agent its own OS process over Zenoh, with world, tube, recorder."""
     from tools.launch import launch_run
@@ -313,6 +322,7 @@ def launch(
         mavlink_url=mavlink_url,
         rt_priority=rt_priority,
         insecure=insecure,
+        foxglove=foxglove,
     )
     raise typer.Exit(code)
 

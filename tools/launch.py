@@ -217,11 +217,13 @@ def launch_run(
     mavlink_url: str | None = None,
     rt_priority: int = 0,
     insecure: bool = False,
+    foxglove: int | None = None,
 ) -> int:
     problem = vehicles_problem(vehicles, clock, mavlink_url) or realtime_problem_for(
         rt_priority, clock
     )
     problem = problem or input_problem(s, listen, external_agents, timeout, out if record else None)
+    problem = problem or foxglove_problem(foxglove, record)
     if problem:
         errors.print(f"[red]error:[/] {escape(problem)}", highlight=False, soft_wrap=True)
         return EXIT_BAD_INPUT
@@ -256,6 +258,7 @@ def launch_run(
         vehicle_limits=(explicit.planner.v_max, explicit.planner.a_max),
         rt_priority=rt_priority,
         secure=not insecure,
+        recorder_args=("--foxglove", str(foxglove)) if foxglove is not None else (),
     )
     keys = Keys(run)
     analyzer = RunAnalyzer(explicit, keys, guard=Guard.for_scenario(explicit, clock, keys))
@@ -272,6 +275,17 @@ def launch_run(
     if outcome.reason == "interrupted":
         return 130
     return EXIT_OK if metrics.success else EXIT_MISSION
+
+
+def foxglove_problem(port: int | None, record: bool) -> str:
+    """Why `--foxglove PORT` cannot be served (one line), or "" when it can (or is off)."""
+    if port is None:
+        return ""
+    if not 0 <= port <= 65535:
+        return f"--foxglove {port}: a port is 0-65535 (0: any free one)"
+    if not record:
+        return "--foxglove needs the recorder, which serves the live view: drop --no-record"
+    return ""
 
 
 def fault_profile(s: Scenario) -> str:

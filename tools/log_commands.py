@@ -278,8 +278,17 @@ def replay(
     wait: Annotated[
         float, typer.Option(help="Wait up to S seconds for a subscriber before sending.")
     ] = 5.0,
+    foxglove: Annotated[
+        int | None,
+        typer.Option(
+            metavar="PORT",
+            help="Serve the log over the Foxglove WebSocket protocol on loopback at PORT "
+            "instead of Zenoh (Foxglove's usual one: 8765; 0: any free port).",
+        ),
+    ] = None,
 ) -> None:
-    """Republish a log onto Zenoh with its recorded timing (prints the endpoint it listens on)."""
+    """Republish a log onto Zenoh with its recorded timing (prints the endpoint it listens on),
+    or with --foxglove serve it to Foxglove live (prints the ws:// URL)."""
     from swarm_runtime.bus import exit_on_signals
     from tools.logs import LogError
     from tools.replay import ReplayOptions, bus_config, replay_on_bus
@@ -292,12 +301,27 @@ def replay(
         raise _bad(str(exc)) from None
     exit_on_signals()
     try:
-        stats = replay_on_bus(reader, options, config, wait_s=wait)
+        if foxglove is not None:
+            stats = _replay_on_foxglove(reader, options, foxglove, wait)
+        else:
+            stats = replay_on_bus(reader, options, config, wait_s=wait)
     except LogError as exc:
         raise _bad(str(exc)) from None
     except Exception as exc:  # zenoh.ZError: no endpoint answered, port taken, ...
         raise _bad(f"bus: {exc}") from None
     print(replay_summary(stats, rate), file=sys.stderr)
+
+
+def _replay_on_foxglove(reader: LogReader, options: Any, port: int, wait: float) -> Any:
+    from swarm_runtime.live import LiveViewError
+    from tools.replay import replay_on_foxglove
+
+    if not 0 <= port <= 65535:
+        raise _bad(f"--foxglove {port}: a port is 0-65535 (0: any free one)")
+    try:
+        return replay_on_foxglove(reader, options, port, wait_s=wait)
+    except LiveViewError as exc:
+        raise _bad(str(exc)) from None
 
 
 def replay_summary(stats: Any, rate: float) -> str:

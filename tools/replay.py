@@ -24,7 +24,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import TextIO
+from typing import Any, TextIO
 
 from swarm_runtime.bus import Bus, Publisher
 from swarm_runtime.bus_config import BusConfig
@@ -209,3 +209,55 @@ def replay_on_bus(
         # lingers a moment first, as a socket's SO_LINGER would.
         time.sleep(CLOSE_LINGER_S)
         return stats
+
+
+def log_schemas() -> dict[str, dict[str, Any]]:
+    """The JSON schema of every schema name a log holds, as the recorder embeds them."""
+    from swarm_runtime.messages import MESSAGE_TYPES, json_schema
+    from swarm_runtime.scene_builder import SCENE_SCHEMA_NAME, scene_schema
+
+    out = {name: json_schema(cls) for name, cls in MESSAGE_TYPES.items()}
+    out[SCENE_SCHEMA_NAME] = scene_schema()
+    return out
+
+
+def replay_on_foxglove(
+    reader: LogReader,
+    options: ReplayOptions,
+    port: int,
+    *,
+    wait_s: float = 5.0,
+    out: TextIO = sys.stdout,
+    err: TextIO = sys.stderr,
+) -> ReplayStats:
+    """Serve the log over the Foxglove WebSocket protocol (swarm_runtime.live) with its recorded
+    timing, on the log's channels: print the server's URL, advertise every channel, wait up to
+    `wait_s` for a client's subscription, then replay."""
+    from swarm_runtime.live import LiveView
+
+    info = reader.info()
+    schemas = log_schemas()
+    prefix = reader.key_prefix or _run_prefix(info.metadata.get("run", {}).get("run_id"))
+    with LiveView(port, prefix) as live:
+        names = {}
+        for c in info.channels:
+            key = rewrite_key(c.key, options.run)
+            names[key] = c.schema
+            live.advertise(key, c.schema, schemas.get(c.schema, {}))
+        print(live.url, file=out, flush=True)
+
+        def wait(_: str) -> None:
+            if wait_s > 0 and not live.wait_for_subscriber(wait_s):
+                print(f"replay: no Foxglove client after {wait_s:g} s; sending anyway", file=err)
+
+        def publish(key: str, data: bytes) -> None:
+            name = names.get(key, "")
+            live.log(key, name, schemas.get(name, {}), data, time.time_ns())
+
+        stats = replay(reader, publish, options, before_first=wait)
+        time.sleep(CLOSE_LINGER_S)  # let the server's threads send what is queued
+        return stats
+
+
+def _run_prefix(run_id: str | None) -> str:
+    return f"{ROOT}/{run_id}" if run_id else ""

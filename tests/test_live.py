@@ -1,0 +1,53 @@
+"""The live view: `swarm replay --foxglove` serves a log's channels over the Foxglove WebSocket
+protocol; a client subscribes to the scene and decodes a SceneUpdate (loopback only)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from tests.foxglove_client import FoxgloveClient
+from tools.bench.analyze import write_synthetic_log
+
+
+def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) -> None:
+    log = write_synthetic_log(tmp_path / "live.mcap", agents=3, duration_s=1.0, run_id="live-t")
+    with log.path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    recorded = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    argv = [sys.executable, "-m", "tools.cli", "replay", str(log.path), "--foxglove", "0",
+            "--loop", "--wait", "20"]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        assert url.startswith("ws://127.0.0.1:"), proc.stderr.read() if proc.stderr else url
+        client = FoxgloveClient(int(url.rsplit(":", 1)[1]))
+        channels = {c["topic"]: c for c in client.next_json("advertise")["channels"]}
+        # the same channels and schemas as the log: topics without the run id
+        assert set(channels) == set(recorded)
+        for topic, ch in channels.items():
+            assert ch["schemaName"] == recorded[topic].name and ch["encoding"] == "json"
+            assert json.loads(ch["schema"]) == json.loads(recorded[topic].data), topic
+        scene_channel = channels["/scene"]["id"]
+        client.send_json(
+            {"op": "subscribe", "subscriptions": [{"id": 7, "channelId": scene_channel}]}
+        )
+        _, payload = client.next_message(7)
+        scene = json.loads(payload)
+        ids = {e["id"] for e in scene["entities"]}
+        assert {"tube", "agent/0", "agent/2", "hull/1"} <= ids
+        label = next(e for e in scene["entities"] if e["id"] == "agent/1")["texts"][0]
+        assert label["text"] == "1"
+        client.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
