@@ -237,7 +237,9 @@ def replay_on_foxglove(
 
     info = reader.info()
     schemas = log_schemas()
-    prefix = reader.key_prefix or _run_prefix(info.metadata.get("run", {}).get("run_id"))
+    # topics relative to the run the keys are put under (the log's, or --run's)
+    run = options.run or info.metadata.get("run", {}).get("run_id")
+    prefix = _run_prefix(run) if options.run else reader.key_prefix or _run_prefix(run)
     with LiveView(port, prefix) as live:
         names = {}
         for c in info.channels:
