@@ -3,16 +3,20 @@ truncation.
 
 Two ways in. A log whose footer and summary check out (summary CRC verified) is read by its chunk
 index: chunks without a wanted key are skipped, and when chunks follow each other in time (the
-recorder's case) they are decoded one at a time, each sorted inside; otherwise mcap's seeking
-reader merges them into log-time order.
+recorder's case under the wall clock) they are decoded one at a time, each sorted inside;
+where they overlap in time (a sim-clock log, whose times are the stamps) a heap merges them,
+holding only the chunks that overlap (`_ordered`).
 A log without a valid summary -- its recorder was killed -- is read from the front by mcap's
 `StreamReader` with its CRC checks: every record that lies wholly inside the file is used, reading
 stops at the first one that does not, and the reader says `truncated=True`. Since the writer
 stores schemas and channels in the chunk that first uses them, every complete chunk decodes on
 its own.
 
-Anything that is not a readable tube-swarm log of this format version raises `LogError` with a
-one-line reason (the CLI maps it to exit code 2); nothing here lets a parse error escape raw.
+Topics of a format-2 log are relative to the run's prefix (`/agent/3/state`); the reader gives
+every message its whole bus key back (`LogReader.key`), so the tools see keys whatever the
+format. Anything that is not a readable tube-swarm log of a format this reader reads (1, 2)
+raises `LogError` with a one-line reason (the CLI maps it to exit code 2); nothing here lets a
+parse error escape raw.
 """
 
 from __future__ import annotations
