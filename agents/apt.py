@@ -92,16 +92,3 @@ def check_apt(apt: object, K_expected: int | None = None) -> str | None:
         if not np.all(np.isfinite(shortfall)) or np.any(shortfall < 0):
             return "margin"
     return None
-
-
-def plan_change(new: APT, old: APT | None, theta_z: float) -> float:
-    """How far a plan moved at a replan: the largest scaled distance |Theta_r^-1 (new - old)|
-    over the times both plans cover (0 without an older plan, or none in common)."""
-    if old is None or new.t0 <= old.t0:
-        return 0.0
-    first, last = new.t0 + new.h, old.t0 + old.points.shape[0] * old.h
-    if last < first - 1e-9:
-        return 0.0
-    times = np.arange(first, last + 1e-9, new.h)
-    d = (new.at(times) - old.at(times)) * np.array([1.0, 1.0, 1.0 / theta_z])
-    return float(np.max(np.linalg.norm(d, axis=1)))

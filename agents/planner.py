@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import HalfspaceIntersection
 
-from agents.apt import APT, check_apt, evaluate_apts, plan_change, shortfalls_at
+from agents.apt import APT, check_apt, evaluate_apts, shortfalls_at
 from agents.collision import (
     fallback_normals,
     halfspaces,
@@ -376,12 +376,6 @@ class Planner:
         self._last_u = np.zeros(3)
         self._last_qp: tuple[np.ndarray, _Bounds] | None = None
         self._filtered = 0  # measurements folded into the estimate since the last reset
-        # How far each plan moved at its last replan (activation_plan_change): the newest APT
-        # heard per neighbour and our own newest, and the change each last showed.
-        self._heard: dict[int, APT] = {}
-        self._moved: dict[int, float] = {}
-        self._own_heard: APT | None = None
-        self._own_moved = 0.0
         self.counters: dict[str, int] = {
             "rung0": 0,
             "rung1": 0,
@@ -425,7 +419,6 @@ class Planner:
         g, hull_note, dirty = self._tube_bounds(inp.hull, t, x0, P0, l, u)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         band = band if math.isfinite(band) else None
-        self._note_plan_changes(inp.neighbours)
         neighbours = [*inp.neighbours, *self._obstacle_apts(inp.hull)]
         active, rejected, coll_dirty = self._collision_rows(neighbours, t, x0, own, P0, l, band)
         f = self.F_z @ np.concatenate([x0, g, u_prev])
@@ -725,31 +718,6 @@ class Planner:
             out.append(APT(-1 - int(o.obstacle_id), o.t0 - o.h, o.h, points, False, margin))
         return out
 
-    def _note_plan_changes(self, neighbours: Sequence[APT]) -> None:
-        """Once per step: how far our plan and each neighbour's moved at their last replans."""
-        if not self.cfg.activation_plan_change:
-            return
-        theta = self.cfg.theta_z
-        own = self._plan_apt
-        if own is not None and own is not self._own_heard:
-            self._own_moved = plan_change(own, self._own_heard, theta)
-            self._own_heard = own
-        for apt in neighbours:
-            j, old = int(apt.agent_id), self._heard.get(int(apt.agent_id))
-            newer = apt.cooperative and (old is None or apt.t0 > old.t0)
-            if newer and check_apt(apt) is None:
-                self._moved[j] = plan_change(apt, old, theta)
-                self._heard[j] = apt
-
-    def _activation_margins(self, apts: Sequence[APT]) -> np.ndarray | float:
-        """Per neighbour, what activation adds to r'_min beyond its own margins: the fixed
-        activation_margin, or how far the pair's plans moved at their last replans if more."""
-        fixed = self.cfg.activation_margin
-        if not self.cfg.activation_plan_change:
-            return fixed
-        moved = np.array([self._moved.get(int(a.agent_id), 0.0) for a in apts])
-        return np.maximum(fixed, self._own_moved + moved)
-
     def _given_up(self, apts: Sequence[APT], t: float) -> np.ndarray:
         """(N, K): what each neighbour's plan gave up of its half of our separation, at our
         step times t + h .. t + Kh; kept on top of our half if shortfall_margin is on."""
@@ -809,7 +777,7 @@ class Planner:
             act = risk_activation(
                 own,
                 others,
-                self.r_safe + margin + given.max(axis=1) + self._activation_margins(valid),
+                self.r_safe + margin + given.max(axis=1) + cfg.activation_margin,
                 cfg.theta_z,
             )
             active, k_risk, d_min = act.active & in_range, act.k_risk, act.min_distance

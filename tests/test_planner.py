@@ -622,26 +622,6 @@ def test_a_shortfall_counts_only_what_falls_short_of_our_own_half() -> None:
     assert out.shortfalls[1].max() < own_half.max() + 0.05  # not the 0.1 asked on top
 
 
-def test_a_neighbour_whose_plan_jumps_is_activated_earlier() -> None:
-    """A neighbour 0.75 m away has no rows under the fixed margin (r' + 0.2 = 0.6 m); when its
-    last replan moved its plan 0.45 m, the margin grows to that and it is activated: plans that
-    jump close in by more than the fixed margin in one step."""
-    results = {}
-    for on in (True, False):
-        cfg = PlannerConfig(
-            announce_first_step=False, time_budget_ms=math.inf, activation_plan_change=on
-        )
-        planner = Planner(0, cfg)
-        hull = box_hull(-3, 3, -3, 3, [0.0, 0.0, 1.0])
-        x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-        before = hold_apt(1, np.array([1.2, 0.0, 1.0]), cfg, t0=-cfg.h)
-        planner.step(PlanInput(0.0, x, hull, [before], np.zeros(3)))
-        jumped = hold_apt(1, np.array([0.75, 0.0, 1.0]), cfg, t0=0.0)
-        out = planner.step(PlanInput(cfg.h, x, hull, [jumped], np.zeros(3)))
-        results[on] = {j for j, _ in out.diag.active}
-    assert results == {True: {1}, False: set()}
-
-
 # ------------------------------------------------------------------ non-cooperative neighbours
 
 

@@ -57,11 +57,6 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # inactive at r'_min exactly has no rows, so its next plans may close in to below r'_min
     # (each agent moves its plan by up to ~0.1 m per step): the margin activates it first.
     activation_margin: NonNegative = 0.2
-    # The activation margin grows to how far the pair's plans moved at their last replans
-    # (agents.apt.plan_change: own and the neighbour's), when that is more: plans that jump
-    # (a slack step, a hull that moved) close in by more than the margin in one step, before
-    # the rows that would keep their halves exist. False is the paper (and the fixed margin).
-    activation_plan_change: bool = True
     # Rows of an active neighbour are imposed from step max(1, k_risk - risk_lead); 0 is the
     # paper (from k_risk). Not the paper's default: rows before k_risk are absent, so the new
     # plans may cross there, and the next step finds the conflict at k_risk = 1 or 2, too late
@@ -162,7 +157,6 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
         return msgspec.structs.replace(
             self,
             activation_margin=0.0,
-            activation_plan_change=False,
             risk_lead=0,
             normals="per_step",
             normal_twist=0.0,
