@@ -84,11 +84,9 @@ class ExitAssigner:
                     changed[a] = self.task(j)
         self._promote(pos, changed)
         self._unbox(pos, changed)
-        taken = {self.holds[a] for a in self.parked}
-        free = [j for j in range(len(self.slots)) if j not in taken]
-        self._make_way(pos, free)
+        self._make_way(pos, self._free())
         movers = [a for a, p in pos.items() if a not in self.parked and self._claims(p)]
-        free = [j for j in range(len(self.slots)) if j not in {self.holds[a] for a in self.parked}]
+        free = self._free()
         if not movers or not free:
             return changed
         # Row by row from the far end, the agents furthest ahead fill the free slots; within
@@ -176,6 +174,11 @@ class ExitAssigner:
                     continue  # swapped, a would be kept from b's slot by b: no better
                 self._swap(b, a, held, changed)
                 break
+
+    def _free(self) -> list[int]:
+        """The slots no parked agent has."""
+        taken = {self.holds[a] for a in self.parked}
+        return [j for j in range(len(self.slots)) if j not in taken]
 
     def _make_way(self, pos: Mapping[int, np.ndarray], free: list[int]) -> None:
         """A parked agent standing in the way of a holder of the open row's free slot is a mover
