@@ -46,9 +46,9 @@ def _safe_and_arrived(s: dict[str, Any], agents: int, tube_slack: float = 0.0) -
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity (Linux)")
 def test_the_whole_swarm_on_one_core_slows_down_and_stays_in_the_tube(tmp_path: Path) -> None:
     """Every process of the run on core 0: the state-to-command path takes longer than on
-    two quiet cores (how much longer depends on the CPU); the agents plan that far ahead, the run's clock slows to
-    what the tube service keeps up with (never a planning step ahead of the hulls), and every
-    agent arrives.
+    two quiet cores (how much longer depends on the CPU); the agents plan that far ahead, the
+    run's clock slows to what the tube service keeps up with (never a planning step ahead of
+    the hulls), and every agent arrives.
 
     Not yet the target: on this core the agents squeezed at the bottleneck still end up a few
     centimetres outside the tube now and then (up to 3.4 cm in the runs measured, beside walls
