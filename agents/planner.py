@@ -315,6 +315,7 @@ class Planner:
         # Per imposed collision row block, the neighbour and the factor its rows were scaled
         # by (stale price): to read a shortfall back in metres, per neighbour.
         self._coll_scale = np.ones(lay.N * self.K)
+        self._reach_prices = self._reach_price_factors()
         self._no_ids = np.zeros(0, dtype=np.intp)
         self._noncoop_rows = False  # the last collision rows hold a non-cooperative neighbour
         self._coll_ids = self._no_ids
@@ -364,6 +365,23 @@ class Planner:
     @staticmethod
     def _feasible_placeholder(m: int) -> tuple[np.ndarray, np.ndarray]:
         return np.full(m, -INF), np.full(m, INF)
+
+    def _reach_price_factors(self) -> np.ndarray:
+        """Slack price factors of a cooperative neighbour's separation rows, steps 1..K.
+
+        From the free response, an input moves step k's planned position by up to
+        a_max (k h)^2 / 2: four centimetres at step 1, sixteen at step 2. A shortfall left at
+        step 2 is at step 1 on the next plan, where almost nothing can repair it, so a row costs
+        the step-1 price divided by k^step_price_exponent (at least the tube rows' price). Step
+        1's own price is in the slack weights (first_step_collision_price). Measured on the
+        generated battery (docs/BENCHMARKS.md): with step 1 alone priced up, squeezed pairs
+        planned 0.36-0.40 m apart in 17 of 200 scenarios.
+        """
+        k = np.arange(1, self.K + 1, dtype=float)
+        first = self.cfg.first_step_collision_price
+        factors = np.maximum(1.0, first / k**self.cfg.step_price_exponent)
+        factors[0] = 1.0
+        return factors
 
     def reset(self) -> None:
         """Forget the previous plan (own APT, inputs, last hull): the next step is a first step."""
@@ -828,20 +846,23 @@ class Planner:
         # Rows of a neighbour whose plan is stale or who does not cooperate are scaled up, which
         # multiplies their price in the slack QP (the hard QP is unchanged): such a neighbour
         # may not be where, or avoid us as, we assume, so its separation must give way last.
+        # A fresh cooperative neighbour's rows are priced by how little the plan can still move
+        # there (Planner._reach_prices): a shortfall planned a few steps ahead is flown a few
+        # steps later, when no input can undo it.
         age = t - np.array([valid[s].t0 for s in sel])
         stale = ~coop[sel] | (age > STALE_STEPS * self.h)
-        scale = np.where(stale, cfg.stale_collision_price, 1.0)[:, None]  # (n_act, 1)
+        scale = np.where(stale[:, None], cfg.stale_collision_price, self._reach_prices[None, :])
         C, rhs = C * scale[..., None], rhs * scale
         t_rows, _, t_axis, t_coef = lay.coll_t
         n_act = sel.size
         start = lay.coll_start
         lay.values[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
         low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff * scale
-        low[:, 1:] += cfg.collision_buffer * scale  # in metres, as the row is scaled
+        low[:, 1:] += cfg.collision_buffer * scale[:, 1:]  # in metres, as the row is scaled
         first = np.maximum(k_risk[sel] - cfg.risk_lead, 0)
         low[np.arange(self.K)[None, :] < first[:, None]] = -INF
         l[self._coll.start : self._coll.start + n_act * self.K] = low.ravel()
-        self._coll_scale[: n_act * self.K] = np.repeat(scale[:, 0], self.K)
+        self._coll_scale[: n_act * self.K] = scale.ravel()
         self._coll_ids = ids[sel]
         self._coll_given = given[sel]
         active_ids = tuple((int(ids[s]), int(k_risk[s]) + 1) for s in sel)

@@ -24,6 +24,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 from swarm_runtime.config.scenario import resolve
 from swarm_runtime.messages import AptMsg, decode
+from tools.generate import FAMILIES, generate_toml
 from tools.logs import open_log
 from tools.simulate import simulate
 
@@ -110,3 +111,21 @@ def test_simulate_restores_the_callers_blas_threads() -> None:
         simulate(resolve("corridor-swap-2", ["run.duration=0.4"]))
         after = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
     assert after == {2}
+
+
+# Ten generated scenarios, one of each family and three more, cut at 6 s (the obstacles timed
+# to meet the swarm are in the tube by then): one process and one process per agent agree.
+GENERATED_TEN = [(FAMILIES[k % len(FAMILIES)], 700 + k) for k in range(10)]
+
+
+@pytest.mark.parametrize(("family", "seed"), GENERATED_TEN)
+def test_launch_gives_the_verdict_of_simulate_on_generated_scenarios(
+    tmp_path: Path, family: str, seed: int
+) -> None:
+    path = tmp_path / f"gen-{family}-{seed}.toml"
+    path.write_text(generate_toml(family, seed))
+    sets = ["run.duration=6"]
+    reference = flight(msgspec.to_builtins(simulate(resolve(str(path), sets)).metrics))
+    summary, _ = launch_sim(tmp_path, str(path), sets, None, tmp_path / "run.mcap")
+    assert summary["ended"] == "finished", summary
+    assert flight(summary) == reference  # every figure the verdict is made of, to the bit

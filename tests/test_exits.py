@@ -34,6 +34,26 @@ def _at(x: float, y: float) -> np.ndarray:
     return np.array([x, y, 1.0])
 
 
+def test_slots_ride_with_the_tube_when_it_bends_away() -> None:
+    """The elastic tube shifts its end 0.4 m sideways (an obstacle stopped beside the exit): a
+    slot fixed in the world would be 0.4 m nearer one wall, the outer one outside the tube;
+    riding, every slot keeps its lateral offset and its row, and the holders get the new place."""
+    exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
+    pos = {i: _at(8.0, y) for i, y in enumerate(LANES)}
+    exits.step(pos)
+    held = dict(exits.holds)
+    shifted = TUBE.with_centreline(TUBE.centreline + np.array([0.0, 0.4]), TUBE.version + 1)
+    assert not shifted.contains(np.array([9.5, -0.55]))  # where the right slot was
+    changed = exits.step(pos, shifted)
+    assert set(changed) == set(held)  # every holder told
+    for a, j in held.items():
+        assert changed[a].exit_slot == pytest.approx([*(exits.slots[j][:2]), 1.0])
+    for j, (x, y) in enumerate([(9.5, y) for y in LANES] + [(9.0, y) for y in LANES]):
+        assert exits.slots[j][:2] == pytest.approx([x, y + 0.4], abs=1e-9)
+        assert shifted.clearance(exits.slots[j][:2]) == pytest.approx(TUBE.clearance([x, y]))
+    assert exits.step(pos, shifted) == {}  # nothing moved: nobody retasked
+
+
 def test_agents_away_from_the_exit_keep_their_slots() -> None:
     exits = ExitAssigner(TUBE, _rows(), claim_distance=2.0, park_distance=0.3)
     assert exits.step({i: _at(3.0, y) for i, y in enumerate(LANES * 2)}) == {}

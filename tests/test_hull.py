@@ -126,6 +126,25 @@ def test_blocked_section_caps_hull_and_subgoal() -> None:
     assert not free.blocked
 
 
+def test_a_stretch_blocked_within_braking_distance_caps_the_hull_where_the_agent_can_stop() -> None:
+    """At 1 m/s an agent needs 0.25 m to stop (brake_decel 2): a stretch that appears 0.1 m ahead
+    of it, or grows back over it, caps its hull at its stopping point, not short of it; its
+    sub-goal still holds before the stretch, so it brakes and backs out."""
+    tube = Tube.straight((0.0, 0.0), (10.0, 0.0), 1.0, BAND, 0.4)
+    task = AgentTask(0.0, np.array([10.0, 0.0, 1.5]))
+    p, stop = np.array([3.4, 0.0, 1.0]), np.array([3.85, 0.0])
+    for blocked in (((3.5, 5.0),), ((3.0, 5.0),)):  # ahead, and grown back over the agent
+        hull = build_hull(tube, p, task, 5.0, CFG, 0.0, blocked=blocked, stop=stop)
+        assert hull.blocked
+        assert np.all(hull.A @ stop <= hull.b + 1e-9), blocked  # it can stop inside
+        assert np.max(hull.vertices[:, 0]) <= 3.85 + CFG.section_spacing + 1e-9, blocked
+        assert hull.subgoal[0] <= blocked[0][1] and hull.subgoal[0] < p[0] + 0.1, blocked
+        _check_hull(tube, hull, p)
+    # a stretch it can stop short of still caps the hull where the stretch begins
+    hull = build_hull(tube, p, task, 5.0, CFG, 0.0, blocked=((4.5, 5.0),), stop=stop)
+    assert np.max(hull.vertices[:, 0]) <= 4.5 + 1e-9
+
+
 def test_few_vertices_still_hold_the_agent() -> None:
     tube = Tube.arc((0.0, 0.0), 2.0, 0.0, math.pi, 1.0, BAND, 0.4)
     cfg = HullConfig(max_vertices=3)

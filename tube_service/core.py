@@ -290,7 +290,7 @@ class TubeServiceCore:
         triggers: dict[int, str] = {}
         if self.exits is not None:
             known = {a: p for a, p in agent_positions.items() if a in self.managers}
-            for aid, task in self.exits.step(known).items():
+            for aid, task in self.exits.step(known, res.tube).items():
                 self.managers[aid].retask(task)
         stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
         queued = self._queued(hull_tube, positions, stops, res.blocked)

@@ -16,6 +16,14 @@ swarm when it reorders. An agent measured within `park_distance` of its slot has
 keeps it for good: the world detects arrival at the slot the hull names (HullMsg.exit_slot)
 from true positions within 0.15 m, which the measurement (sigma 0.03 m) puts inside 0.3 m, so
 an arrived agent's slot does not change under it.
+
+Slots ride with the tube: each is kept as a station along the centreline (a fractional
+waypoint index, which deformation keeps), a lateral offset and an altitude, and placed on the
+deformed tube every step (`ExitAssigner.step(positions, tube)`). A slot fixed in the world is
+left outside the tube when an obstacle stops beside the exit and the elastic tube bends away
+from it, and its holder hovers at the wall for good (generated: an obstacle stopped 2 m short
+of the exit rows put two slots 0.01 and 0.23 m outside); riding along, the rows keep their
+spacing and their distance to the walls as the tube bends.
 """
 
 from __future__ import annotations
@@ -30,6 +38,9 @@ from tube_service.layout import lateral_offset
 from tube_service.tube import Tube
 
 _ROW_TOLERANCE = 0.05  # m of arc length: slots closer than this along the tube share a row
+# m: a slot that rode less than this is not renamed (each rename rebuilds its holder's hull);
+# a third of the world's arrival tolerance (0.15 m).
+_RIDE_TOLERANCE = 0.05
 
 
 class ExitAssigner:
@@ -47,6 +58,7 @@ class ExitAssigner:
         self.slots = np.array([task.exit_slot for _, task in sorted(tasks.items())])
         s = self._s = np.array([tube.project(p[:2]) for p in self.slots])
         self._lateral = np.array([lateral_offset(tube, p) for p in self.slots])
+        self._station = np.array([tube.station(float(v)) for v in s])
         # Row index per slot, 0 the deepest: slots sorted by arc length, grouped by tolerance.
         self._row = np.zeros(len(self.slots), dtype=int)
         row, prev = 0, None
@@ -68,10 +80,15 @@ class ExitAssigner:
             lane=float(self._lateral[j]), exit_slot=self.slots[j].copy(), wait_s=wait_s
         )
 
-    def step(self, positions: Mapping[int, np.ndarray]) -> dict[int, AgentTask]:
-        """The agents whose slot changed this step, with their new task."""
+    def step(
+        self, positions: Mapping[int, np.ndarray], tube: Tube | None = None
+    ) -> dict[int, AgentTask]:
+        """The agents whose slot changed this step, with their new task; `tube`: the tube as
+        it is now (deformed), which the slots ride with (None: where they are)."""
         pos = {a: np.asarray(p, dtype=float)[:3] for a, p in sorted(positions.items())}
         changed: dict[int, AgentTask] = {}
+        if tube is not None:
+            self._ride(tube, changed)
         for a, j in self.holds.items():
             if a in self.parked or a not in pos:
                 continue
@@ -107,6 +124,19 @@ class ExitAssigner:
                     self.holds[a], self._waits[a] = j, wait
                     changed[a] = self.task(j, wait)
         return changed
+
+    def _ride(self, tube: Tube, changed: dict[int, AgentTask]) -> None:
+        """Place every slot at its station and lateral offset on `tube`; the holders of those
+        that moved by more than _RIDE_TOLERANCE get their slot's new place."""
+        s = np.array([tube.s_at_station(float(u)) for u in self._station])
+        placed = tube.point_at(s) + self._lateral[:, None] * tube.normal_at(s)
+        moved = np.linalg.norm(placed - self.slots[:, :2], axis=1) > _RIDE_TOLERANCE
+        if not np.any(moved):
+            return
+        self.slots[moved, :2] = placed[moved]
+        for a, j in self.holds.items():
+            if moved[j]:
+                changed[a] = self.task(j, self._waits.get(a))
 
     def _promote(self, pos: Mapping[int, np.ndarray], changed: dict[int, AgentTask]) -> None:
         """Parked agents move up into a free slot of the next deeper row when they are nearer to

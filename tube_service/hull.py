@@ -485,11 +485,18 @@ def build_hull(
     is_blocked = False
     if block is not None and block[0] - s_a < cfg.r_fov + cfg.subgoal_lookahead:
         is_blocked = True
+        # The hull ends where the stretch begins, or where the agent comes to rest braking now
+        # if that is further: a stretch that appears (or grows back) within its braking
+        # distance leaves no plan that stops before it: the slack QP then gives way on the tube
+        # rows or on its neighbours' (without this, in 4 of 200 generated scenarios, 3 had an
+        # agent-step 5-6 mm outside the tube and 1 a pair planned 0.393 m apart). What blocks
+        # stays out by the obstacles' keep-out cut (clear_of).
+        s_stop = tube.project(stop) if stop is not None and inside else s_a
         if block[0] > s_a:
-            s_end = block[0]
+            s_end = max(block[0], s_stop)
             s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
         elif s_a - block[0] <= block[1] - s_a:  # in its back half: no further in, back out
-            s_end = s_a
+            s_end = max(s_a, s_stop)
             s_goal = min(s_goal, max(block[0] - cfg.block_standoff, s_a - cfg.look_behind, 0.0))
     s_exit = exit_s(tube, task)
     is_final = task.wait_s is None and s_goal >= s_exit - 1e-9 and s_end >= s_exit

@@ -131,6 +131,10 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # flown before the next plan and the planned separation is judged there; a later step's
     # shortfall can still be planned away (and is sent to the neighbour, above).
     first_step_collision_price: PriceFactor = 10.0
+    # Rows of later steps cost first_step_collision_price / k^step_price_exponent (at least 1)
+    # against a fresh cooperative neighbour: what a step-k shortfall leaves is flown k - 1 steps
+    # later, when little can repair it (Planner._reach_price_factors). inf: step 1 alone.
+    step_price_exponent: NonNegative = 2.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
     constraint_backoff: NonNegative = 1e-3

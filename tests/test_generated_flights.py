@@ -1,0 +1,49 @@
+"""Generated scenarios the battery failed (`python -m tools.bench battery`), flown again: each
+failure class the battery found keeps its scenario file in tests/scenarios and its flight here.
+Flights of other classes live beside their mechanism's tests (test_obstacle_rows, test_exits)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from swarm_runtime.config.scenario import resolve
+from tools.simulate import simulate
+
+SCENARIOS = Path(__file__).parent / "scenarios"
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_squeezed_crossing_plans_every_pair_r_safe_apart() -> None:
+    """gen-crossing-10 (16 agents, a 0.94 m tube with a 0.2 m altitude band, an ellipse crossing
+    at 0.42 m/s): the crowd beside the obstacle is squeezed between the bending wall and each
+    other and the slack rung decides who gives way. With only step 1's separation priced up, the
+    shortfalls were left at step 2, flown on the next plan where no input can repair them: agents
+    10 and 14 planned 0.357 m apart at t = 10.4 s (Planner._reach_price_factors)."""
+    m = simulate(resolve(SCENARIOS / "gen-crossing-10.toml", ["run.duration=11.0"])).metrics
+    assert m.planned_separation_violations == 0 and m.d_min_planned_m >= m.r_safe_m, m
+    assert m.collisions == 0 and m.tube_violations == 0 and m.obstacle_collisions == 0, m
+
+
+def test_exit_slots_ride_with_a_tube_bent_by_a_stopped_obstacle() -> None:
+    """gen-stopping-158 (13 agents): an obstacle stops 2 m short of the exit rows and the elastic
+    tube bends away from it; two slots fixed in the world were left 0.01 and 0.23 m outside the
+    tube and one agent hovered at the wall for good (12 of 13 arrived). Riding with the tube,
+    every slot stays inside and every agent arrives (tube_service.exits, ExitAssigner._ride)."""
+    m = simulate(resolve(SCENARIOS / "gen-stopping-158.toml")).metrics
+    assert m.arrived == m.agents, m
+    assert m.collisions == 0 and m.tube_violations == 0 and m.obstacle_collisions == 0, m
+    assert m.planned_separation_violations == 0, m
+
+
+def test_a_stretch_blocked_within_braking_distance_is_no_wall_to_fly_into() -> None:
+    """gen-crossing-171 (14 agents, an ellipse crossing at 0.38 m/s): a blocked stretch
+    appeared within an agent's braking distance and its hull ended short of where it could
+    stop; the slack QP gave way on the tube rows (an agent-step 5 mm outside). The hull now ends
+    at the stopping point (tube_service.hull.build_hull)."""
+    m = simulate(resolve(SCENARIOS / "gen-crossing-171.toml")).metrics
+    assert m.tube_violations == 0 and m.min_boundary_clearance_m >= 0.0, m
+    assert m.collisions == 0 and m.obstacle_collisions == 0 and m.arrived == m.agents, m
+    assert m.planned_separation_violations == 0, m
