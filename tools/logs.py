@@ -5,7 +5,7 @@ Two ways in. A log whose footer and summary check out (summary CRC verified) is 
 index: chunks without a wanted key are skipped, and when chunks follow each other in time (the
 recorder's case under the wall clock) they are decoded one at a time, each sorted inside;
 where they overlap in time (a sim-clock log, whose times are the stamps) a heap merges them,
-holding only the chunks that overlap (`_ordered`).
+holding only the chunks that overlap (tools.log_order).
 A log without a valid summary -- its recorder was killed -- is read from the front by mcap's
 `StreamReader` with its CRC checks: every record that lies wholly inside the file is used, reading
 stops at the first one that does not, and the reader says `truncated=True`. Since the writer
@@ -17,55 +17,51 @@ every message its whole bus key back (`LogReader.key`), so the tools see keys wh
 format. Anything that is not a readable tube-swarm log of a format this reader reads (1, 2)
 raises `LogError` with a one-line reason (the CLI maps it to exit code 2); nothing here lets a
 parse error escape raw.
+
+This module decides what to read; the parts it reads with live beside it: tools.log_records
+(records, CRCs, the scan of a truncated log, chunk contents), tools.log_order (chunks into
+log-time order) and tools.log_info (the summary `swarm info` shows).
 """
 
 from __future__ import annotations
 
 import fnmatch
-import heapq
-import io
-import itertools
-import math
 import os
-import struct
-import zlib
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TypeVar
+from typing import IO
 
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-from mcap.summary import Summary
-from zstandard import ZstdError
+from mcap.records import Chunk, Header, Message, Metadata, Schema
 
-from swarm_runtime.recording import FORMAT_METADATA_NAME, FORMAT_VERSION, PROFILE, READABLE_FORMATS
-
-MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
-_RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
-_FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
-_TAIL = _RECORD_HEAD.size + _FOOTER_BODY + len(MAGIC)
-# Everything a damaged record can raise while being parsed or decompressed.
-_PARSE_ERRORS = (
-    McapError,
-    CRCValidationError,
-    ZstdError,
-    struct.error,
-    UnicodeDecodeError,
-    ValueError,
-    EOFError,
+from swarm_runtime.recording import FORMAT_METADATA_NAME, PROFILE, READABLE_FORMATS
+from tools.log_info import ChannelInfo, ChunkFigures, LogInfo, chunk_figures
+from tools.log_order import ChunkSpan, log_time_order, summary_chunks
+from tools.log_records import (
+    MAGIC,
+    PARSE_ERRORS,
+    Decoded,
+    LogError,
+    Scan,
+    decoded_chunks,
+    parse_record,
+    read_at,
+    record_at,
+    scan_from_front,
+    summary_is_valid,
 )
 
-R = TypeVar("R")
-_Decoded = tuple[Schema | None, Channel, Message]
-
-
-class LogError(Exception):
-    """A log cannot be read; the message is one line that says which file and why."""
+__all__ = [
+    "ChannelInfo",
+    "ChunkFigures",
+    "LogError",
+    "LogInfo",
+    "LogMessage",
+    "LogReader",
+    "open_log",
+]
 
 
 @dataclass(frozen=True)
@@ -76,172 +72,6 @@ class LogMessage:
     log_time_ns: int
     publish_time_ns: int
     sequence: int  # the recorder's per-key counter (1, 2, ...): a gap means a recorder-side loss
-
-
-@dataclass(frozen=True)
-class ChannelInfo:
-    key: str
-    schema: str
-    count: int
-    rate_hz: float  # count over the whole log's duration
-
-
-@dataclass(frozen=True)
-class ChunkFigures:
-    """The log's chunks, as `mcap info` counts them: how many, how, and how well compressed."""
-
-    count: int = 0
-    compression: str = ""  # the compressions used, comma-separated ("zstd")
-    compressed_bytes: int = 0
-    uncompressed_bytes: int = 0
-
-    @property
-    def ratio(self) -> float:
-        return self.uncompressed_bytes / self.compressed_bytes if self.compressed_bytes else 0.0
-
-
-def _chunk_figures(chunks: Sequence[tuple[str, int, int]]) -> ChunkFigures:
-    """From (compression, compressed size, uncompressed size) per chunk."""
-    kinds = sorted({c or "none" for c, _, _ in chunks})
-    return ChunkFigures(
-        count=len(chunks),
-        compression=", ".join(kinds),
-        compressed_bytes=sum(n for _, n, _ in chunks),
-        uncompressed_bytes=sum(n for _, _, n in chunks),
-    )
-
-
-@dataclass(frozen=True)
-class LogInfo:
-    path: Path
-    duration_s: float
-    start_ns: int
-    end_ns: int
-    message_count: int
-    channels: list[ChannelInfo]
-    metadata: dict[str, dict[str, str]]
-    truncated: bool
-    profile: str
-    format_version: str = FORMAT_VERSION
-    software_version: str = ""
-    note: str = ""  # for a truncated log: where and why reading stopped
-    chunks: ChunkFigures = field(default_factory=ChunkFigures)
-    file_bytes: int = 0
-
-
-@dataclass(frozen=True)
-class _ChunkRef:
-    """A chunk of a finished log, by the summary's chunk index."""
-
-    offset: int  # of the record body
-    length: int
-    start_ns: int
-    end_ns: int
-
-
-@dataclass
-class _Scan:
-    """What mcap's stream reader found in a truncated log: its complete chunks (compressed) and
-    metadata records, and where and why reading stopped."""
-
-    chunks: list[Chunk] = field(default_factory=list)
-    metadata: list[Metadata] = field(default_factory=list)
-    note: str = ""
-
-
-class _Counted:
-    """A file as the stream reader reads it, counting the bytes taken (where a record ends)."""
-
-    def __init__(self, f: IO[bytes]) -> None:
-        self._f = f
-        self.pos = 0
-
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
-        self.pos += len(data)
-        return data
-
-
-# -- low-level record access ------------------------------------------------------------------
-
-
-def _parse(reader: Callable[[ReadDataStream], R], body: bytes, what: str, where: str) -> R:
-    try:
-        return reader(ReadDataStream(io.BytesIO(body)))
-    except _PARSE_ERRORS as exc:
-        raise LogError(f"{where}: damaged {what} record ({exc or type(exc).__name__})") from exc
-
-
-def _read_at(f: IO[bytes], pos: int, n: int) -> bytes:
-    f.seek(pos)
-    return f.read(n)
-
-
-def _record_at(f: IO[bytes], pos: int, size: int) -> tuple[int, int, int] | None:
-    """(opcode, body offset, body length) of the record at `pos`, None if it is not all there."""
-    head = _read_at(f, pos, _RECORD_HEAD.size)
-    if len(head) < _RECORD_HEAD.size:
-        return None
-    opcode, length = _RECORD_HEAD.unpack(head)
-    if pos + _RECORD_HEAD.size + length > size:
-        return None
-    return opcode, pos + _RECORD_HEAD.size, length
-
-
-def _summary_is_valid(f: IO[bytes], size: int, data_start: int) -> bool:
-    """True if the file ends in magic + footer whose summary section passes its CRC.
-
-    The CRC covers the summary bytes and the footer's first fields, so a file cut anywhere, or
-    ending in stray bytes that happen to look like a footer, is not mistaken for a finished log.
-    """
-    if size < data_start + _TAIL:
-        return False
-    footer_pos = size - _TAIL
-    tail = _read_at(f, footer_pos, _TAIL)
-    if tail[-len(MAGIC) :] != MAGIC:
-        return False
-    opcode, length, summary_start, _, crc = struct.unpack("<BQQQI", tail[: -len(MAGIC)])
-    if opcode != Opcode.FOOTER or length != _FOOTER_BODY or crc == 0:
-        return False
-    if not data_start <= summary_start <= footer_pos:
-        return False
-    f.seek(summary_start)
-    remaining = footer_pos + _RECORD_HEAD.size + 16 - summary_start  # up to the CRC field
-    actual = 0
-    while remaining > 0:
-        block = f.read(min(remaining, 1 << 20))
-        if not block:
-            return False
-        actual = zlib.crc32(block, actual)
-        remaining -= len(block)
-    return actual == crc
-
-
-def _scan(f: IO[bytes], size: int) -> _Scan:
-    """Read complete records from the front with mcap's StreamReader (chunk and data-section
-    CRCs checked); stop at the first record the file does not hold whole, or at DataEnd."""
-    found = _Scan()
-    counted = _Counted(f)
-    end = 0  # where the last complete record ends
-    records = StreamReader(counted, emit_chunks=True, validate_crcs=True).records
-    try:
-        for rec in records:
-            if isinstance(rec, Chunk):
-                found.chunks.append(rec)
-            elif isinstance(rec, Metadata):
-                found.metadata.append(rec)
-            elif isinstance(rec, (DataEnd, Footer)):
-                found.note = f"data section complete, summary missing or damaged (byte {end})"
-                return found
-            end = counted.pos
-    except _PARSE_ERRORS as exc:
-        if counted.pos < size:  # a bad record inside the file, not one cut by its end
-            found.note = f"damaged record after byte {end} ({exc or type(exc).__name__})"
-            return found
-    found.note = f"file ends inside a record after byte {end} ({size - end} bytes lost)"
-    if end >= size:
-        found.note = f"file ends after byte {end} with no summary"
-    return found
 
 
 # -- opening ----------------------------------------------------------------------------------
@@ -269,13 +99,13 @@ def _open(f: IO[bytes], p: Path, size: int, profile: str) -> LogReader:
         if len(magic) < len(MAGIC) and MAGIC.startswith(magic):
             raise LogError(f"{p}: truncated MCAP header")
         raise LogError(f"{p}: not an MCAP file")
-    rec = _record_at(f, len(MAGIC), size)
+    rec = record_at(f, len(MAGIC), size)
     if rec is None:
         raise LogError(f"{p}: truncated MCAP header")
     opcode, body, length = rec
     if opcode != Opcode.HEADER:
         raise LogError(f"{p}: not an MCAP file (no header record)")
-    header = _parse(Header.read, _read_at(f, body, length), "header", str(p))
+    header = parse_record(Header.read, read_at(f, body, length), "header", str(p))
     if header.profile != profile:
         raise LogError(f"{p}: a log of profile {header.profile!r}, not a {profile} log")
     fmt = _format_record(f, p, body + length, size)
@@ -287,19 +117,19 @@ def _open(f: IO[bytes], p: Path, size: int, profile: str) -> LogReader:
             f"this reader reads formats {', '.join(READABLE_FORMATS)}"
         )
     data_start = f.tell()
-    complete = _summary_is_valid(f, size, data_start)
+    complete = summary_is_valid(f, size, data_start)
     return LogReader(p, header.profile, fmt, truncated=not complete)
 
 
 def _format_record(f: IO[bytes], p: Path, pos: int, size: int) -> Metadata:
     """The writer's format record, which must follow the header."""
-    rec = _record_at(f, pos, size)
+    rec = record_at(f, pos, size)
     if rec is None:
         raise LogError(f"{p}: truncated before its format record (no messages)")
     opcode, body, length = rec
     meta = None
     if opcode == Opcode.METADATA:
-        meta = _parse(Metadata.read, _read_at(f, body, length), "metadata", str(p))
+        meta = parse_record(Metadata.read, read_at(f, body, length), "metadata", str(p))
     if meta is None or meta.name != FORMAT_METADATA_NAME:
         raise LogError(f"{p}: no {FORMAT_METADATA_NAME!r} record: not written by tube-swarm")
     f.seek(body + length)
@@ -346,7 +176,7 @@ class LogReader:
         self.key_prefix = format_record.metadata.get("key_prefix", "")
         self._keys: dict[str, str] = {}
         self._info: LogInfo | None = None
-        self._scan_result: _Scan | None = None
+        self._scan_result: Scan | None = None
 
     def key(self, topic: str) -> str:
         """The bus key of a recorded topic (the topic itself in a format-1 log)."""
@@ -383,7 +213,7 @@ class LogReader:
             try:
                 reader = SeekingReader(f, validate_crcs=True)
                 summary = reader.get_summary()
-                if summary is None:  # _summary_is_valid rules this out; be safe anyway
+                if summary is None:  # summary_is_valid rules this out; be safe anyway
                     raise LogError(f"{self.path}: no summary")
                 wanted = None
                 if match is not None:
@@ -392,11 +222,11 @@ class LogReader:
                     }
                     if not wanted:
                         return
-                refs = _summary_chunks(summary, wanted)
+                refs = summary_chunks(summary, wanted)
                 chunks = self._read_chunks(f, refs)
-                batches = self._decoded_chunks(chunks, summary.schemas, summary.channels)
-                yield from _emit(_ordered(batches, refs), match, self.key)
-            except _PARSE_ERRORS as exc:
+                batches = decoded_chunks(chunks, summary.schemas, summary.channels)
+                yield from _emit(log_time_order(batches, refs), match, self.key)
+            except PARSE_ERRORS as exc:
                 raise LogError(f"{self.path}: damaged log ({exc or type(exc).__name__})") from exc
 
     def _indexed_info(self) -> LogInfo:
@@ -405,7 +235,7 @@ class LogReader:
                 reader = SeekingReader(f, validate_crcs=True)
                 summary = reader.get_summary()
                 metadata = list(reader.iter_metadata())
-            except _PARSE_ERRORS as exc:
+            except PARSE_ERRORS as exc:
                 raise LogError(
                     f"{self.path}: damaged summary ({exc or type(exc).__name__})"
                 ) from exc
@@ -421,7 +251,7 @@ class LogReader:
             )
             for cid, c in summary.channels.items()
         ]
-        figures = _chunk_figures(
+        figures = chunk_figures(
             [(c.compression, c.compressed_size, c.uncompressed_size) for c in summary.chunk_indexes]
         )
         return self._make_info(
@@ -440,42 +270,19 @@ class LogReader:
 
     # -- a truncated log: front-to-back scan ----------------------------------------------------
 
-    def _scanned(self) -> _Scan:
+    def _scanned(self) -> Scan:
         if self._scan_result is None:
             with self.path.open("rb") as f:
-                self._scan_result = _scan(f, os.fstat(f.fileno()).st_size)
+                self._scan_result = scan_from_front(f, os.fstat(f.fileno()).st_size)
         return self._scan_result
 
-    def _read_chunks(self, f: IO[bytes], refs: Sequence[_ChunkRef]) -> Iterator[tuple[Chunk, str]]:
+    def _read_chunks(self, f: IO[bytes], refs: Sequence[ChunkSpan]) -> Iterator[tuple[Chunk, str]]:
         for ref in refs:
             where = f"{self.path} byte {ref.offset}"
-            yield _parse(Chunk.read, _read_at(f, ref.offset, ref.length), "chunk", where), where
-
-    def _decoded_chunks(
-        self,
-        chunks: Iterable[tuple[Chunk, str]],
-        schemas: dict[int, Schema],
-        channels: dict[int, Channel],
-    ) -> Iterator[list[_Decoded]]:
-        """Each chunk's messages in file order; schemas and channels carry over between chunks."""
-        schemas, channels = dict(schemas), dict(channels)
-        for chunk, where in chunks:
-            try:
-                records = breakup_chunk(chunk, validate_crc=True)
-            except _PARSE_ERRORS as exc:
-                raise LogError(f"{where}: damaged chunk ({exc or type(exc).__name__})") from exc
-            out: list[_Decoded] = []
-            for rec in records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    channel = channels.get(rec.channel_id)
-                    if channel is None:
-                        raise LogError(f"{where}: message on unknown channel {rec.channel_id}")
-                    out.append((schemas.get(channel.schema_id), channel, rec))
-            yield out
+            yield (
+                parse_record(Chunk.read, read_at(f, ref.offset, ref.length), "chunk", where),
+                where,
+            )
 
     def _scanned_chunks(self) -> Iterator[tuple[Chunk, str]]:
         for i, chunk in enumerate(self._scanned().chunks):
@@ -483,16 +290,16 @@ class LogReader:
 
     def _scanned_messages(self, match: Callable[[str], bool] | None) -> Iterator[LogMessage]:
         spans = [
-            _ChunkRef(0, 0, c.message_start_time, c.message_end_time)
+            ChunkSpan(0, 0, c.message_start_time, c.message_end_time)
             for c in self._scanned().chunks
         ]
-        batches = self._decoded_chunks(self._scanned_chunks(), {}, {})
-        yield from _emit(_ordered(batches, spans), match, self.key)
+        batches = decoded_chunks(self._scanned_chunks(), {}, {})
+        yield from _emit(log_time_order(batches, spans), match, self.key)
 
     def _scanned_info(self) -> LogInfo:
         counts: dict[int, list] = {}
         start = end = None
-        for batch in self._decoded_chunks(self._scanned_chunks(), {}, {}):
+        for batch in decoded_chunks(self._scanned_chunks(), {}, {}):
             for schema, channel, msg in batch:
                 row = counts.setdefault(
                     channel.id, [self.key(channel.topic), schema.name if schema else "", 0]
@@ -503,7 +310,7 @@ class LogReader:
                 end = t if end is None else max(end, t)
         rows = [tuple(r) for r in counts.values()]
         scan = self._scanned()
-        figures = _chunk_figures(
+        figures = chunk_figures(
             [(c.compression, len(c.data), c.uncompressed_size) for c in scan.chunks]
         )
         return self._make_info(
@@ -545,55 +352,8 @@ class LogReader:
         )
 
 
-def _summary_chunks(summary: Summary, wanted: set[int] | None) -> list[_ChunkRef]:
-    """The summary's chunks in file order, without those that hold none of the `wanted`
-    channels (by their message indexes)."""
-    refs = []
-    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-        offsets = ci.message_index_offsets
-        if wanted is not None and offsets and wanted.isdisjoint(offsets):
-            continue
-        body = ci.chunk_start_offset + _RECORD_HEAD.size
-        length = ci.chunk_length - _RECORD_HEAD.size
-        refs.append(_ChunkRef(body, length, ci.message_start_time, ci.message_end_time))
-    return refs
-
-
-def _in_time_order(refs: Sequence[_ChunkRef]) -> bool:
-    """True if no chunk starts before an earlier one ends: then log-time order is chunk by
-    chunk, each sorted inside, and nothing has to be held in memory beyond one chunk."""
-    return all(b.start_ns >= a.end_ns for a, b in itertools.pairwise(refs))
-
-
-def _ordered(batches: Iterator[list[_Decoded]], refs: Sequence[_ChunkRef]) -> Iterator[_Decoded]:
-    """The chunks' messages (in file order, `refs` their spans) in log-time order, ties in file
-    order, holding no more than the chunks that overlap in time.
-
-    Chunks that follow each other in time are sorted one by one. Where they overlap (a sim-clock
-    log's time is the messages' stamps, and a chunk may close in the middle of a tick), a
-    message is let out once no later chunk can start before it."""
-    if _in_time_order(refs):  # the usual case: chunk by chunk, fast, lazy
-        for batch in batches:
-            batch.sort(key=lambda t: t[2].log_time)  # stable: ties stay in file order
-            yield from batch
-        return
-    later = [math.inf] * (len(refs) + 1)  # the earliest start of the chunks after each one
-    for i in range(len(refs) - 1, -1, -1):
-        later[i] = min(later[i + 1], refs[i].start_ns)
-    pending: list[tuple[int, int, _Decoded]] = []
-    n = 0
-    for i, batch in enumerate(batches):
-        for d in batch:
-            heapq.heappush(pending, (d[2].log_time, n, d))
-            n += 1
-        while pending and pending[0][0] < later[i + 1]:
-            yield heapq.heappop(pending)[2]
-    while pending:
-        yield heapq.heappop(pending)[2]
-
-
 def _emit(
-    decoded: Iterator[_Decoded],
+    decoded: Iterator[Decoded],
     match: Callable[[str], bool] | None,
     key_of: Callable[[str], str],
 ) -> Iterator[LogMessage]:
