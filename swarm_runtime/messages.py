@@ -264,6 +264,20 @@ class Event(Message, frozen=True):
     detail: Annotated[dict[Name, Scalar], _Max] = {}
 
 
+class SafetyFigures(Message, frozen=True):
+    """The swarm's safety figures at one run-clock tick (recorder -> the log and the live view,
+    key `safety`), by the definitions of swarm_runtime.metrics, so that their minima over the run
+    are `swarm analyze`'s d_min and min boundary clearance: the smallest true ellipsoidal
+    distance of two agents, and the smallest true clearance to the effective tube, altitude band
+    included. None: fewer than two agents (distance) or no tube state yet (clearance)."""
+
+    agents: Count  # agents with a true state at this tick
+    d_min_m: Finite | None = None
+    d_min_pair: tuple[Id, Id] | None = None  # the two agents at d_min_m (i < j)
+    clearance_min_m: Finite | None = None
+    clearance_agent: Id | None = None  # the agent at clearance_min_m
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (
@@ -277,6 +291,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         ClockTick,
         Ack,
         Event,
+        SafetyFigures,
     )
 }
 

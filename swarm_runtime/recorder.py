@@ -23,7 +23,7 @@ import swarm_runtime
 from swarm_runtime.bus import Shutdown
 from swarm_runtime.keys import Keys
 from swarm_runtime.live import LiveView, LiveViewError
-from swarm_runtime.messages import DecodeError, Message, decode, json_schema
+from swarm_runtime.messages import DecodeError, Message, SafetyFigures, decode, encode, json_schema
 from swarm_runtime.node import (
     EXIT_FAULT,
     EXIT_OK,
@@ -36,6 +36,7 @@ from swarm_runtime.node import (
 )
 from swarm_runtime.nodes import KIND_TYPES, RECORDER
 from swarm_runtime.recording import LogWriter
+from swarm_runtime.safety_figures import SAFETY_KIND, SafetyMonitor
 from swarm_runtime.scene_builder import SCENE_SCHEMA_NAME, SceneBuilder, SceneClock, scene_schema
 from swarm_runtime.validate import Guard
 
@@ -84,7 +85,8 @@ def run_metadata(args: NodeArgs) -> dict[str, dict[str, str]]:
 class Recording:
     """Validates and writes samples; counts what it refuses. With a `scene` builder it also
     writes the Foxglove scene on `swarm/<run>/scene` every SCENE_PERIOD_NS of run time (by the
-    messages' stamps), drawn from the messages recorded so far."""
+    messages' stamps), drawn from the messages recorded so far; with a `safety` monitor, the
+    safety figures of every tick on `swarm/<run>/safety` (what Foxglove's plots show)."""
 
     def __init__(
         self,
@@ -94,6 +96,7 @@ class Recording:
         guard: Guard | None = None,
         anchor_ns: int | None = None,
         live: LiveView | None = None,
+        safety: SafetyMonitor | None = None,
     ) -> None:
         self.writer = writer
         self.keys = keys
@@ -110,6 +113,9 @@ class Recording:
         self.scene_errors = 0
         self.anchor_ns = anchor_ns  # sim clock: log time = anchor + stamp; None: receive time
         self.live = live  # `swarm launch --foxglove`: what is written is also served live
+        self.safety = safety
+        self.safety_key = f"{keys.prefix}/{SAFETY_KIND}"
+        self._safety_schema = json_schema(SafetyFigures)
 
     def _times(self, stamp_ns: int, received_ns: int) -> tuple[int, int]:
         """(log_time, publish_time) of a message stamped `stamp_ns`, received `received_ns`."""
@@ -129,21 +135,32 @@ class Recording:
                 return
             log_ns, publish_ns = self._times(msg.stamp_ns, received_ns)
             self._write(key, kind.__name__, self._schemas[kind], data, log_ns, publish_ns)
+            self._last_received = received_ns
         except DecodeError as exc:
             self._refuse(key, exc.kind)
             return
         except ValueError:
             self._refuse(key, "schema")
             return
-        if self.scene is not None:
-            try:
+        self._derive(key, msg, received_ns)
+
+    def _derive(self, key: str, msg: Message | None, received_ns: int) -> None:
+        """The scene and the safety figures that a recorded message (None: the end) makes."""
+        try:
+            if msg is None:
+                if self.safety is not None:  # the last ticks: no later state closed them
+                    self._write_safety(self.safety.close(), received_ns)
+                return
+            if self.scene is not None:
                 self._scene_step(key, msg, received_ns)
-            except DiskFull:
-                raise
-            except Exception as exc:  # a drawing bug must never cost the recording itself
-                self.scene_errors += 1
-                if self.scene_errors == 1:
-                    print(f"{NAME}: scene not drawn: {exc!r}", file=sys.stderr)
+            if self.safety is not None:
+                self._write_safety(self.safety.feed(self.keys.parse(key).kind, msg), received_ns)
+        except DiskFull:
+            raise
+        except Exception as exc:  # a drawing or measuring bug must never cost the recording
+            self.scene_errors += 1
+            if self.scene_errors == 1:
+                print(f"{NAME}: scene or safety figures not made: {exc!r}", file=sys.stderr)
 
     def _refuse(self, key: str, reason: str) -> None:
         self.rejected[key] = self.rejected.get(key, 0) + 1
@@ -172,7 +189,6 @@ class Recording:
             self._write_scene(due, received_ns)
         self.scene.feed(self.keys.parse(key).kind, msg)
         self._last_stamp = max(msg.stamp_ns, self._last_stamp or 0)
-        self._last_received = received_ns
 
     def _write_scene(self, t_ns: int, received_ns: int) -> None:
         assert self.scene is not None
@@ -180,7 +196,15 @@ class Recording:
         data = self.scene.encode(t_ns, shown_ns=log_ns)
         self._write(self.scene_key, SCENE_SCHEMA_NAME, self._scene_schema, data, log_ns, publish_ns)
 
+    def _write_safety(self, figures: list[SafetyFigures], received_ns: int) -> None:
+        for f in figures:
+            log_ns, publish_ns = self._times(f.stamp_ns, received_ns)
+            data = encode(f)
+            self._write(self.safety_key, "SafetyFigures", self._safety_schema, data, log_ns,
+                        publish_ns)  # fmt: skip
+
     def close(self) -> None:
+        self._derive("", None, self._last_received)
         if self.scene is not None and self._last_stamp is not None:
             last = self._scene_clock.last_ns
             if last is None or last < self._last_stamp:  # the final picture of the run
@@ -211,7 +235,10 @@ def body(node: Node, args: NodeArgs) -> int:
     guard = Guard.for_scenario(args.scenario, args.clock, node.keys)
     scene = SceneBuilder(planner.r_safe, planner.theta_z)
     live = _live_view(args.extra.foxglove, node.keys.prefix)
-    recording = Recording(writer, node.keys, scene, guard, anchor_ns=anchor, live=live)
+    safety = SafetyMonitor(planner.theta_z)
+    recording = Recording(
+        writer, node.keys, scene, guard, anchor_ns=anchor, live=live, safety=safety
+    )
     (everything,) = RECORDER.inputs  # raw: written as sent, decoded by the key's declared type
     sub = node.bus.subscribe(everything.key(node.keys), capacity=1 << 16, fifo=True)
     declare_alive(node)

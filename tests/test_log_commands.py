@@ -102,6 +102,28 @@ def test_recorded_scene_equals_a_rebuild_from_the_launch_log(launched: tuple[Pat
     assert recorded and recorded == list(scenes(reader, ctx))
 
 
+def test_the_launch_logs_safety_channel_agrees_with_its_summary(
+    launched: tuple[Path, dict],
+) -> None:
+    """The recorder's per-tick figures (topic /safety): their minima are the run's d_min and min
+    boundary clearance, as the launch and `swarm analyze` report them."""
+    import msgspec
+
+    from swarm_runtime.messages import SafetyFigures
+
+    log, summary = launched
+    reader = open_log(log)
+    figures = [
+        msgspec.json.decode(m.data, type=SafetyFigures)
+        for m in reader.messages([f"{reader.key_prefix}/safety"])
+    ]
+    assert len(figures) >= summary["t_end_s"] / 0.2  # one per tick of true states
+    d_min = min(f.d_min_m for f in figures if f.d_min_m is not None)
+    clearance = min(f.clearance_min_m for f in figures if f.clearance_min_m is not None)
+    assert d_min == pytest.approx(summary["d_min_m"], abs=1e-12)
+    assert clearance == pytest.approx(summary["min_boundary_clearance_m"], abs=1e-12)
+
+
 def test_a_truncated_log_still_reads_and_says_so(
     launched: tuple[Path, dict], tmp_path: Path
 ) -> None:

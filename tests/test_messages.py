@@ -31,6 +31,7 @@ from swarm_runtime.messages import (
     Message,
     ObstacleMsg,
     Rejections,
+    SafetyFigures,
     TubeState,
     decode,
     encode,
@@ -110,6 +111,10 @@ SAMPLES: list[Message] = [
         kind="fault.drop",
         detail={"link": "1->2", "seq": 4, "p": 0.25, "burst": True},
     ),
+    SafetyFigures(
+        **COMMON, agents=3, d_min_m=0.61, d_min_pair=(0, 2), clearance_min_m=0.07, clearance_agent=1
+    ),
+    SafetyFigures(**COMMON, agents=1),  # one agent and no tube yet: nothing to measure
 ]
 
 

@@ -3,15 +3,16 @@ how long `swarm analyze` takes on a 60 s, 12-agent log, in-process and as the wh
 (target: <= 1 s), and `swarm --help` (target: <= 0.3 s).
 
 The log is synthetic but has the runtime's message mix, written by the recorder's own
-`Recording` (so it has the scene channel too): per 0.2 s planning step two clock ticks, every
-agent's measured and true state, hull, APT (K = 15 points), command, diagnostics and ack, the
-tube's ack, one obstacle, and a tube state every fifth step; arrival and finish events at the
-end. Every payload is a real message struct through `encode`, so the analyzer decodes and
-validates exactly what it would in a real log. `--log` times a real log instead (the figure of
-BENCHMARKS.md is a 12-agent faulted launch's). Timed: `analyze_log` (the RunAnalyzer pass plus
-loss and latency), from opening the file to the finished figures; and, as a user meets them,
-`swarm analyze LOG` and `swarm --help` as subprocesses (`python -m tools.cli`: interpreter start,
-imports, reading, output). The median of `--repeat` runs is reported (the machine may be shared).
+`Recording` (so it has the scene and safety channels too): per 0.2 s planning step two clock
+ticks, every agent's measured and true state, hull, APT (K = 15 points), command, diagnostics
+and ack, the tube's ack, one obstacle, and a tube state every fifth step; arrival and finish
+events at the end. Every payload is a real message struct through `encode`, so the analyzer
+decodes and validates exactly what it would in a real log. `--log` times a real log instead
+(the figure of BENCHMARKS.md is a 12-agent faulted launch's). Timed: `analyze_log` (the
+RunAnalyzer pass plus loss and latency), from opening the file to the finished figures; and, as
+a user meets them, `swarm analyze LOG` and `swarm --help` as subprocesses (`python -m
+tools.cli`: interpreter start, imports, reading, output). The median of `--repeat` runs is
+reported (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from swarm_runtime.messages import (
 )
 from swarm_runtime.recorder import Recording
 from swarm_runtime.recording import LogWriter
+from swarm_runtime.safety_figures import SafetyMonitor
 from swarm_runtime.scene_builder import SceneBuilder
 from tools.logs import open_log
 
@@ -160,7 +162,8 @@ def write_synthetic_log(
     planner = scenario.planner
     with LogWriter(Path(path), metadata, key_prefix=keys.prefix) as writer:
         scene = SceneBuilder(planner.r_safe, planner.theta_z)
-        rec = Recording(writer, keys, scene, anchor_ns=anchor)
+        safety = SafetyMonitor(planner.theta_z)
+        rec = Recording(writer, keys, scene, anchor_ns=anchor, safety=safety)
         w = _Writer(rec, log, clock, random.Random(seed))
         for step in range(steps + 1):
             _step(w, keys, step, agents, drop_apt)
