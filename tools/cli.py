@@ -7,6 +7,7 @@ Exit codes: 0 success, 1 a failed mission (collision, violation, not all arrived
 from __future__ import annotations
 
 import json
+import sys
 from enum import Enum, IntEnum
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -444,11 +445,15 @@ def demo() -> None:
         raise typer.Exit(0 if went_through else done.exit_code) from None
 
 
-__import__("tools.log_commands").log_commands.register(app)  # info, replay, analyze, plot
+log_commands = __import__("tools.log_commands").log_commands
+log_commands.register(app)  # info, replay, analyze, plot
 
 
 def main() -> None:
     single_threaded_blas()
+    code = log_commands.direct_analyze(sys.argv[1:])  # the one hot command, parsed by hand
+    if code is not None:
+        sys.exit(code)
     app()
 
 

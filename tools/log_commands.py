@@ -9,6 +9,7 @@ tools.analyze's `analyze_log`; this module reads the log, renders the tables and
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -362,6 +363,29 @@ def plot(
         raise _bad(f"cannot write to {out}: {exc.strerror or exc}") from None
     for f in files:
         _out.print(escape(str(f)), highlight=False)
+
+
+def direct_analyze(argv: Sequence[str]) -> int | None:
+    """`swarm analyze LOG [--json]` run without typer's parsing, its exit code; None for any
+    other command line, which typer parses as usual.
+
+    Why: typer coerces every argument through a pydantic TypeAdapter, and importing pydantic
+    and building the adapter is a tenth of the command's 1 s budget (docs/BENCHMARKS.md). Only
+    these two shapes are taken, the log a plain path; `--help`, other options, `--` and a
+    path that starts with `-` go through typer, so what the command does is the same."""
+    if not argv or argv[0] != "analyze":
+        return None
+    rest = list(argv[1:])
+    as_json = "--json" in rest
+    if as_json:
+        rest.remove("--json")
+    if len(rest) != 1 or rest[0].startswith("-"):
+        return None
+    try:
+        analyze(rest[0], as_json)
+    except typer.Exit as done:
+        return done.exit_code
+    return 0
 
 
 def register(app: typer.Typer) -> None:
