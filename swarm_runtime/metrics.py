@@ -33,10 +33,20 @@ class _Region(Protocol):
 
     def clearance(self, p_xy: np.ndarray) -> float: ...
 
+    def clearances(self, points_xy: np.ndarray) -> np.ndarray: ...
+
 
 def truth_clearance(tube: _Region, p: np.ndarray) -> float:
     """Signed clearance of a true centre to the effective tube, altitude band included."""
     return min(tube.clearance(p[:2]), p[2] - tube.z_min, tube.z_max - p[2])
+
+
+def truth_clearances(tube: _Region, points: np.ndarray) -> np.ndarray:
+    """`truth_clearance` of each row of points (k, 3), to the bit: the region's clearance of
+    every point at once (one shapely call, not one per agent) and the same minimum."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    sideways = tube.clearances(p[:, :2]) if len(p) else np.zeros(0)
+    return np.minimum(np.minimum(sideways, p[:, 2] - tube.z_min), tube.z_max - p[:, 2])
 
 
 def obstacle_distances(

@@ -8,7 +8,7 @@ own: `SafetyMonitor` is fed the recorded messages (as the scene builder is) and 
 of `swarm launch --foxglove` all carry them.
 
 The figures are swarm_runtime.metrics' own (the same functions `swarm analyze` uses):
-`pair_distances` (the ellipsoidal metric on true positions) and `truth_clearance` (the signed
+`pair_distances` (the ellipsoidal metric on true positions) and `truth_clearances` (the signed
 clearance to the effective tube, altitude band included). A tick's figures use its true states
 and the newest tube state stamped at or before it, as the analyzer pairs them, so their minima
 over a run are `swarm analyze`'s d_min and min boundary clearance.
@@ -33,7 +33,7 @@ from swarm_runtime.geometry import (
     waypoint_frames,
 )
 from swarm_runtime.messages import AgentState, Message, SafetyFigures, TubeState
-from swarm_runtime.metrics import pair_distances, truth_clearance
+from swarm_runtime.metrics import pair_distances, truth_clearances
 
 SAFETY_KIND = "safety"  # the key under swarm/<run>/ and the topic /safety
 
@@ -54,9 +54,13 @@ class EffectiveTube:
 
     def clearance(self, p_xy: np.ndarray) -> float:
         """Signed distance from p to the effective boundary: positive inside, negative outside."""
-        pts = shapely.points(np.asarray(p_xy, dtype=float)[:2].reshape(-1, 2))
+        return float(self.clearances(np.asarray(p_xy, dtype=float)[:2])[0])
+
+    def clearances(self, points_xy: np.ndarray) -> np.ndarray:
+        """`clearance` of each row of points_xy (k, 2)."""
+        pts = shapely.points(np.asarray(points_xy, dtype=float).reshape(-1, 2))
         d = shapely.distance(self._boundary, pts)
-        return float(np.where(shapely.covers(self.polygon, pts), d, -d)[0])
+        return np.where(shapely.covers(self.polygon, pts), d, -d)
 
 
 def _region(left: np.ndarray, right: np.ndarray) -> shapely.Polygon:
@@ -123,9 +127,9 @@ class SafetyMonitor:
             out.update(d_min_m=float(d[k]), d_min_pair=(ids[iu[0][k]], ids[iu[1][k]]))
         region = self._region_at(t_ns)
         if region is not None and ids:
-            clear = {i: truth_clearance(region, truth[i]) for i in ids}
-            worst = min(ids, key=lambda i: clear[i])
-            out.update(clearance_min_m=float(clear[worst]), clearance_agent=worst)
+            clear = truth_clearances(region, np.array([truth[i] for i in ids]))
+            worst = int(np.argmin(clear))
+            out.update(clearance_min_m=float(clear[worst]), clearance_agent=ids[worst])
         return SafetyFigures(stamp_ns=t_ns, seq=self.seq, **out)  # type: ignore[arg-type]
 
     def _region_at(self, t_ns: int) -> EffectiveTube | None:

@@ -87,3 +87,20 @@ def test_announcements_are_neither_solves_nor_plans() -> None:
     assert m.d_min_planned_m == pytest.approx(2.0)
     acc.record_plans(close, t=0.4)
     assert acc.finish({}, t_end=1.0).d_min_planned_m == pytest.approx(0.3)
+
+
+def test_truth_clearances_are_truth_clearance_of_every_point_to_the_bit() -> None:
+    """The batched clearance (`swarm analyze`, the safety channel) is the metric's definition."""
+    from swarm_runtime.config.scenario import resolve
+    from swarm_runtime.metrics import truth_clearance, truth_clearances
+    from tube_service.layout import build_layout
+
+    tube = build_layout(resolve("paper-static-10")).tube
+    rng = np.random.default_rng(3)
+    lo, hi = tube.centreline.min(axis=0) - 1.0, tube.centreline.max(axis=0) + 1.0
+    xy = rng.uniform(lo, hi, size=(300, 2))
+    points = np.column_stack([xy, rng.uniform(tube.z_min - 0.3, tube.z_max + 0.3, size=300)])
+    batched = truth_clearances(tube, points)
+    assert batched.tolist() == [truth_clearance(tube, p) for p in points]
+    assert (batched < 0).any() and (batched > 0).any()  # inside and outside both tried
+    assert truth_clearances(tube, np.zeros((0, 3))).shape == (0,)

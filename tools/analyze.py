@@ -46,7 +46,7 @@ from swarm_runtime.messages import (
     Rejections,
     TubeState,
 )
-from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearance
+from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearances
 from swarm_runtime.nodes import KIND_TYPES
 from swarm_runtime.validate import Guard, count
 from tube_service.runner import obstacle_from_msg, tube_from_msg
@@ -188,7 +188,7 @@ class RunAnalyzer:
         for t_ns in sorted(self.truth):
             truth = self.truth[t_ns]
             tube = tube_at(t_ns)
-            clearances = {i: truth_clearance(tube, x[:3]) for i, x in truth.items()} if tube else {}
+            clearances = _clearances(tube, truth) if tube else {}
             t = t_ns * 1e-9
             seen = [
                 obstacle_from_msg(m, t) for _, m in sorted(self.obstacles.get(t_ns, {}).items())
@@ -215,6 +215,13 @@ class RunAnalyzer:
             else max(self.truth, default=0) * 1e-9
         )
         return acc.finish(self.arrivals, t_end)
+
+
+def _clearances(tube: Tube, truth: dict[int, np.ndarray]) -> dict[int, float]:
+    """Each agent's truth clearance (metrics.truth_clearance), all agents in one call."""
+    ids = list(truth)
+    values = truth_clearances(tube, np.array([truth[i][:3] for i in ids]))
+    return dict(zip(ids, values.tolist(), strict=True))
 
 
 class _TubeTimeline:
