@@ -348,3 +348,21 @@ def test_the_shipped_foxglove_layout_names_topics_every_run_has(tmp_path: Path) 
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert {"/scene", "/agent/0/diag", "/agent/3/truth", "/event"} <= named
     assert named <= topics, named - topics
+
+
+def test_analyze_parsed_by_hand_is_analyze_parsed_by_typer(tmp_path: Path) -> None:
+    """`swarm analyze LOG [--json]` skips typer (tools.log_commands.direct_analyze); `--` sends
+    the same command through typer: the same output and exit code. Other shapes go to typer."""
+    from tools.log_commands import direct_analyze
+
+    for argv in (["analyze"], ["analyze", "--help"], ["analyze", "a", "b"], ["analyze", "-x"],
+                 ["analyze", "--", "a"], ["info", "a"], []):  # fmt: skip
+        assert direct_analyze(argv) is None, argv
+    log = write_synthetic_log(tmp_path / "run.mcap", agents=3, duration_s=1.0).path
+    for flags in ([], ["--json"]):
+        by_hand = _swarm("analyze", str(log), *flags)
+        by_typer = _swarm("analyze", *flags, "--", str(log))
+        assert by_hand.returncode == by_typer.returncode and by_hand.returncode in (0, 1)
+        assert by_hand.stdout == by_typer.stdout and by_hand.stdout
+    missing = [_swarm("analyze", str(tmp_path / "none.mcap")), _swarm("analyze", "--", "none")]
+    assert [r.returncode for r in missing] == [2, 2] and "no such log file" in missing[0].stderr
