@@ -8,7 +8,6 @@ network never see each other's messages: run ids are single key-expression chunk
 from __future__ import annotations
 
 import re
-import secrets
 import time
 from typing import NamedTuple
 
@@ -52,6 +51,8 @@ def validate_name(name: str) -> str:
 
 def new_run_id() -> str:
     """A fresh run id: UTC time to the second (sortable) plus 32 random bits (unique)."""
+    import secrets  # here: the log tools parse keys and never make a run id
+
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(4)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from swarm_runtime.keys import Keys, index, validate_name
 from swarm_runtime.messages import (
@@ -37,7 +38,9 @@ from swarm_runtime.messages import (
     ObstacleMsg,
     TubeState,
 )
-from swarm_runtime.port import Port
+
+if TYPE_CHECKING:  # a type only: the log tools read KIND_TYPES without the port's imports
+    from swarm_runtime.port import Port
 
 # Mode flags an input or output may depend on.
 CLOCK = "clock"  # the process follows the world's ClockTicks (sim clock; own MAVLink vehicle)

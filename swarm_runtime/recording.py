@@ -32,8 +32,6 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
-
 import swarm_runtime
 
 PROFILE = "tube-swarm"
@@ -151,8 +149,13 @@ class LogWriter:
             _check_metadata(name, values)
         self.path = Path(path)
         self.key_prefix = key_prefix
+        # here, not at the top: mcap's writer imports importlib.metadata (and with it the email
+        # package), which the log tools, reading this module's format constants, do not need
+        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
         self._sink = _UnbufferedSink(self.path)
         self._writer = Writer(self._sink, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._library = LIBRARY_IDENTIFIER
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._max_age_ns = None if max_chunk_age_s is None else int(max_chunk_age_s * 1e9)
@@ -161,7 +164,7 @@ class LogWriter:
         self.messages_written = 0
         self.messages_flushed = 0  # messages in chunks already handed to the OS
         library = f"tube-swarm/{swarm_runtime.__version__} format/{FORMAT_VERSION} "
-        self._writer.start(profile=profile, library=library + LIBRARY_IDENTIFIER)
+        self._writer.start(profile=profile, library=library + self._library)
         self._writer.add_metadata(
             FORMAT_METADATA_NAME,
             {

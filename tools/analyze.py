@@ -48,11 +48,11 @@ from swarm_runtime.messages import (
 )
 from swarm_runtime.metrics import Metrics, MetricsAccumulator, obstacle_distances, truth_clearances
 from swarm_runtime.nodes import KIND_TYPES
-from swarm_runtime.validate import Guard, count
 from tube_service.runner import obstacle_from_msg, tube_from_msg
 from tube_service.tube import Tube
 
-if TYPE_CHECKING:  # the log reader's imports (mcap) only where a log is read
+if TYPE_CHECKING:  # the log reader's imports (mcap) only where a log is read; the live checks
+    from swarm_runtime.validate import Guard  # only where a live feed is analysed
     from tools.logs import LogReader
 
 ANALYSED = frozenset({"truth", "apt", "diag", "tube_state", "obstacle", "event", "hull"})
@@ -138,6 +138,8 @@ class RunAnalyzer:
         if msg is None:
             return
         if self.guard is not None and (reason := self.guard.admit(key, msg)) is not None:
+            from swarm_runtime.validate import count
+
             count(self.rejections, key, reason)
             return
         self.messages += 1
