@@ -56,15 +56,15 @@ def obstacle_distances(
     clear; negative inside the footprint below its height); None without obstacles."""
     if not obstacles:
         return None
-    out = {}
-    for i, x in truth.items():
-        best = float("inf")
-        for o in obstacles:
-            d_xy = o.distance(x[:2], t)
-            above = x[2] - o.height
-            best = min(best, float(np.hypot(max(d_xy, 0.0), above)) if above > 0 else d_xy)
-        out[i] = best
-    return out
+    ids = list(truth)
+    points = np.array([np.asarray(truth[i], dtype=float)[:3] for i in ids]).reshape(-1, 3)
+    best = np.full(len(ids), np.inf)
+    for o in obstacles:  # every agent at once (the same values as one at a time, to the bit)
+        d_xy = o.distances(points[:, :2], t)
+        above = points[:, 2] - o.height
+        over = np.hypot(np.maximum(d_xy, 0.0), above)
+        best = np.minimum(best, np.where(above > 0, over, d_xy))
+    return dict(zip(ids, best.tolist(), strict=True))
 
 
 SILENT_S = 1.0  # this long without a plan at the end of the run: the agent counts as silent

@@ -131,6 +131,22 @@ class Obstacle:
         d = float(poly.exterior.distance(pt))
         return -d if poly.contains(pt) else d
 
+    def distances(self, points_xy: np.ndarray, t: float) -> np.ndarray:
+        """`distance` of each row of points_xy (k, 2) at time t, to the bit: an ellipse's in one
+        shapely call (the metrics ask it for every agent at every step), the exact shapes'
+        point by point."""
+        pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+        if self.shape != "ellipse":
+            return np.array([self.distance(p, t) for p in pts], dtype=float)
+        q = shapely.points(pts - self.position_at(t))
+        poly = self._local_polygon
+        d = shapely.distance(self._local_exterior, q)
+        return np.where(shapely.contains(poly, q), -d, d)
+
+    @cached_property
+    def _local_exterior(self) -> shapely.LinearRing:
+        return self._local_polygon.exterior
+
     @cached_property
     def _local_polygon(self) -> shapely.Polygon:
         """The footprint in its own frame, built once: metrics ask it for every agent."""

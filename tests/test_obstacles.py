@@ -87,3 +87,29 @@ def test_bad_inputs_raise() -> None:
         Obstacle(0, "box", (0.0, 1.0), 1.0)
     with pytest.raises(ValueError, match="height"):
         Obstacle(0, "box", (1.0, 1.0), 0.0)
+
+
+@pytest.mark.parametrize("shape", ["circle", "ellipse", "box"])
+def test_distances_are_distance_of_every_point_to_the_bit(shape: str) -> None:
+    """The metrics measure every agent at once (`distances`); the values are `distance`'s."""
+    path = np.array([[0.0, 0.0], [4.0, 1.0]])
+    ob = Obstacle(0, shape, (0.6, 0.3), 1.0, heading=0.4, path=path, speed=0.5)
+    points = np.random.default_rng(1).uniform(-2.0, 4.0, size=(200, 2))
+    for t in (0.0, 1.3, 20.0):
+        expected = [ob.distance(p, t) for p in points]
+        got = ob.distances(points, t)
+        assert got.tolist() == expected
+        assert (got < 0).any() and (got > 0).any()
+
+
+def test_obstacle_distances_take_the_nearest_body_in_3d() -> None:
+    from swarm_runtime.metrics import obstacle_distances
+
+    low = Obstacle(0, "ellipse", (0.5, 0.25), 1.0, path=np.array([[0.0, 0.0]]))
+    far = Obstacle(1, "circle", (0.5, 0.5), 3.0, path=np.array([[5.0, 0.0]]))
+    truth = {3: np.array([0.0, 0.0, 1.3, 0.0, 0.0, 0.0]), 7: np.array([4.0, 0.0, 1.0])}
+    d = obstacle_distances([low, far], truth, 0.0)
+    assert d is not None and set(d) == {3, 7}
+    assert d[3] == pytest.approx(0.3)  # above the low one's top, inside its footprint
+    assert d[7] == pytest.approx(0.5)  # beside the tall one: its footprint's distance
+    assert obstacle_distances([], truth, 0.0) is None
