@@ -13,13 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-import msgspec
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-if TYPE_CHECKING:  # the reader (mcap, zstd) is imported by the commands: `swarm --help` skips it
+# The reader (mcap, zstd) and msgspec are imported by the commands: `swarm --help` skips them.
+if TYPE_CHECKING:
     from tools.analyze import LogAnalysis
     from tools.logs import LogInfo, LogReader
 
@@ -121,6 +121,8 @@ def _faults_line(info: LogInfo) -> str:
     profile = info.metadata.get("faults", {}).get("profile", "none")
     if profile in ("", "none"):
         return "none"
+    import msgspec
+
     try:
         faults = msgspec.json.decode(profile)
     except msgspec.DecodeError:
@@ -223,6 +225,8 @@ def info(log: LogArg, as_json: JsonOpt = False) -> None:
     except LogError as exc:
         raise _bad(str(exc)) from None
     if as_json:
+        import msgspec
+
         print(msgspec.json.encode(info_json(data)).decode())
         return
     _out.print(info_overview(data))
@@ -246,6 +250,8 @@ def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
     except LogError as exc:
         raise _bad(str(exc)) from None
     if as_json:
+        import msgspec
+
         print(msgspec.json.encode(result.to_json()).decode())
     else:
         m = result.metrics
