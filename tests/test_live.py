@@ -1,5 +1,6 @@
 """The live view: `swarm replay --foxglove` serves a log's channels over the Foxglove WebSocket
-protocol; a client subscribes to the scene and decodes a SceneUpdate (loopback only)."""
+protocol; a client subscribes to the scene and the safety figures and decodes a SceneUpdate and
+a SafetyFigures (loopback only)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 from mcap.reader import make_reader
 
+from swarm_runtime.messages import SafetyFigures
 from tests.foxglove_client import FoxgloveClient
 from tools.bench.analyze import write_synthetic_log
 
@@ -43,6 +46,16 @@ def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) ->
         assert {"tube", "agent/0", "agent/2", "hull/1"} <= ids
         label = next(e for e in scene["entities"] if e["id"] == "agent/1")["texts"][0]
         assert label["text"] == "1"
+        # the layout's plots: the safety figures of a tick, typed as the log holds them
+        safety = channels["/safety"]
+        assert safety["schemaName"] == "SafetyFigures"
+        client.send_json(
+            {"op": "subscribe", "subscriptions": [{"id": 8, "channelId": safety["id"]}]}
+        )
+        _, payload = client.next_message(8)
+        figures = msgspec.json.decode(payload, type=SafetyFigures)
+        assert figures.agents == 3 and figures.d_min_m is not None
+        assert figures.clearance_min_m is not None
         client.close()
     finally:
         proc.terminate()
