@@ -35,6 +35,7 @@ from typing import IO
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Chunk, Header, Message, Metadata, Schema
+from mcap.summary import Summary
 
 from swarm_runtime.recording import FORMAT_METADATA_NAME, PROFILE, READABLE_FORMATS
 from tools.log_info import ChannelInfo, ChunkFigures, LogInfo, chunk_figures
@@ -177,6 +178,9 @@ class LogReader:
         self._keys: dict[str, str] = {}
         self._info: LogInfo | None = None
         self._scan_result: Scan | None = None
+        # the summary section as `info()` read it: `messages()` takes its chunk index from
+        # there instead of parsing it again (a chunk index per chunk, an offset per channel)
+        self._summary: Summary | None = None
 
     def key(self, topic: str) -> str:
         """The bus key of a recorded topic (the topic itself in a format-1 log)."""
@@ -211,8 +215,7 @@ class LogReader:
     def _indexed_messages(self, match: Callable[[str], bool] | None) -> Iterator[LogMessage]:
         with self.path.open("rb") as f:
             try:
-                reader = SeekingReader(f, validate_crcs=True)
-                summary = reader.get_summary()
+                summary = self._summary or SeekingReader(f, validate_crcs=True).get_summary()
                 if summary is None:  # summary_is_valid rules this out; be safe anyway
                     raise LogError(f"{self.path}: no summary")
                 wanted = None
@@ -239,6 +242,7 @@ class LogReader:
                 raise LogError(
                     f"{self.path}: damaged summary ({exc or type(exc).__name__})"
                 ) from exc
+        self._summary = summary
         if summary is None or summary.statistics is None:  # not from our writer; count by reading
             return self._counted_info(metadata)
         stats = summary.statistics
