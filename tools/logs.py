@@ -28,13 +28,13 @@ from __future__ import annotations
 import fnmatch
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
+import msgspec
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Chunk, Header, Message, Metadata, Schema
+from mcap.records import Chunk, Header, Metadata
 from mcap.summary import Summary
 
 from swarm_runtime.recording import FORMAT_METADATA_NAME, PROFILE, READABLE_FORMATS
@@ -65,8 +65,10 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class LogMessage:
+class LogMessage(msgspec.Struct, frozen=True):
+    """One recorded message (a frozen msgspec struct: made for every message of a log, it is
+    built several times faster than a frozen dataclass)."""
+
     key: str
     schema_name: str
     data: bytes  # exactly the bytes that were sent on the bus
@@ -364,15 +366,5 @@ def _emit(
     for schema, channel, msg in decoded:
         key = key_of(channel.topic)
         if match is None or match(key):
-            yield _log_message(key, schema, msg)
-
-
-def _log_message(key: str, schema: Schema | None, msg: Message) -> LogMessage:
-    return LogMessage(
-        key=key,
-        schema_name=schema.name if schema is not None else "",
-        data=msg.data,
-        log_time_ns=msg.log_time,
-        publish_time_ns=msg.publish_time,
-        sequence=msg.sequence,
-    )
+            name = schema.name if schema is not None else ""
+            yield LogMessage(key, name, msg.data, msg.log_time, msg.publish_time, msg.sequence)
