@@ -64,3 +64,41 @@ def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) ->
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def test_replay_makes_the_safety_figures_of_a_log_recorded_without_them(tmp_path: Path) -> None:
+    """A log from before the recorder wrote /safety: served live, it has the channel anyway,
+    with the figures the recorder would have written (the same log recorded with them)."""
+    from tools.logs import open_log
+
+    old = write_synthetic_log(tmp_path / "old.mcap", agents=3, duration_s=1.0, safety=False)
+    new = write_synthetic_log(tmp_path / "new.mcap", agents=3, duration_s=1.0)
+    assert all(c.schema != "SafetyFigures" for c in open_log(old.path).info().channels)
+    reader = open_log(new.path)
+    recorded = [m.data for m in reader.messages([f"{reader.key_prefix}/safety"])]
+    argv = [sys.executable, "-m", "tools.cli", "replay", str(old.path), "--foxglove", "0",
+            "--wait", "20"]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        assert url.startswith("ws://127.0.0.1:"), proc.stderr.read() if proc.stderr else url
+        client = FoxgloveClient(int(url.rsplit(":", 1)[1]))
+        channels = {c["topic"]: c for c in client.next_json("advertise")["channels"]}
+        assert channels["/safety"]["schemaName"] == "SafetyFigures"
+        client.send_json(
+            {
+                "op": "subscribe",
+                "subscriptions": [{"id": 9, "channelId": channels["/safety"]["id"]}],
+            }
+        )
+        served = [client.next_message(9)[1] for _ in recorded]
+        assert served == recorded
+        client.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)

@@ -28,7 +28,9 @@ from typing import Any, TextIO
 
 from swarm_runtime.bus import Bus, Publisher
 from swarm_runtime.bus_config import BusConfig
-from swarm_runtime.keys import ROOT, validate_run_id
+from swarm_runtime.keys import ROOT, Keys, validate_run_id
+from swarm_runtime.messages import AgentState, DecodeError, TubeState, decode, encode
+from swarm_runtime.safety_figures import SAFETY_KIND, SafetyMonitor
 from tools.logs import LogMessage, LogReader
 
 
@@ -240,12 +242,16 @@ def replay_on_foxglove(
     # topics relative to the run the keys are put under (the log's, or --run's)
     run = options.run or info.metadata.get("run", {}).get("run_id")
     prefix = _run_prefix(run) if options.run else reader.key_prefix or _run_prefix(run)
+    derived = _derived_safety(reader, run, options) if run else None
     with LiveView(port, prefix) as live:
         names = {}
         for c in info.channels:
             key = rewrite_key(c.key, options.run)
             names[key] = c.schema
             live.advertise(key, c.schema, schemas.get(c.schema, {}))
+        if derived is not None:
+            names[derived.key] = SAFETY_SCHEMA
+            live.advertise(derived.key, SAFETY_SCHEMA, schemas[SAFETY_SCHEMA])
         print(live.url, file=out, flush=True)
 
         def wait(_: str) -> None:
@@ -253,12 +259,71 @@ def replay_on_foxglove(
                 print(f"replay: no Foxglove client after {wait_s:g} s; sending anyway", file=err)
 
         def publish(key: str, data: bytes) -> None:
-            name = names.get(key, "")
-            live.log(key, name, schemas.get(name, {}), data, time.time_ns())
+            name, now = names.get(key, ""), time.time_ns()
+            live.log(key, name, schemas.get(name, {}), data, now)
+            for figures in derived(key, data) if derived is not None else ():
+                live.log(derived.key, SAFETY_SCHEMA, schemas[SAFETY_SCHEMA], figures, now)
 
         stats = replay(reader, publish, options, before_first=wait)
+        for figures in derived.close() if derived is not None else ():  # the last tick's
+            live.log(derived.key, SAFETY_SCHEMA, schemas[SAFETY_SCHEMA], figures, time.time_ns())
         time.sleep(CLOSE_LINGER_S)  # let the server's threads send what is queued
         return stats
+
+
+SAFETY_SCHEMA = "SafetyFigures"
+
+
+class _DerivedSafety:
+    """The safety figures of a log recorded without them (before the recorder wrote them),
+    made from the replayed messages as the recorder makes them (SafetyMonitor), so that the
+    layout's plots show every run served live."""
+
+    def __init__(self, keys: Keys, theta_z: float) -> None:
+        self.keys, self.theta_z = keys, theta_z
+        self.key = f"{keys.prefix}/{SAFETY_KIND}"
+        self.monitor = SafetyMonitor(theta_z)
+        self._last_truth = -1
+
+    def __call__(self, key: str, data: bytes) -> list[bytes]:
+        """The encoded figures the message closes (none for all but true states and tubes)."""
+        try:
+            kind = self.keys.parse(key).kind
+            cls = {"truth": AgentState, "tube_state": TubeState}.get(kind)
+            msg = decode(cls, data) if cls is not None else None
+        except (ValueError, DecodeError):
+            return []
+        if msg is None:
+            return []
+        ended: list[bytes] = []
+        if kind == "truth":
+            if msg.stamp_ns < self._last_truth:  # --loop: the log starts again
+                ended = self.close()
+            self._last_truth = msg.stamp_ns
+        return ended + [encode(f) for f in self.monitor.feed(kind, msg)]
+
+    def close(self) -> list[bytes]:
+        """The figures of the ticks still open (the end of the log); the monitor starts anew."""
+        figures = [encode(f) for f in self.monitor.close()]
+        self.monitor = SafetyMonitor(self.theta_z)
+        return figures
+
+
+def _derived_safety(reader: LogReader, run: str, options: ReplayOptions) -> _DerivedSafety | None:
+    """The safety figures to make for a log that has none (all topics replayed, its scenario in
+    the metadata); None when the log has its own or they cannot be made."""
+    from tools.logs import LogError
+    from tools.scene_replay import run_context
+
+    has_own = any(c.schema == SAFETY_SCHEMA for c in reader.info().channels)
+    if has_own or options.topics is not None:
+        return None
+    try:
+        theta_z = run_context(reader).scenario.planner.theta_z
+        keys = Keys(run)
+    except (LogError, ValueError):
+        return None
+    return _DerivedSafety(keys, theta_z)
 
 
 def _run_prefix(run_id: str | None) -> str:

@@ -144,6 +144,7 @@ def write_synthetic_log(
     seed: int = 0,
     drop_apt: float = 0.0,
     run_id: str = "bench-analyze",
+    safety: bool = True,
 ) -> SyntheticLog:
     """A recorded run of `agents` agents flying down a straight tube for `duration_s`."""
     keys = Keys(run_id)
@@ -162,8 +163,8 @@ def write_synthetic_log(
     planner = scenario.planner
     with LogWriter(Path(path), metadata, key_prefix=keys.prefix) as writer:
         scene = SceneBuilder(planner.r_safe, planner.theta_z)
-        safety = SafetyMonitor(planner.theta_z)
-        rec = Recording(writer, keys, scene, anchor_ns=anchor, safety=safety)
+        monitor = SafetyMonitor(planner.theta_z) if safety else None  # False: as older logs
+        rec = Recording(writer, keys, scene, anchor_ns=anchor, safety=monitor)
         w = _Writer(rec, log, clock, random.Random(seed))
         for step in range(steps + 1):
             _step(w, keys, step, agents, drop_apt)
