@@ -462,7 +462,7 @@ def _apt_loss(links: Iterable[KeyStats], keys: Keys) -> dict[int, dict[str, int]
 
 def analyze_log(reader: LogReader) -> LogAnalysis:
     """Metrics, loss and latency of a log (one pass over its messages)."""
-    from tools.scene_replay import run_context  # the log's own modules: imported for logs only
+    from tools.run_context import run_context  # the log's own modules: imported for logs only
 
     ctx = run_context(reader)
     analyzer = RunAnalyzer(ctx.scenario, ctx.keys)

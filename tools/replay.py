@@ -313,7 +313,7 @@ def _derived_safety(reader: LogReader, run: str, options: ReplayOptions) -> _Der
     """The safety figures to make for a log that has none (all topics replayed, its scenario in
     the metadata); None when the log has its own or they cannot be made."""
     from tools.logs import LogError
-    from tools.scene_replay import run_context
+    from tools.run_context import run_context
 
     has_own = any(c.schema == SAFETY_SCHEMA for c in reader.info().channels)
     if has_own or options.topics is not None:

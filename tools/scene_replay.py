@@ -1,4 +1,5 @@
-"""Scene replay: a recorded run seen as a sequence of pictures (its context, frames, scenes).
+"""Scene replay: a recorded run seen as a sequence of pictures (frames, scenes); its context
+(scenario, keys, time axis) is tools.run_context's.
 
 The recorder draws the scene live with swarm_runtime.scene_builder; this module replays a log
 through the same `SceneBuilder` and `SceneClock` in the recorder's order (log time, ties in file
@@ -9,11 +10,9 @@ frames from the very state the scene shows.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import (
     MESSAGE_TYPES,
@@ -27,49 +26,8 @@ from swarm_runtime.messages import (
     decode,
 )
 from swarm_runtime.scene_builder import SCENE_PERIOD_NS, SCENE_SCHEMA_NAME, SceneBuilder, SceneClock
-from tools.logs import LogError, LogMessage, LogReader
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10 only
-    import tomli as tomllib
-
-
-@dataclass(frozen=True)
-class RunContext:
-    """What a log's metadata says about its run: the explicit scenario and the run's keys."""
-
-    scenario: Scenario
-    keys: Keys
-    clock: str  # "sim" or "wall"
-    # A sim-clock log's time axis: log_time = anchor + run time. None: log_time is receive time
-    # (the wall clock, and logs of format 1).
-    anchor_ns: int | None = None
-
-
-def run_context(reader: LogReader) -> RunContext:
-    """The scenario (metadata "scenario"/"toml") and run id ("run"/"run_id") of a log; LogError
-    with one line if either is missing or unusable."""
-    meta = reader.info().metadata
-    toml = meta.get("scenario", {}).get("toml")
-    run_id = meta.get("run", {}).get("run_id")
-    if not toml:
-        raise LogError(f"{reader.path}: no scenario in the log's metadata")
-    if not run_id:
-        raise LogError(f"{reader.path}: no run id in the log's metadata")
-    label = f"{reader.path} (scenario metadata)"
-    try:
-        scenario = from_tree(label, tomllib.loads(toml))
-        keys = Keys(run_id)
-    except tomllib.TOMLDecodeError as exc:
-        raise LogError(f"{label}: not valid TOML: {exc}") from exc
-    except (ScenarioError, ValueError) as exc:
-        raise LogError(f"{reader.path}: unusable run metadata: {exc}") from exc
-    run = meta.get("run", {})
-    anchor = run.get("time_anchor_ns")
-    if anchor is not None and not anchor.isdigit():
-        raise LogError(f"{reader.path}: unusable run metadata: time_anchor_ns {anchor!r}")
-    return RunContext(scenario, keys, run.get("clock", "sim"), int(anchor) if anchor else None)
+from tools.logs import LogMessage, LogReader
+from tools.run_context import RunContext, run_context
 
 
 def decoded(reader: LogReader, keys: Keys) -> Iterator[tuple[LogMessage, str, Message]]:
