@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Protocol
 
 import msgspec
@@ -131,11 +132,21 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
         return not self.failed
 
 
+@lru_cache(maxsize=256)
+def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(n, 1), made once per n (read-only): the pairs i < j of n agents, asked
+    for at every step, cost more to build than the distances themselves."""
+    iu = np.triu_indices(n, 1)
+    for a in iu:
+        a.setflags(write=False)
+    return iu
+
+
 def pair_distances(points: np.ndarray, theta_z: float) -> np.ndarray:
     """Ellipsoidal distances |Theta_r^-1 (p_i - p_j)| of every pair i < j of the rows of points."""
     scaled = np.asarray(points, dtype=float) / np.array([1.0, 1.0, theta_z])
     diff = scaled[:, None, :] - scaled[None, :, :]
-    iu = np.triu_indices(len(scaled), 1)
+    iu = upper_pairs(len(scaled))
     return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))[iu]
 
 
@@ -265,7 +276,7 @@ class MetricsAccumulator:
         d = pair_distances(points, self.theta_z)
         if d.size:
             self.d_min_planned = min(self.d_min_planned, float(d.min()))
-            iu = np.triu_indices(len(ids), 1)
+            iu = upper_pairs(len(ids))
             t_ns = round(t * 1e9)
             for a, b in zip(iu[0][d < self.r_safe], iu[1][d < self.r_safe], strict=True):
                 self.planned_violations.add((t_ns, ids[a], ids[b]))

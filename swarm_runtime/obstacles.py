@@ -11,7 +11,7 @@ Motion: with one path point the obstacle moves at constant `velocity` from `path
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Literal
 
 import numpy as np
@@ -88,15 +88,7 @@ class Obstacle:
 
         Circles and ellipses are inscribed polygons; `distance` is exact for circles and boxes.
         """
-        a, b = self.size
-        if self.shape == "box":
-            pts = np.array([[a, b], [-a, b], [-a, -b], [a, -b]], dtype=float)
-        else:
-            th = np.linspace(0.0, 2.0 * np.pi, _CURVE_SEGMENTS, endpoint=False)
-            b = a if self.shape == "circle" else b
-            pts = np.column_stack([a * np.cos(th), b * np.sin(th)])
-        c, s = np.cos(self.heading), np.sin(self.heading)
-        return pts @ np.array([[c, s], [-s, c]])
+        return _footprint_vertices(self.shape, self.size, self.heading)
 
     def vertices_at(self, t: float) -> np.ndarray:
         """Footprint vertices (k, 2) in the world frame at time t."""
@@ -149,5 +141,25 @@ class Obstacle:
 
     @cached_property
     def _local_polygon(self) -> shapely.Polygon:
-        """The footprint in its own frame, built once: metrics ask it for every agent."""
-        return shapely.Polygon(self.local_vertices)
+        """The footprint in its own frame, built once: metrics ask it for every agent (and once
+        per shape: an obstacle read from a log is a new Obstacle at every step)."""
+        return _footprint_polygon(self.shape, tuple(map(float, self.size)), float(self.heading))
+
+
+def _footprint_vertices(shape: str, size: tuple[float, float], heading: float) -> np.ndarray:
+    a, b = size
+    if shape == "box":
+        pts = np.array([[a, b], [-a, b], [-a, -b], [a, -b]], dtype=float)
+    else:
+        th = np.linspace(0.0, 2.0 * np.pi, _CURVE_SEGMENTS, endpoint=False)
+        b = a if shape == "circle" else b
+        pts = np.column_stack([a * np.cos(th), b * np.sin(th)])
+    c, s = np.cos(heading), np.sin(heading)
+    return pts @ np.array([[c, s], [-s, c]])
+
+
+@lru_cache(maxsize=64)
+def _footprint_polygon(shape: str, size: tuple[float, float], heading: float) -> shapely.Polygon:
+    """The footprint polygon of a shape in its own frame (shapely geometries are immutable, so
+    obstacles of one shape share it)."""
+    return shapely.Polygon(_footprint_vertices(shape, size, heading))

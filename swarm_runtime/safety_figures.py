@@ -33,7 +33,7 @@ from swarm_runtime.geometry import (
     waypoint_frames,
 )
 from swarm_runtime.messages import AgentState, Message, SafetyFigures, TubeState
-from swarm_runtime.metrics import pair_distances, truth_clearances
+from swarm_runtime.metrics import pair_distances, truth_clearances, upper_pairs
 
 SAFETY_KIND = "safety"  # the key under swarm/<run>/ and the topic /safety
 
@@ -123,7 +123,7 @@ class SafetyMonitor:
         d = pair_distances(np.array([truth[i] for i in ids]).reshape(-1, 3), self.theta_z)
         if d.size:
             k = int(np.argmin(d))
-            iu = np.triu_indices(len(ids), 1)
+            iu = upper_pairs(len(ids))
             out.update(d_min_m=float(d[k]), d_min_pair=(ids[iu[0][k]], ids[iu[1][k]]))
         region = self._region_at(t_ns)
         if region is not None and ids:
