@@ -110,7 +110,7 @@ class Recording:
         self._scene_schema = scene_schema()
         self._last_stamp: int | None = None
         self._last_received = 0
-        self.scene_errors = 0
+        self.scene_errors = 0  # scenes or safety figures not made (a bug: printed once)
         self.anchor_ns = anchor_ns  # sim clock: log time = anchor + stamp; None: receive time
         self.live = live  # `swarm launch --foxglove`: what is written is also served live
         self.safety = safety
@@ -151,10 +151,11 @@ class Recording:
                 if self.safety is not None:  # the last ticks: no later state closed them
                     self._write_safety(self.safety.close(), received_ns)
                 return
+            kind = self.keys.parse(key).kind  # once: both take the key's kind
             if self.scene is not None:
-                self._scene_step(key, msg, received_ns)
+                self._scene_step(kind, msg, received_ns)
             if self.safety is not None:
-                self._write_safety(self.safety.feed(self.keys.parse(key).kind, msg), received_ns)
+                self._write_safety(self.safety.feed(kind, msg), received_ns)
         except DiskFull:
             raise
         except Exception as exc:  # a drawing or measuring bug must never cost the recording
@@ -181,13 +182,13 @@ class Recording:
         if self.live is not None:
             self.live.log(key, name, schema, data, log_ns)
 
-    def _scene_step(self, key: str, msg: Message, received_ns: int) -> None:
+    def _scene_step(self, kind: str, msg: Message, received_ns: int) -> None:
         assert self.scene is not None
         # The scene at T is drawn before the first message stamped after T is taken in.
         due = self._scene_clock.due(msg.stamp_ns)
         if due is not None:
             self._write_scene(due, received_ns)
-        self.scene.feed(self.keys.parse(key).kind, msg)
+        self.scene.feed(kind, msg)
         self._last_stamp = max(msg.stamp_ns, self._last_stamp or 0)
 
     def _write_scene(self, t_ns: int, received_ns: int) -> None:
