@@ -16,11 +16,16 @@ without changing the caller's setting for the rest of its program.
 from __future__ import annotations
 
 import os
+import sys
 from contextlib import AbstractContextManager
+from typing import TYPE_CHECKING
 
-from threadpoolctl import ThreadpoolController
+if TYPE_CHECKING:  # imported where a loaded BLAS is limited: `swarm --help` loads none
+    from threadpoolctl import ThreadpoolController
 
 LIMITS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# The modules that bring this project's BLAS libraries (each its own OpenBLAS).
+BLAS_MODULES = ("numpy", "scipy")
 
 
 def child_environment(env: dict[str, str]) -> dict[str, str]:
@@ -29,9 +34,14 @@ def child_environment(env: dict[str, str]) -> dict[str, str]:
 
 
 def single_threaded_blas() -> None:
-    """Limit this process's BLAS to one thread, now and for the processes it starts."""
+    """Limit this process's BLAS to one thread, now and for the processes it starts: a BLAS
+    loaded later reads LIMITS from the environment as it loads, one already loaded (numpy or
+    scipy imported) is limited through threadpoolctl."""
     os.environ.update(LIMITS)
-    ThreadpoolController().limit(limits=1, user_api="blas")
+    if any(name in sys.modules for name in BLAS_MODULES):
+        from threadpoolctl import ThreadpoolController
+
+        ThreadpoolController().limit(limits=1, user_api="blas")
 
 
 def one_blas_thread(libraries: ThreadpoolController | None = None) -> AbstractContextManager:
@@ -40,4 +50,6 @@ def one_blas_thread(libraries: ThreadpoolController | None = None) -> AbstractCo
     `libraries` is a scan of the BLAS libraries loaded (numpy and scipy each bring their own);
     a scan costs about 0.5 ms, so a caller entering the block every step keeps one, made once
     its imports are done. Without it the block scans afresh."""
+    from threadpoolctl import ThreadpoolController
+
     return (libraries or ThreadpoolController()).limit(limits=1, user_api="blas")

@@ -6,7 +6,6 @@ Exit codes: 0 success, 1 a failed mission (collision, violation, not all arrived
 
 from __future__ import annotations
 
-import json
 import sys
 from enum import Enum, IntEnum
 from typing import TYPE_CHECKING, Annotated, Any
@@ -78,6 +77,8 @@ def load_scenario(
 
 
 def _toml_literal(value: Any) -> str:
+    import json  # here: `swarm --help` does not need it
+
     if isinstance(value, Enum):
         value = value.value
     return json.dumps(value) if isinstance(value, str) else str(value).lower()
