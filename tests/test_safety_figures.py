@@ -90,8 +90,12 @@ def test_the_layouts_plots_name_fields_of_recorded_topics(tmp_path: Path) -> Non
     """Every Plot path of the shipped layout is `<topic>.<field>[index]` of a channel a log has,
     the field one its schema declares; the safety figures are among them."""
     config = json.loads(LAYOUT.read_text())["configById"]
-    paths = [p["value"] for k, v in config.items() if k.startswith("Plot!") for p in v["paths"]]
+    plotted = [p for k, v in config.items() if k.startswith("Plot!") for p in v["paths"]]
+    paths = [p["value"] for p in plotted]
     assert {"/safety.d_min_m", "/safety.clearance_min_m"} <= set(paths)
+    # Foxglove orders a plot by "receiveTime" (the log time: run time under the sim clock) or
+    # "headerStamp" (a header.stamp field, which these messages do not have)
+    assert {p["timestampMethod"] for p in plotted} == {"receiveTime"}
     log = write_synthetic_log(tmp_path / "any.mcap", agents=4, duration_s=0.4, run_id="plots")
     info = open_log(log.path).info()
     schemas = {c.key.removeprefix(f"swarm/{log.run_id}"): c.schema for c in info.channels}
