@@ -366,3 +366,17 @@ def test_analyze_parsed_by_hand_is_analyze_parsed_by_typer(tmp_path: Path) -> No
         assert by_hand.stdout == by_typer.stdout and by_hand.stdout
     missing = [_swarm("analyze", str(tmp_path / "none.mcap")), _swarm("analyze", "--", "none")]
     assert [r.returncode for r in missing] == [2, 2] and "no such log file" in missing[0].stderr
+
+
+@pytest.mark.parametrize(("raised", "code"), [(KeyboardInterrupt, 130), (BrokenPipeError, 1)])
+def test_analyze_parsed_by_hand_ends_as_typer_would(
+    monkeypatch: pytest.MonkeyPatch, raised: type[BaseException], code: int
+) -> None:
+    """Interrupted (Ctrl-C) or its reader gone (`| head`): typer's exit codes, no traceback."""
+    import tools.log_commands as commands
+
+    def interrupted(log: str, as_json: bool = False) -> None:
+        raise raised
+
+    monkeypatch.setattr(commands, "analyze", interrupted)
+    assert commands.direct_analyze(["analyze", "run.mcap"]) == code

@@ -391,7 +391,22 @@ def direct_analyze(argv: Sequence[str]) -> int | None:
         analyze(rest[0], as_json)
     except typer.Exit as done:
         return done.exit_code
+    except KeyboardInterrupt:
+        return 130  # as typer: interrupted, no traceback
+    except BrokenPipeError:  # `swarm analyze LOG | head`: as typer, exit 1 without a traceback
+        _quiet_stdout()
+        return 1
     return 0
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit raises no second BrokenPipeError."""
+    import contextlib
+    import os
+
+    # stdout that is no file (captured) has nothing to flush into a pipe
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def register(app: typer.Typer) -> None:
