@@ -19,7 +19,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from zstandard import ZstdError
 
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
@@ -37,8 +37,6 @@ PARSE_ERRORS = (
     EOFError,
 )
 
-# A message record's fixed head: channel id, sequence, log time, publish time; the payload follows.
-MESSAGE_HEAD = struct.Struct("<HIQQ")
 R = TypeVar("R")
 Decoded = tuple[Schema | None, Channel, Message]
 
@@ -161,7 +159,7 @@ def decoded_chunks(
     schemas, channels = dict(schemas), dict(channels)
     for chunk, where in chunks:
         try:
-            records = chunk_records(chunk)
+            records = breakup_chunk(chunk, validate_crc=True)
         except PARSE_ERRORS as exc:
             raise LogError(f"{where}: damaged chunk ({exc or type(exc).__name__})") from exc
         out: list[Decoded] = []
@@ -176,32 +174,3 @@ def decoded_chunks(
                     raise LogError(f"{where}: message on unknown channel {rec.channel_id}")
                 out.append((schemas.get(channel.schema_id), channel, rec))
         yield out
-
-
-def chunk_records(chunk: Chunk) -> list[Schema | Channel | Message]:
-    """The schema, channel and message records of a chunk, in file order (others skipped).
-
-    mcap decompresses the chunk and checks its CRC, and reads its schema and channel records;
-    message records, of one fixed layout and nearly all of a log, are framed here with one
-    struct unpack each: mcap's reader takes five stream reads per message, a third of what
-    `swarm analyze` spends on a 27,000-message log (docs/BENCHMARKS.md)."""
-    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-    data = stream.read(size)
-    records: list[Schema | Channel | Message] = []
-    pos = 0
-    while pos < size:
-        opcode, length = RECORD_HEAD.unpack_from(data, pos)
-        body, pos = pos + RECORD_HEAD.size, pos + RECORD_HEAD.size + length
-        if pos > size:
-            raise McapError(f"a record of {length} bytes runs past the chunk's end")
-        if opcode == Opcode.MESSAGE:
-            if length < MESSAGE_HEAD.size:
-                raise McapError(f"a message record of {length} bytes")
-            channel, sequence, log_time, publish_time = MESSAGE_HEAD.unpack_from(data, body)
-            payload = data[body + MESSAGE_HEAD.size : pos]
-            records.append(Message(channel, log_time, payload, publish_time, sequence))
-        elif opcode == Opcode.SCHEMA:
-            records.append(Schema.read(ReadDataStream(io.BytesIO(data[body:pos]))))
-        elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(ReadDataStream(io.BytesIO(data[body:pos]))))
-    return records
