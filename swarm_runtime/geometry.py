@@ -10,8 +10,12 @@ bus; the wire message of the runtime is converted to and from these at the proce
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import shapely
 
 MIN_SEGMENT = 1e-6  # m: consecutive waypoints closer than this are "coincident"
 
@@ -68,6 +72,25 @@ def boundary_chains(
     normals."""
     off = half_widths[:, None] * normals
     return centreline + off, centreline - off
+
+
+def region_between(left: np.ndarray, right: np.ndarray) -> shapely.Polygon:
+    """The tube's region between its boundary chains (n, 2): the union of the quadrangles between
+    consecutive cross-sections. Without folds and without the tube overlapping itself the
+    boundary ring is exactly that union, at O(n) cost; else the union itself (its largest part
+    if it falls apart). Prepared for repeated queries."""
+    import shapely  # only the callers that build regions pay for it
+
+    ring = shapely.Polygon(np.concatenate([right, left[::-1]]))
+    if ring.is_valid:
+        poly = ring
+    else:
+        quads = np.stack([right[:-1], right[1:], left[1:], left[:-1]], axis=1)
+        poly = shapely.union_all(shapely.make_valid(shapely.polygons(quads)))
+        if not isinstance(poly, shapely.Polygon):
+            poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
+    shapely.prepare(poly)
+    return poly
 
 
 @dataclass(frozen=True)

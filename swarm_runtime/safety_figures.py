@@ -13,10 +13,10 @@ clearance to the effective tube, altitude band included). A tick's figures use i
 and the newest tube state stamped at or before it, as the analyzer pairs them, so their minima
 over a run are `swarm analyze`'s d_min and min boundary clearance.
 
-`EffectiveTube` is the effective region of a tube state, built as tube_service.tube.Tube builds
-its region (the same boundary chains of swarm_runtime.geometry and the same shapely operations,
-so the same clearances to the bit; tests/test_safety_figures.py holds the two together); it lives
-here because the recorder is in the base layer, which imports nothing above it.
+`EffectiveTube` is the effective region of a tube state, built by the function that builds
+tube_service.tube.Tube's region (swarm_runtime.geometry.region_between, on the same boundary
+chains: the same clearances to the bit; tests/test_safety_figures.py holds the two together); it
+lives here because the recorder is in the base layer, which imports nothing above it.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from swarm_runtime.geometry import (
     TubeGeometryError,
     boundary_chains,
     effective_radii,
+    region_between,
     waypoint_frames,
 )
 from swarm_runtime.messages import AgentState, Message, SafetyFigures, TubeState
@@ -48,7 +49,7 @@ class EffectiveTube:
         _, normals, _ = waypoint_frames(c)  # TubeGeometryError for a centreline that is no tube
         left, right = boundary_chains(c, normals, effective_radii(radii, m.r_safe))
         self.z_min, self.z_max = m.z_min, m.z_max
-        self.polygon = _region(left, right)
+        self.polygon = region_between(left, right)
         self._boundary = self.polygon.boundary
         shapely.prepare(self._boundary)
 
@@ -61,21 +62,6 @@ class EffectiveTube:
         pts = shapely.points(np.asarray(points_xy, dtype=float).reshape(-1, 2))
         d = shapely.distance(self._boundary, pts)
         return np.where(shapely.covers(self.polygon, pts), d, -d)
-
-
-def _region(left: np.ndarray, right: np.ndarray) -> shapely.Polygon:
-    """The union of the quadrangles between cross-sections: the boundary ring when it does not
-    overlap itself (then the two are the same, at O(n) cost), else the union itself."""
-    ring = shapely.Polygon(np.concatenate([right, left[::-1]]))
-    if ring.is_valid:
-        poly = ring
-    else:
-        quads = np.stack([right[:-1], right[1:], left[1:], left[:-1]], axis=1)
-        poly = shapely.union_all(shapely.make_valid(shapely.polygons(quads)))
-        if not isinstance(poly, shapely.Polygon):
-            poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
-    shapely.prepare(poly)
-    return poly
 
 
 def effective_tube(m: TubeState) -> EffectiveTube | None:

@@ -25,6 +25,7 @@ from swarm_runtime.geometry import (
     boundary_chains,
     effective_radii,
     left_normal,
+    region_between,
     waypoint_frames,
 )
 from swarm_runtime.obstacles import Obstacle
@@ -192,19 +193,7 @@ class Tube:
         return {flag: self._build_polygon(flag) for flag in (True, False)}
 
     def _build_polygon(self, effective: bool) -> shapely.Polygon:
-        left, right = self.boundary_chains(effective)
-        ring = shapely.Polygon(np.concatenate([right, left[::-1]]))
-        if ring.is_valid:
-            # Without folds (checked at build time) and without the tube overlapping itself,
-            # the boundary ring is exactly the union of the quadrangles, at O(n) cost.
-            poly = ring
-        else:
-            quads = shapely.make_valid(shapely.polygons(self.quads(effective)))
-            poly = shapely.union_all(quads)
-            if not isinstance(poly, shapely.Polygon):
-                poly = max(getattr(poly, "geoms", [poly]), key=lambda g: g.area)
-        shapely.prepare(poly)
-        return poly
+        return region_between(*self.boundary_chains(effective))
 
     @cached_property
     def _boundary(self) -> shapely.Geometry:
