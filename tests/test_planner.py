@@ -515,7 +515,9 @@ def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
     """A neighbour's APT older than 1.5 steps: its collision rows are scaled by
     stale_collision_price (dearer to violate in the slack QP), the constraint they state is the
     same, so the hard plan is too."""
-    cfg = PlannerConfig(announce_first_step=False)  # the first step solves
+    # The first step solves; fresh rows priced alike at every step (step_price_exponent inf),
+    # so the stale price is the only factor between the two.
+    cfg = PlannerConfig(announce_first_step=False, step_price_exponent=math.inf)
     hull = box_hull(-3, 3, -3, 3, [2.0, 0.0, 1.0])
     x = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
     qps, plans = [], []
@@ -589,7 +591,11 @@ def test_a_plan_that_gives_up_part_of_its_half_says_how_much_per_step() -> None:
 def test_a_neighbours_shortfall_is_kept_on_top_of_our_half_if_fresh() -> None:
     """Rows against a neighbour that gave up s_k at our step times ask s_k more; from a stale
     APT they do not (its rows are priced up instead), nor with shortfall_margin off."""
-    cfg = PlannerConfig(announce_first_step=False, time_budget_ms=math.inf)
+    # Fresh rows priced alike at every step (step_price_exponent inf): the bounds compared are
+    # in metres at every step.
+    cfg = PlannerConfig(
+        announce_first_step=False, time_budget_ms=math.inf, step_price_exponent=math.inf
+    )
     given = np.linspace(0.0, 0.14, cfg.K)
     rows = {}
     for name, c, g, age in [
