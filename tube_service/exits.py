@@ -128,6 +128,8 @@ class ExitAssigner:
     def _ride(self, tube: Tube, changed: dict[int, AgentTask]) -> None:
         """Place every slot at its station and lateral offset on `tube`; the holders of those
         that moved by more than _RIDE_TOLERANCE get their slot's new place."""
+        if self.slots.size == 0:  # no agent has an exit slot: nothing rides
+            return
         s = np.array([tube.s_at_station(float(u)) for u in self._station])
         placed = tube.point_at(s) + self._lateral[:, None] * tube.normal_at(s)
         moved = np.linalg.norm(placed - self.slots[:, :2], axis=1) > _RIDE_TOLERANCE
