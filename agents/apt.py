@@ -28,7 +28,7 @@ class APT:
     cooperative: bool = True  # False: silent, dead or an obstacle -> the receiver takes it all
     margin: float = 0.0  # extra separation (m) the receiver keeps from this neighbour
     # (K,) or None: more (m) to keep at each point's time, what the sender's plan gave up of
-    # its half of the receiver's separation (agents.planner.Planner._shortfalls).
+    # its half of the receiver's separation (agents.planner.outputs.Outputs.shortfalls).
     shortfall: np.ndarray | None = None
 
     def at(self, times: np.ndarray) -> np.ndarray:

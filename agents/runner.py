@@ -186,7 +186,8 @@ class AgentRunner:
             cached = self._points[j] = (m.seq, apt_points(m))
         r, h = self.robustness, self.config.h
         t0 = m.t0_ns * 1e-9
-        # What its plan gave up of its half of our separation, we keep (Planner._shortfalls).
+        # What its plan gave up of its half of our separation, we keep
+        # (agents.planner.outputs.Outputs.shortfalls).
         given = m.shortfalls.get(self.agent_id)
         given_up = None if given is None else np.asarray(given, dtype=float)
         if not r.delay_handling:

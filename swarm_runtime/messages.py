@@ -132,7 +132,7 @@ class AptMsg(Message, frozen=True):
     margin: NonNeg = 0.0
     # Neighbour id -> how far (m) each point of this plan falls short of its half of their
     # separation (one value per point): the neighbour keeps that much more
-    # (agents.planner.Planner._shortfalls).
+    # (agents.planner.outputs.Outputs.shortfalls).
     shortfalls: Annotated[dict[Id, NonNegList], _Max] = {}
 
     def __post_init__(self) -> None:

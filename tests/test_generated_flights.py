@@ -21,7 +21,8 @@ def test_a_squeezed_crossing_plans_every_pair_r_safe_apart() -> None:
     at 0.42 m/s): the crowd beside the obstacle is squeezed between the bending wall and each
     other and the slack rung decides who gives way. With only step 1's separation priced up, the
     shortfalls were left at step 2, flown on the next plan where no input can repair them: agents
-    10 and 14 planned 0.357 m apart at t = 10.4 s (Planner._reach_price_factors)."""
+    10 and 14 planned 0.357 m apart at t = 10.4 s
+    (agents.planner.collision_rows.reach_price_factors)."""
     m = simulate(resolve(SCENARIOS / "gen-crossing-10.toml", ["run.duration=11.0"])).metrics
     assert m.planned_separation_violations == 0 and m.d_min_planned_m >= m.r_safe_m, m
     assert m.collisions == 0 and m.tube_violations == 0 and m.obstacle_collisions == 0, m

@@ -164,6 +164,7 @@ def test_the_state_observer_follows_a_plan_made_between_two_of_its_steps() -> No
     the previous one: the observer still corrects that plan's state there (interpolated by its
     own inputs) instead of restarting from the raw, noisy measurement."""
     from agents.planner import PlanInput, Planner
+    from agents.planner.estimator import estimate, predicted
 
     planner = Planner(0, CFG)
     hull = HullConstraint(A=np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]),
@@ -180,10 +181,11 @@ def test_the_state_observer_follows_a_plan_made_between_two_of_its_steps() -> No
     t = 3 * H + 0.013  # 13 ms past the previous plan's first step
     true = fly(np.concatenate([out.positions[0], out.velocities[0]]),
                InputSchedule(out.inputs[1:2]), 3 * H, 0.013)  # fmt: skip
-    np.testing.assert_allclose(planner._predicted(t, between=True), true, atol=1e-12)
+    np.testing.assert_allclose(predicted(planner.state.plan, H, t, between=True), true, atol=1e-12)
     noisy = true + np.array([0.05, -0.05, 0.0, 0.0, 0.0, 0.0])
-    estimate = planner._estimate(t, noisy, between=True)
-    assert np.linalg.norm(estimate[:3] - true[:3]) < 0.5 * 0.05 * math.sqrt(2)
+    state = planner.state
+    estimated, _ = estimate(CFG, state.plan, state.filtered, t, noisy, between=True)
+    assert np.linalg.norm(estimated[:3] - true[:3]) < 0.5 * 0.05 * math.sqrt(2)
     # A plan not flown by time (a vehicle's own controller follows its setpoints): between its
     # steps the observer has nothing to compare with and takes the measurement.
-    assert planner._predicted(t) is None
+    assert predicted(planner.state.plan, H, t) is None

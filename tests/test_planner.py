@@ -10,7 +10,7 @@ import msgspec
 import numpy as np
 import pytest
 
-import agents.planner as planner_mod
+import agents.planner.problems as problems_mod
 from agents.apt import APT
 from agents.collision import fallback_normals, halfspaces, scaled_distance
 from agents.model import rollout
@@ -229,22 +229,22 @@ def test_r_safe_derived_when_not_set() -> None:
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_problems_are_allocated_once(backend: str, monkeypatch) -> None:
     calls = []
-    real = planner_mod.make_solver
+    real = problems_mod.make_solver
     monkeypatch.setattr(
-        planner_mod, "make_solver", lambda *a, **k: calls.append(1) or real(*a, **k)
+        problems_mod, "make_solver", lambda *a, **k: calls.append(1) or real(*a, **k)
     )
     cfg = paper_config(solver=backend)
     planner = Planner(0, cfg)
     assert len(calls) == 2  # the hard problem and the slack problem, once
-    pattern = (planner.A_hard.indices.copy(), planner.A_hard.indptr.copy())
+    pattern = (planner.problems.A.indices.copy(), planner.problems.A.indptr.copy())
     x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
     for step in range(12):
         nbrs = neighbours_at([0.3 + 0.2 * step, 0.5], cfg)  # active sets change every step
         hull = box_hull(-5, 5 + step, -1, 1, [3.0, 0, 1])  # and so does the hull
         planner.step(PlanInput(0.2 * step, x0, hull, nbrs, np.zeros(3)))
     assert len(calls) == 2
-    np.testing.assert_array_equal(planner.A_hard.indices, pattern[0])
-    np.testing.assert_array_equal(planner.A_hard.indptr, pattern[1])
+    np.testing.assert_array_equal(planner.problems.A.indices, pattern[0])
+    np.testing.assert_array_equal(planner.problems.A.indptr, pattern[1])
 
 
 # --------------------------------------------------------------------------------- closed loop
@@ -716,7 +716,7 @@ def test_a_slack_problem_daqp_cannot_solve_goes_to_osqp_not_to_the_fallback(
     planner = Planner(0, cfg)
     failed = QPResult(x=None, ok=False, status="iteration limit", iterations=4001,
                                   solve_ms=0.0)  # fmt: skip
-    monkeypatch.setattr(planner.slack, "solve", lambda time_limit_s=0.0: failed)
+    monkeypatch.setattr(planner.problems.slack, "solve", lambda time_limit_s=0.0: failed)
     hull = box_hull(-2, 2, -0.5, 0.5, [1.5, 0.0, 1.0])
     x0 = np.array([0.0, 0.9, 1.0, 0.0, 0.0, 0.0])  # outside its hull: straight to the slack rung
     hull = HullConstraint(A=hull.A, b=hull.b, z_min=0.5, z_max=1.5, subgoal=hull.subgoal,

@@ -133,7 +133,8 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     first_step_collision_price: PriceFactor = 10.0
     # Rows of later steps cost first_step_collision_price / k^step_price_exponent (at least 1)
     # against a fresh cooperative neighbour: what a step-k shortfall leaves is flown k - 1 steps
-    # later, when little can repair it (Planner._reach_price_factors). inf: step 1 alone.
+    # later, when little can repair it (agents.planner.collision_rows.reach_price_factors).
+    # inf: step 1 alone.
     step_price_exponent: NonNegative = 2.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.

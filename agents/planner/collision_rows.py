@@ -1,0 +1,310 @@
+"""Collision rows (docs/METHOD.md, "Collision avoidance"): neighbours' APTs validated, the
+hull's moving obstacles as non-cooperative neighbours, risk-aware activation, the normals
+(held, planar, relinearised, horizontal at an obstacle), and the half-spaces written into the
+constraint matrix and the lower bounds, priced by how far the neighbour can be trusted."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.apt import APT, check_apt, evaluate_apts, shortfalls_at
+from agents.collision import (
+    fallback_normals,
+    halfspaces,
+    held_directions,
+    risk_activation,
+    scaled_distance,
+)
+from agents.planner.layout import Horizon, Layout
+from agents.planner.limits import INF
+from agents.planner.tube import tube_margin
+from swarm_runtime.config.planner import PlannerConfig
+from swarm_runtime.geometry import HullConstraint
+
+STALE_STEPS = 1.5  # a neighbour's APT older than this many steps is stale (synchronous: 1)
+
+
+def reach_price_factors(cfg: PlannerConfig, K: int) -> np.ndarray:
+    """Slack price factors of a cooperative neighbour's separation rows, steps 1..K.
+
+    From the free response, an input moves step k's planned position by up to
+    a_max (k h)^2 / 2: four centimetres at step 1, sixteen at step 2. A shortfall left at
+    step 2 is at step 1 on the next plan, where almost nothing can repair it, so a row costs
+    the step-1 price divided by k^step_price_exponent (at least the tube rows' price). Step
+    1's own price is in the slack weights (first_step_collision_price). Measured on the
+    generated battery (docs/BENCHMARKS.md): with step 1 alone priced up, squeezed pairs
+    planned 0.36-0.40 m apart in 17 of 200 scenarios.
+    """
+    k = np.arange(1, K + 1, dtype=float)
+    first = cfg.first_step_collision_price
+    factors = np.maximum(1.0, first / k**cfg.step_price_exponent)
+    factors[0] = 1.0
+    return factors
+
+
+@dataclass(frozen=True)
+class ImposedRows:
+    """The collision rows one solve imposed: whose, how scaled, what the neighbours gave up."""
+
+    active: tuple[tuple[int, int], ...]  # (neighbour id, k_risk 1-based)
+    rejected: int  # APTs refused by check_apt
+    ids: np.ndarray  # (n,) the imposed neighbours, in row-block order
+    given: np.ndarray  # (n, K) the shortfall of its own each asked us to carry (given_up)
+    scale: np.ndarray  # (n K,) the factor each row was scaled by (its slack price factor)
+    noncoop: bool  # a non-cooperative neighbour is among them
+    values: np.ndarray  # the matrix entries with these rows (the input buffer when none)
+    written: bool  # `values` is a new buffer
+
+
+@dataclass(frozen=True)
+class _Selected:
+    """The active neighbours, nearest first when more than the layout holds."""
+
+    sel: np.ndarray  # indices into the valid APTs
+    k_risk: np.ndarray  # (valid,) 0-based first step at risk
+    others: np.ndarray  # (valid, K, 3) their points at t+h..t+Kh
+    now: np.ndarray  # (valid, 3) their points at t
+    ids: np.ndarray
+    coop: np.ndarray
+    obstacle: np.ndarray
+    margin: np.ndarray
+    given: np.ndarray  # (valid, K)
+
+
+class Collisions:
+    """The collision rows of one planner."""
+
+    def __init__(self, agent_id: int, cfg: PlannerConfig, lay: Layout, hz: Horizon) -> None:
+        self.agent_id, self.cfg, self.lay, self.hz = agent_id, cfg, lay, hz
+        self.r_safe = cfg.r_safe
+        self.backoff = cfg.constraint_backoff
+        self.tube_margin = tube_margin(cfg)
+        self._reach_prices = reach_price_factors(cfg, hz.K)
+        self._no_ids = np.zeros(0, dtype=np.intp)
+        self._no_given = np.zeros((0, hz.K))
+        self._no_scale = np.zeros(0)
+
+    def rows(
+        self,
+        neighbours: Sequence[APT],
+        t: float,
+        x0: np.ndarray,
+        own: np.ndarray,
+        P0: np.ndarray,
+        own_now: np.ndarray,
+        l: np.ndarray,
+        values: np.ndarray,
+        band: float | None = None,
+        noncoop_from_now: bool = False,
+    ) -> ImposedRows:
+        """Validate APTs, activate, and write the collision half-spaces of the active set: their
+        entries into a copy of `values`, their lower bounds into l. `own_now` is p_bar_i at t.
+        `noncoop_from_now`: non-cooperative neighbours' rows along the direction from their
+        APT points to our current position (Planner._relinearised)."""
+        valid, rejected = self._valid(neighbours)
+        none = ImposedRows(
+            (), rejected, self._no_ids, self._no_given, self._no_scale, False, values, False
+        )
+        if not valid or self.lay.N == 0:
+            return none
+        s = self._select(valid, t, x0, own, own_now)
+        if s is None:
+            return none
+        sel = s.sel
+        directions = self._directions(s, own, own_now, band, noncoop_from_now)
+        C, rhs = halfspaces(
+            own,
+            s.others[sel],
+            self.r_safe,
+            self.cfg.theta_z,
+            s.coop[sel],
+            s.margin[sel, None] + s.given[sel],
+            fallback_normals(self.agent_id, s.ids[sel]),
+            directions,
+        )
+        scale = self._prices(valid, s, t)
+        new_values, low = self._write(C * scale[..., None], rhs * scale, scale, s, P0, values)
+        n_act = sel.size
+        l[self.lay.coll.start : self.lay.coll.start + n_act * self.hz.K] = low.ravel()
+        active_ids = tuple((int(s.ids[j]), int(s.k_risk[j]) + 1) for j in sel)
+        return ImposedRows(
+            active_ids,
+            rejected,
+            s.ids[sel],
+            s.given[sel],
+            scale.ravel(),
+            bool(np.any(~s.coop[sel])),
+            new_values,
+            True,
+        )
+
+    def _valid(self, neighbours: Sequence[APT]) -> tuple[list[APT], int]:
+        """The APTs check_apt accepts, less our own, and how many it refused."""
+        valid: list[APT] = []
+        rejected = 0
+        for apt in neighbours:
+            if check_apt(apt) is not None:
+                rejected += 1
+            elif apt.agent_id != self.agent_id:
+                valid.append(apt)
+        return valid, rejected
+
+    def _select(
+        self, valid: list[APT], t: float, x0: np.ndarray, own: np.ndarray, own_now: np.ndarray
+    ) -> _Selected | None:
+        """Risk-aware activation (or all in range): the neighbours whose rows are imposed."""
+        cfg = self.cfg
+        pts = evaluate_apts(valid, t + self.hz.kh)  # (N, K+1, 3): at t, t+h, ..., t+Kh
+        ids = np.array([a.agent_id for a in valid])
+        obstacle = ids < 0
+        if np.any(obstacle):  # at our own altitude, step by step: horizontal separation
+            pts[obstacle, 0, 2] = own_now[2]
+            pts[obstacle, 1:, 2] = own[None, :, 2]
+        in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
+        margin = np.array([float(a.margin) for a in valid])
+        given = self.given_up(valid, t)  # (N, K)
+        coop = np.array([bool(a.cooperative) for a in valid])
+        others = pts[:, 1:]
+        if cfg.activation == "always":
+            d_min = scaled_distance(own[None], others, cfg.theta_z).min(axis=1)
+            active, k_risk = in_range, np.zeros(len(valid), dtype=np.intp)
+        else:
+            act = risk_activation(
+                own,
+                others,
+                self.r_safe + margin + given.max(axis=1) + cfg.activation_margin,
+                cfg.theta_z,
+            )
+            active, k_risk, d_min = act.active & in_range, act.k_risk, act.min_distance
+        sel = np.flatnonzero(active)
+        if sel.size == 0:
+            return None
+        if sel.size > self.lay.N:  # keep the nearest
+            sel = sel[np.argsort(d_min[sel], kind="stable")[: self.lay.N]]
+        return _Selected(sel, k_risk, others, pts[:, 0], ids, coop, obstacle, margin, given)
+
+    def _directions(
+        self,
+        s: _Selected,
+        own: np.ndarray,
+        own_now: np.ndarray,
+        band: float | None,
+        noncoop_from_now: bool,
+    ) -> np.ndarray | None:
+        """The rows' normals where they are not the usual ones (own - other, per step)."""
+        cfg, sel = self.cfg, s.sel
+        others = s.others[sel]
+        directions = None
+        if cfg.normals == "held":
+            directions = held_directions(
+                own, others, own_now, s.now[sel], self.r_safe, cfg.theta_z, cfg.normal_twist
+            )
+        planar = self.planar(band)
+        if planar:
+            # The band cannot hold a vertical separation (theta_z r'_min): a normal with a z
+            # component only makes the pair push each other up and down against the band
+            # (noise in z starts it). Horizontal normals keep |dxy| >= r'_min, hence the
+            # ellipsoidal distance too.
+            directions = (own[None] - others) if directions is None else directions.copy()
+            directions[..., 2] = 0.0
+        if noncoop_from_now and np.any(~s.coop[sel]):
+            nc = ~s.coop[sel]
+            directions = (own[None] - others) if directions is None else directions.copy()
+            directions[nc] = own_now[None, None, :] - others[nc]
+            if planar:
+                directions[..., 2] = 0.0
+        if np.any(s.obstacle[sel]):
+            # An obstacle stands on the ground and reaches above the band: no passing over it.
+            directions = (own[None] - others) if directions is None else directions.copy()
+            directions[s.obstacle[sel], :, 2] = 0.0
+        return directions
+
+    def _prices(self, valid: list[APT], s: _Selected, t: float) -> np.ndarray:
+        """(n_act, K) the factor each neighbour's rows are scaled by, per step.
+
+        Rows of a neighbour whose plan is stale or who does not cooperate are scaled up, which
+        multiplies their price in the slack QP (the hard QP is unchanged): such a neighbour
+        may not be where, or avoid us as, we assume, so its separation must give way last.
+        A fresh cooperative neighbour's rows are priced by how little the plan can still move
+        there (reach_price_factors): a shortfall planned a few steps ahead is flown a few
+        steps later, when no input can undo it.
+        """
+        sel = s.sel
+        age = t - np.array([valid[j].t0 for j in sel])
+        stale = ~s.coop[sel] | (age > STALE_STEPS * self.hz.h)
+        return np.where(stale[:, None], self.cfg.stale_collision_price, self._reach_prices[None, :])
+
+    def _write(
+        self,
+        C: np.ndarray,
+        rhs: np.ndarray,
+        scale: np.ndarray,
+        s: _Selected,
+        P0: np.ndarray,
+        values: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The scaled rows' entries into a copy of `values`, and their lower bounds (n_act, K):
+        C U >= rhs - C P0, tightened by the backoff and (after step 1) the buffer, free before
+        the first step at risk less risk_lead."""
+        cfg, lay, K = self.cfg, self.lay, self.hz.K
+        t_rows, _, t_axis, t_coef = lay.coll_t
+        n_act = s.sel.size
+        start = lay.coll_start
+        out = values.copy()
+        out[start : start + n_act * lay.coll_len] = (C[:, t_rows, t_axis] * t_coef).ravel()
+        low = rhs - np.einsum("skd,kd->sk", C, P0) + self.backoff * scale
+        low[:, 1:] += cfg.collision_buffer * scale[:, 1:]  # in metres, as the row is scaled
+        first = np.maximum(s.k_risk[s.sel] - cfg.risk_lead, 0)
+        low[np.arange(K)[None, :] < first[:, None]] = -INF
+        return out, low
+
+    def planar(self, band: float | None) -> bool:
+        """Collision normals horizontal: always, never, or when the band is too low ("auto").
+
+        Too low for what the rows ask: two agents one above the other keep theta_z (r'_min +
+        2 collision_buffer) apart in z, and their centres may use the band less the altitude
+        rows' tightening (tube_margin, capped by altitude_margin_share, and the backoff) at
+        each end. A band taller than theta_z r'_min but not than that makes a vertical
+        separation that no pair of plans can keep: the pair is pushed against the floor and
+        the ceiling, the hard QP is infeasible and the slack plan leaves the band.
+        """
+        mode = self.cfg.planar_normals
+        if mode == "auto":
+            if band is None:
+                return False
+            tight = min(self.tube_margin, self.cfg.altitude_margin_share * band)
+            usable = band - 2.0 * (tight + self.backoff)
+            return usable < self.cfg.theta_z * (self.r_safe + 2.0 * self.cfg.collision_buffer)
+        return bool(mode)
+
+    def obstacle_apts(self, hull: HullConstraint) -> list[APT]:
+        """The hull's moving obstacles as non-cooperative neighbours with negative ids (-1 - id):
+        points at their path's times, a margin that makes the row keep their disc plus r'/2
+        (at least r', the row's own), horizontal normals (_directions: they stand on the
+        ground, taller than the band)."""
+        paths = getattr(hull, "obstacles", ())
+        if not self.cfg.obstacle_rows or not paths:
+            return []
+        out = []
+        for o in paths:
+            c = np.asarray(o.centres, dtype=float).reshape(-1, 2)
+            points = np.column_stack([c, np.zeros(len(c))])
+            margin = max(0.0, float(o.radius) + 0.5 * self.r_safe - self.r_safe)
+            out.append(APT(-1 - int(o.obstacle_id), o.t0 - o.h, o.h, points, False, margin))
+        return out
+
+    def given_up(self, apts: Sequence[APT], t: float) -> np.ndarray:
+        """(N, K): what each neighbour's plan gave up of its half of our separation, at our
+        step times t + h .. t + Kh; kept on top of our half if shortfall_margin is on."""
+        if not self.cfg.shortfall_margin:
+            return np.zeros((len(apts), self.hz.K))
+        given = shortfalls_at(apts, t + self.hz.kh[1:])
+        # Only from a neighbour that planned with our latest plan (one step old: it answers
+        # it). A stale one's rows are priced up already (stale_collision_price); its shortfall
+        # on top would push us out of the tube for a squeeze that may be long over.
+        fresh = np.array([a.cooperative and t - a.t0 <= STALE_STEPS * self.hz.h for a in apts])
+        given[~fresh] = 0.0
+        return given
