@@ -420,6 +420,26 @@ def test_reset_forgets_the_previous_plan() -> None:
     assert out.inputs[0][0] < 0
 
 
+def test_a_step_is_a_function_of_its_state_which_it_leaves_unchanged() -> None:
+    """Planner.plan(state, inputs) -> (outputs, state): the state it is given is not changed,
+    so a second call on it (as the relinearised retry makes) plans the same step again."""
+    cfg = paper_config()
+    planner = Planner(0, cfg)
+    x0 = np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.0])
+    hull = box_hull(-5, 5, -1, 1, [4, 0, 1])
+    planner.step(PlanInput(0.0, x0, hull, neighbours_at([1.0], cfg), np.zeros(3)))
+    state = planner.state
+    values, plan = state.values.copy(), state.plan
+    inp = PlanInput(cfg.h, x0, hull, neighbours_at([0.8], cfg), np.zeros(3))
+    first, after = planner.plan(state, inp)
+    second, again = planner.plan(state, inp)
+    assert planner.state is state and state.plan is plan and after.plan is not None
+    np.testing.assert_array_equal(state.values, values)
+    assert after.plan.t == cfg.h and first.diag.active == second.diag.active != ()
+    np.testing.assert_allclose(second.inputs, first.inputs, atol=1e-9)  # up to the warm start
+    np.testing.assert_array_equal(again.values, after.values)
+
+
 def test_hull_marked_outside_goes_straight_to_soft_tube_rows() -> None:
     cfg = paper_config()
     hull = box_hull(-2, 2, -0.5, 0.5, [1.0, 0.0, 1.0])

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,9 @@ from agents.planner.limits import INF
 from agents.planner.tube import tube_margin
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.geometry import HullConstraint
+
+if TYPE_CHECKING:
+    from agents.planner.state import StepContext
 
 STALE_STEPS = 1.5  # a neighbour's APT older than this many steps is stale (synchronous: 1)
 
@@ -89,32 +93,28 @@ class Collisions:
 
     def rows(
         self,
-        neighbours: Sequence[APT],
-        t: float,
-        x0: np.ndarray,
-        own: np.ndarray,
-        P0: np.ndarray,
+        ctx: StepContext,
         own_now: np.ndarray,
         l: np.ndarray,
-        values: np.ndarray,
-        band: float | None = None,
         noncoop_from_now: bool = False,
     ) -> ImposedRows:
-        """Validate APTs, activate, and write the collision half-spaces of the active set: their
-        entries into a copy of `values`, their lower bounds into l. `own_now` is p_bar_i at t.
-        `noncoop_from_now`: non-cooperative neighbours' rows along the direction from their
-        APT points to our current position (Planner._relinearised)."""
-        valid, rejected = self._valid(neighbours)
+        """Validate the context's APTs, activate, and write the collision half-spaces of the
+        active set: their entries into a copy of the context's value buffer, their lower bounds
+        into l. `own_now` is p_bar_i at t. `noncoop_from_now`: non-cooperative neighbours' rows
+        along the direction from their APT points to our current position
+        (Planner._relinearised)."""
+        t, own, values = ctx.t, ctx.own, ctx.values
+        valid, rejected = self._valid(ctx.neighbours)
         none = ImposedRows(
             (), rejected, self._no_ids, self._no_given, self._no_scale, False, values, False
         )
         if not valid or self.lay.N == 0:
             return none
-        s = self._select(valid, t, x0, own, own_now)
+        s = self._select(valid, t, ctx.x0, own, own_now)
         if s is None:
             return none
         sel = s.sel
-        directions = self._directions(s, own, own_now, band, noncoop_from_now)
+        directions = self._directions(s, own, own_now, ctx.band, noncoop_from_now)
         C, rhs = halfspaces(
             own,
             s.others[sel],
@@ -126,7 +126,7 @@ class Collisions:
             directions,
         )
         scale = self._prices(valid, s, t)
-        new_values, low = self._write(C * scale[..., None], rhs * scale, scale, s, P0, values)
+        new_values, low = self._write(C * scale[..., None], rhs * scale, scale, s, ctx.P0, values)
         n_act = sel.size
         l[self.lay.coll.start : self.lay.coll.start + n_act * self.hz.K] = low.ravel()
         active_ids = tuple((int(s.ids[j]), int(s.k_risk[j]) + 1) for j in sel)

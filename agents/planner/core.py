@@ -29,7 +29,8 @@ from swarm_runtime.config.planner import PlannerConfig
 
 
 class Planner:
-    """One agent's DMPC planner: allocate once, then `step()` every h seconds."""
+    """One agent's DMPC planner: allocate once, then `step()` every h seconds (or `plan()` on
+    a state of one's own)."""
 
     def __init__(self, agent_id: int, config: PlannerConfig, max_hull_faces: int = 16) -> None:
         self.agent_id = int(agent_id)
@@ -75,6 +76,7 @@ class Planner:
     def _plan(
         self, state: PlanState, inp: PlanInput, t_start: float
     ) -> tuple[PlanOutput, PlanState]:
+        """The step: estimate, rung 0 or assemble, solve, and relinearise when it may help."""
         t = float(inp.t)
         x0 = np.asarray(inp.state, dtype=float).reshape(6)
         if not (math.isfinite(t) and np.all(np.isfinite(x0))):
@@ -114,7 +116,7 @@ class Planner:
         own = own_apt(state.plan, self.hz, t, P0)
         l, u = self.lay.l0.copy(), self.lay.u0.copy()
         velocity_bounds(l, u, self.lay, self.cfg, x0[3:], inp.speed_limit)
-        tube = self.tube.rows(inp.hull, t, x0, P0, l, u, state.values, state.hull_key)
+        tube = self.tube.rows(inp.hull, t, x0, P0, Bounds(l, u), state)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         neighbours = [*inp.neighbours, *self.collisions.obstacle_apts(inp.hull)]
         return StepContext(
@@ -140,18 +142,7 @@ class Planner:
         """The collision rows on top of `ctx`, the ladder, the outputs: the plan, the state
         after it, and whether a non-cooperative neighbour's rows were among those imposed."""
         l = ctx.bounds.l.copy()
-        rows = self.collisions.rows(
-            ctx.neighbours,
-            ctx.t,
-            ctx.x0,
-            ctx.own,
-            ctx.P0,
-            own_now(state.plan, ctx.t, ctx.x0),
-            l,
-            ctx.values,
-            ctx.band,
-            noncoop_from_now,
-        )
+        rows = self.collisions.rows(ctx, own_now(state.plan, ctx.t, ctx.x0), l, noncoop_from_now)
         bounds = Bounds(l, ctx.bounds.u)
         self.problems.hold(rows.values)
         assembly_ms = (time.perf_counter() - ctx.t_start) * 1e3

@@ -10,6 +10,7 @@ writes the changing entries into a copy of the COO value buffer (`Layout.values`
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,49 @@ class Bounds:
     u: np.ndarray
 
 
+class _Entries:
+    """COO entries of the constraint matrix, added block by block from row 0 down."""
+
+    def __init__(self) -> None:
+        self.rows: list[np.ndarray] = []
+        self.cols: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+        self.r0 = 0
+
+    def add(self, block: np.ndarray) -> int:
+        """A dense block's nonzeros; returns its first row."""
+        coo = sp.coo_matrix(block)
+        start = self.r0
+        self.rows.append(coo.row + start)
+        self.cols.append(coo.col)
+        self.vals.append(coo.data)
+        self.r0 += block.shape[0]
+        return start
+
+    def tile(
+        self,
+        template: tuple[np.ndarray, ...],
+        count: int,
+        K: int,
+        value: Callable[[np.ndarray, int], np.ndarray],
+    ) -> int:
+        """`count` row groups of K rows from one template, group m's entries `value(coef, m)`
+        (placeholders until a step writes them: nonzero, so the pattern keeps every entry);
+        returns the first row."""
+        start = self.r0
+        t_rows, t_cols, _, t_coef = template
+        for m in range(count):
+            self.rows.append(t_rows + start + m * K)
+            self.cols.append(t_cols)
+            self.vals.append(value(t_coef, m))
+        self.r0 += count * K
+        return start
+
+    def size(self) -> int:
+        """How many entries so far."""
+        return int(sum(v.size for v in self.vals))
+
+
 class Layout:
     """Row blocks and entry templates of the constraint matrix, built once per planner."""
 
@@ -56,47 +100,25 @@ class Layout:
         self.Dv, self.rho_v = limit_facets(cfg.limit_shape, cfg.polytope_facets)
         self.box = cfg.limit_shape == "box"
         self.theta_v, self.theta_u = np.array(cfg.theta_v), np.array(cfg.theta_u)
-        rows: list[np.ndarray] = []
-        cols: list[np.ndarray] = []
-        vals: list[np.ndarray] = []
-        r0 = 0
-
-        def add(block: np.ndarray) -> int:
-            nonlocal r0
-            coo = sp.coo_matrix(block)
-            rows.append(coo.row + r0)
-            cols.append(coo.col)
-            vals.append(coo.data)
-            start = r0
-            r0 += block.shape[0]
-            return start
-
+        e = _Entries()
         self.vel_rows = limit_matrix(pred.B_vel, self.theta_v, K, self.Dv, self.box)
         self.acc_rows = limit_matrix(np.eye(n), self.theta_u, K, self.Dv, self.box)
-        self.r_vel = add(self.vel_rows)
-        self.r_acc = add(self.acc_rows)
+        self.r_vel = e.add(self.vel_rows)
+        self.r_acc = e.add(self.acc_rows)
         Bz = pred.B_pos[2::3]
-        self.r_alt_lo = add(Bz)
-        self.r_alt_hi = add(Bz)
-        n_static = int(sum(v.size for v in vals))
+        self.r_alt_lo = e.add(Bz)
+        self.r_alt_hi = e.add(Bz)
+        n_static = e.size()
         # Hull and collision blocks: templates of one face / one neighbour slot, tiled.
         self.hull_t = self._template(pred, axes=(0, 1))
         self.coll_t = self._template(pred, axes=(0, 1, 2))
-        self.r_hull = r0
-        for m in range(max_faces):
-            rows.append(self.hull_t[0] + r0 + m * K)
-            cols.append(self.hull_t[1])
-            vals.append(self.hull_t[3] * (1.0 if m % 2 == 0 else -1.0))
-        r0 += max_faces * K
-        self.r_coll = r0
-        for s in range(self.N):
-            rows.append(self.coll_t[0] + r0 + s * K)
-            cols.append(self.coll_t[1])
-            vals.append(self.coll_t[3] / math.sqrt(3.0))
-        r0 += self.N * K
-        self.m = r0
-        self.rows, self.cols = np.concatenate(rows), np.concatenate(cols)
-        self.values = np.concatenate(vals)
+        self.r_hull = e.tile(
+            self.hull_t, max_faces, K, lambda c, m: c * (1.0 if m % 2 == 0 else -1.0)
+        )
+        self.r_coll = e.tile(self.coll_t, self.N, K, lambda c, m: c / math.sqrt(3.0))
+        self.m = e.r0
+        self.rows, self.cols = np.concatenate(e.rows), np.concatenate(e.cols)
+        self.values = np.concatenate(e.vals)
         self.hull_slice = slice(n_static, n_static + max_faces * self.hull_t[0].size)
         self.coll_start = self.hull_slice.stop
         self.coll_len = self.coll_t[0].size

@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.planner.layout import Horizon, Layout
+from agents.planner.layout import Bounds, Horizon, Layout
 from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.geometry import HullConstraint
+
+if TYPE_CHECKING:
+    from agents.planner.state import PlanState
 
 
 def tube_margin(cfg: PlannerConfig) -> float:
@@ -56,14 +60,12 @@ class Tube:
         t: float,
         x0: np.ndarray,
         P0: np.ndarray,
-        l: np.ndarray,
-        u: np.ndarray,
-        values: np.ndarray,
-        key: tuple[bytes, int] | None,
+        bounds: Bounds,
+        state: PlanState,
     ) -> TubeRows:
-        """Hull faces and altitude band into (l, u) over all K steps; the faces' entries into a
-        copy of `values` when they are not the ones `key` says it holds. A drifting hull's
-        faces move with it step by step, its sub-goal to where it holds.
+        """Hull faces and altitude band into `bounds` over all K steps; the faces' entries into
+        a copy of the state's value buffer when they are not the ones it holds. A drifting
+        hull's faces move with it step by step, its sub-goal to where it holds.
 
         The plan starts from the MEASURED state, and the true p_1 is the planned one minus the
         measurement error: a plan touching the boundary puts the truth outside about half of
@@ -71,6 +73,7 @@ class Tube:
         error may not be correctable within one step of a_max, the tightening gives way as far
         as needed to keep the row reachable (never past the untightened boundary).
         """
+        l, u = bounds.l, bounds.u
         hd = self.hull_data(hull, x0)
         shifts = self.drift(hull, t)  # (K, 2)
         if hd.z_lo is not None and hd.z_hi is not None:
@@ -82,9 +85,9 @@ class Tube:
         if hd.A.shape[0]:
             self._faces(hd.A, hd.b, P0, shifts, u)
         new_key = (hd.A.tobytes(), hd.A.shape[0])
-        if new_key == key:
-            return TubeRows(g, hd.note, values, new_key, False)
-        return TubeRows(g, hd.note, self._face_values(hd.A, values), new_key, True)
+        if new_key == state.hull_key:
+            return TubeRows(g, hd.note, state.values, new_key, False)
+        return TubeRows(g, hd.note, self._face_values(hd.A, state.values), new_key, True)
 
     def _altitude(
         self, z_lo: float, z_hi: float, P0: np.ndarray, l: np.ndarray, u: np.ndarray
