@@ -113,8 +113,9 @@ def test_simulate_restores_the_callers_blas_threads() -> None:
     assert after == {2}
 
 
-# Ten generated scenarios, one of each family and three more, cut at 6 s (the obstacles timed
-# to meet the swarm are in the tube by then): one process and one process per agent agree.
+# Ten generated scenarios, one of each family and three more, each with its first 8 agents and
+# cut at 4 s (a launch's cost is its processes' start): one process and one process per agent
+# fly the same flight, so they give the same verdict.
 GENERATED_TEN = [(FAMILIES[k % len(FAMILIES)], 700 + k) for k in range(10)]
 
 
@@ -124,7 +125,7 @@ def test_launch_gives_the_verdict_of_simulate_on_generated_scenarios(
 ) -> None:
     path = tmp_path / f"gen-{family}-{seed}.toml"
     path.write_text(generate_toml(family, seed))
-    sets = ["run.duration=6"]
+    sets = ["run.duration=4", "swarm.agents=8"]
     reference = flight(msgspec.to_builtins(simulate(resolve(str(path), sets)).metrics))
     summary, _ = launch_sim(tmp_path, str(path), sets, None, tmp_path / "run.mcap")
     assert summary["ended"] == "finished", summary

@@ -134,7 +134,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # Rows of later steps cost first_step_collision_price / k^step_price_exponent (at least 1)
     # against a fresh cooperative neighbour: what a step-k shortfall leaves is flown k - 1 steps
     # later, when little can repair it (agents.planner.collision_rows.reach_price_factors).
-    # inf: step 1 alone.
+    # At the default step-1 price, 4 or more leaves step 1 alone priced up (10 / 2^4 < 1).
     step_price_exponent: NonNegative = 2.0
     # Tube and collision rows are tightened by this much (m) so that a solution within the
     # solver's tolerance (OSQP stops at ~1e-4 relative residual) still keeps the true constraint.
