@@ -17,6 +17,16 @@ from tests.foxglove_client import FoxgloveClient
 from tools.bench.analyze import write_synthetic_log
 
 
+def _end(proc: subprocess.Popen[str]) -> None:
+    """End the replay this test started, by its own process id."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
 def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) -> None:
     log = write_synthetic_log(tmp_path / "live.mcap", agents=3, duration_s=1.0, run_id="live-t")
     with log.path.open("rb") as f:
@@ -58,12 +68,7 @@ def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) ->
         assert figures.clearance_min_m is not None
         client.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        _end(proc)
 
 
 def test_replay_makes_the_safety_figures_of_a_log_recorded_without_them(tmp_path: Path) -> None:
@@ -96,9 +101,4 @@ def test_replay_makes_the_safety_figures_of_a_log_recorded_without_them(tmp_path
         assert served == recorded
         client.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        _end(proc)
