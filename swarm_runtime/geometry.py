@@ -172,3 +172,21 @@ def interpolate(points: np.ndarray, t0: np.ndarray, h: np.ndarray, times: np.nda
     if K == 1:
         return lower
     return lower + frac * (points[rows, i0 + 1] - lower)
+
+
+def line_crossings(
+    verts: np.ndarray, origin: np.ndarray, tang: np.ndarray, norm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each line origin_i + eta n_i crosses a convex polygon: (hit, eta_lo, eta_hi)."""
+    rel = verts[None, :, :] - origin[:, None, :]  # (m, k, 2)
+    w = np.einsum("mkj,mj->mk", rel, tang)
+    eta = np.einsum("mkj,mj->mk", rel, norm)
+    w1 = np.concatenate((w[:, 1:], w[:, :1]), axis=1)  # each vertex's successor (np.roll)
+    eta1 = np.concatenate((eta[:, 1:], eta[:, :1]), axis=1)
+    cross = (w * w1 <= 0.0) & (w != w1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(cross, w / (w - w1), 0.0)
+    ex = eta + f * (eta1 - eta)
+    lo = np.where(cross, ex, np.inf).min(axis=1)
+    hi = np.where(cross, ex, -np.inf).max(axis=1)
+    return cross.any(axis=1), lo, hi

@@ -50,8 +50,10 @@ import shapely
 from scipy.ndimage import maximum_filter1d
 
 from swarm_runtime.config.tube import ElasticConfig
+from swarm_runtime.geometry import line_crossings
 from swarm_runtime.obstacles import Obstacle
 from tube_service.tube import Tube, TubeGeometryError
+from tube_service.wall_motion import WallMotion
 
 _AHEAD_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for the look-ahead tube
 _SWEEP_SAMPLES = 3  # footprints joined to cover an obstacle's path over the prediction horizon
@@ -59,49 +61,6 @@ _AREA_TOL = 1e-8  # m^2: an overlap smaller than this is touching, not intrusion
 _YIELD_ROUNDS = 3  # holds tried before a wall that would pass over an agent stays where it is
 _YIELD_RAMP = 1.0  # m of arc length over which a held stretch joins the moving tube
 _YIELD_OUTSIDE = 0.5  # m: an agent further outside the tube than this holds no wall
-
-
-@dataclass(frozen=True, eq=False)
-class WallMotion:
-    """How the tube moves over the next `lookahead` s, as `ElasticTube.ahead` predicts it: the
-    tube now and then, and each waypoint's velocity (its offset rate along its nominal normal)."""
-
-    now: Tube
-    later: Tube
-    lookahead: float
-    nominal: Tube
-    offsets: tuple[np.ndarray, np.ndarray]  # (n,) now and then, along the nominal normals
-
-    @property
-    def velocities(self) -> np.ndarray:
-        """(n, 2) m/s per waypoint."""
-        rate = (self.offsets[1] - self.offsets[0]) / self.lookahead
-        return rate[:, None] * self.nominal.normals
-
-    def velocity_at(self, station: float) -> np.ndarray:
-        """(2,) the velocity of the tube's section at a station (fractional waypoint index)."""
-        v = self.velocities
-        i = np.arange(v.shape[0])
-        return np.array([np.interp(station, i, v[:, k]) for k in (0, 1)])
-
-    def carried(self, drift: np.ndarray, extra: float = 0.0) -> Tube | None:
-        """The part of the tube of now whose points, moved by drift * lookahead, are in the tube
-        then: where the walls move with the drift it is the whole section, where they move
-        otherwise it gives way by the difference (as ElasticTube.ahead does for drift 0). None
-        if it would fold."""
-        nom = self.nominal
-        o_now, o_then = self.offsets
-        back = o_then - (nom.normals @ np.asarray(drift, dtype=float)) * self.lookahead
-        half = 0.5 * np.abs(back - o_now)
-        mid = 0.5 * (back + o_now)
-        radii = np.maximum(nom.radii - half - extra * (half > 1e-9), 1e-3)
-        try:
-            return Tube(
-                nom.centreline + mid[:, None] * nom.normals, radii, nom.z_min, nom.z_max,
-                nom.r_safe, self.now.version,
-            )  # fmt: skip
-        except TubeGeometryError:
-            return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,24 +79,6 @@ def _resample(nominal: Tube, spacing: float) -> Tube:
     return Tube.polyline(
         nominal.centreline, nominal.radii, (nominal.z_min, nominal.z_max), nominal.r_safe, spacing
     )
-
-
-def _crossings(
-    verts: np.ndarray, origin: np.ndarray, tang: np.ndarray, norm: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each line origin_i + eta n_i crosses a convex polygon: (hit, eta_lo, eta_hi)."""
-    rel = verts[None, :, :] - origin[:, None, :]  # (m, k, 2)
-    w = np.einsum("mkj,mj->mk", rel, tang)
-    eta = np.einsum("mkj,mj->mk", rel, norm)
-    w1 = np.concatenate((w[:, 1:], w[:, :1]), axis=1)  # each vertex's successor (np.roll)
-    eta1 = np.concatenate((eta[:, 1:], eta[:, :1]), axis=1)
-    cross = (w * w1 <= 0.0) & (w != w1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(cross, w / (w - w1), 0.0)
-    ex = eta + f * (eta1 - eta)
-    lo = np.where(cross, ex, np.inf).min(axis=1)
-    hi = np.where(cross, ex, -np.inf).max(axis=1)
-    return cross.any(axis=1), lo, hi
 
 
 def _merge(intervals: list[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
@@ -202,7 +143,7 @@ class ElasticTube:
         neg = np.zeros(idx.size)
         times = (t, t + self.cfg.predict_horizon) if self.cfg.predict_horizon > 0 else (t,)
         for tk in times:
-            hit, lo, hi = _crossings(
+            hit, lo, hi = line_crossings(
                 local + ob.position_at(tk), self._base[idx], self._tang[idx], self._norm[idx]
             )
             pos = np.maximum(pos, np.where(hit, np.maximum(hi, 0.0), 0.0))

@@ -25,9 +25,9 @@ import shapely.affinity
 
 from swarm_runtime.config.tube import HullConfig
 from swarm_runtime.geometry import HullConstraint
-from tube_service.elastic import WallMotion
 from tube_service.hull_cuts import candidate_ring, clip_halfplane, halfspaces, ring_area, simplify
 from tube_service.tube import Tube
+from tube_service.wall_motion import WallMotion
 
 _MIN_SLICE = 0.05  # stations: half-width of the always-valid slice around the agent
 _CARRIED_EXTRA = (0.0, 2e-3, 1e-2)  # m: further shrinks tried for a drifting hull's region
