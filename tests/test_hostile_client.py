@@ -17,6 +17,7 @@ from launching import launched
 from swarm_runtime.keys import Keys
 from swarm_runtime.messages import Event, decode
 from swarm_runtime.nodes import KIND_TYPES
+from swarm_runtime.safety_figures import SAFETY_KIND
 from swarm_runtime.security import access_control, rights
 from tools.logs import open_log
 
@@ -99,8 +100,8 @@ def test_a_hostile_client_changes_nothing(tmp_path: Path) -> None:
     # client was connected and heard all along).
     forged = set()
     for m in open_log(log).messages():
-        if m.key == f"{keys.prefix}/scene":
-            continue  # the recorder's own drawing, never on the bus
+        if m.key in (f"{keys.prefix}/scene", f"{keys.prefix}/{SAFETY_KIND}"):
+            continue  # the recorder's own drawing and figures, never on the bus
         kind = keys.parse(m.key).kind
         if kind in KIND_TYPES and decode(KIND_TYPES[kind], m.data).seq >= FORGED_SEQ:
             forged.add(m.key)
