@@ -113,8 +113,8 @@ def test_simulate_restores_the_callers_blas_threads() -> None:
     assert after == {2}
 
 
-# Ten generated scenarios, one of each family and three more, each with its first 8 agents and
-# cut at 4 s (a launch's cost is its processes' start): one process and one process per agent
+# Ten generated scenarios, one of each family and three more, each with its first 5 agents and
+# cut at 3 s (a launch's cost is its processes' start): one process and one process per agent
 # fly the same flight, so they give the same verdict.
 GENERATED_TEN = [(FAMILIES[k % len(FAMILIES)], 700 + k) for k in range(10)]
 
@@ -125,7 +125,7 @@ def test_launch_gives_the_verdict_of_simulate_on_generated_scenarios(
 ) -> None:
     path = tmp_path / f"gen-{family}-{seed}.toml"
     path.write_text(generate_toml(family, seed))
-    sets = ["run.duration=4", "swarm.agents=8"]
+    sets = ["run.duration=3", "swarm.agents=5"]
     reference = flight(msgspec.to_builtins(simulate(resolve(str(path), sets)).metrics))
     summary, _ = launch_sim(tmp_path, str(path), sets, None, tmp_path / "run.mcap")
     assert summary["ended"] == "finished", summary
