@@ -11,6 +11,8 @@ reason), and 0 tube violations, in every case.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -54,6 +56,24 @@ CASES = [
     for fault in sorted(FAULTS)
     for seed in (0, 1)
 ]
+
+
+def _cases(known: Callable[[str, int], bool], mark: pytest.MarkDecorator) -> list[Any]:
+    """CASES with `mark` (a strict xfail) on the cases `known` names."""
+    return [
+        pytest.param(
+            fault,
+            seed,
+            marks=[
+                pytest.mark.xdist_group(f"flight-{fault}-{seed}"),
+                *([mark] if known(fault, seed) else []),
+            ],
+        )
+        for fault in sorted(FAULTS)
+        for seed in (0, 1)
+    ]
+
+
 # A live agent boxed in for good by the killed one (agent 11 beside agent 5's frozen body,
 # paper-dynamic-12 seed 0, from 8 s on: no collision, 10 of 11 arrive): since the separation
 # rows are priced by step (planner.step_price_exponent 2; with 4, step 1 alone, it arrives), and
@@ -61,18 +81,9 @@ CASES = [
 _BOXED_BY_THE_DEAD = pytest.mark.xfail(
     strict=True, reason="an agent boxed in for good beside the killed one (no deadlock resolution)"
 )
-SEPARATION_CASES = [
-    pytest.param(
-        fault,
-        seed,
-        marks=[
-            pytest.mark.xdist_group(f"flight-{fault}-{seed}"),
-            *([_BOXED_BY_THE_DEAD] if (fault, seed) == ("agent-killed", 0) else []),
-        ],
-    )
-    for fault in sorted(FAULTS)
-    for seed in (0, 1)
-]
+SEPARATION_CASES = _cases(
+    lambda fault, seed: (fault, seed) == ("agent-killed", 0), _BOXED_BY_THE_DEAD
+)
 # While the tube service is down no process tells an agent where an obstacle is: the planner
 # sees obstacles only through its hull, so an agent holding on its last hull is reached by an
 # obstacle moving into the tube (0.07-0.1 m from its footprint, < r_min / 2). Open: agents need
@@ -80,18 +91,7 @@ SEPARATION_CASES = [
 BLIND_WHILE_THE_TUBE_IS_DOWN = pytest.mark.xfail(
     reason="agents are blind to obstacles while the tube service is down", strict=True
 )
-OBSTACLE_CASES = [
-    pytest.param(
-        fault,
-        seed,
-        marks=[
-            pytest.mark.xdist_group(f"flight-{fault}-{seed}"),
-            *([BLIND_WHILE_THE_TUBE_IS_DOWN] if fault == "tube-restarted" else []),
-        ],
-    )
-    for fault in sorted(FAULTS)
-    for seed in (0, 1)
-]
+OBSTACLE_CASES = _cases(lambda fault, seed: fault == "tube-restarted", BLIND_WHILE_THE_TUBE_IS_DOWN)
 
 
 @functools.cache
