@@ -17,6 +17,21 @@ from tests.foxglove_client import FoxgloveClient
 from tools.bench.analyze import write_synthetic_log
 
 
+def _replay(log: Path, *extra: str) -> subprocess.Popen[str]:
+    """`swarm replay LOG --foxglove 0` on a port of its choosing, as a child this test ends."""
+    argv = [sys.executable, "-m", "tools.cli", "replay", str(log), "--foxglove", "0", *extra,
+            "--wait", "20"]  # fmt: skip
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _connect(proc: subprocess.Popen[str]) -> FoxgloveClient:
+    """A Foxglove client on the URL the replay prints first."""
+    assert proc.stdout is not None
+    url = proc.stdout.readline().strip()
+    assert url.startswith("ws://127.0.0.1:"), proc.stderr.read() if proc.stderr else url
+    return FoxgloveClient(int(url.rsplit(":", 1)[1]))
+
+
 def _end(proc: subprocess.Popen[str]) -> None:
     """End the replay this test started, by its own process id."""
     proc.terminate()
@@ -32,14 +47,9 @@ def test_replay_serves_the_logs_channels_to_a_foxglove_client(tmp_path: Path) ->
     with log.path.open("rb") as f:
         summary = make_reader(f).get_summary()
     recorded = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
-    argv = [sys.executable, "-m", "tools.cli", "replay", str(log.path), "--foxglove", "0",
-            "--loop", "--wait", "20"]  # fmt: skip
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _replay(log.path, "--loop")
     try:
-        assert proc.stdout is not None
-        url = proc.stdout.readline().strip()
-        assert url.startswith("ws://127.0.0.1:"), proc.stderr.read() if proc.stderr else url
-        client = FoxgloveClient(int(url.rsplit(":", 1)[1]))
+        client = _connect(proc)
         channels = {c["topic"]: c for c in client.next_json("advertise")["channels"]}
         # the same channels and schemas as the log: topics without the run id
         assert set(channels) == set(recorded)
@@ -81,14 +91,9 @@ def test_replay_makes_the_safety_figures_of_a_log_recorded_without_them(tmp_path
     assert all(c.schema != "SafetyFigures" for c in open_log(old.path).info().channels)
     reader = open_log(new.path)
     recorded = [m.data for m in reader.messages([f"{reader.key_prefix}/safety"])]
-    argv = [sys.executable, "-m", "tools.cli", "replay", str(old.path), "--foxglove", "0",
-            "--wait", "20"]  # fmt: skip
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _replay(old.path)
     try:
-        assert proc.stdout is not None
-        url = proc.stdout.readline().strip()
-        assert url.startswith("ws://127.0.0.1:"), proc.stderr.read() if proc.stderr else url
-        client = FoxgloveClient(int(url.rsplit(":", 1)[1]))
+        client = _connect(proc)
         channels = {c["topic"]: c for c in client.next_json("advertise")["channels"]}
         assert channels["/safety"]["schemaName"] == "SafetyFigures"
         client.send_json(
