@@ -11,6 +11,7 @@ import pytest
 import shapely
 
 from swarm_runtime.config import scenario as scenarios
+from swarm_runtime.config.planner import PlannerConfig
 from swarm_runtime.config.tube import ElasticConfig
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
@@ -270,3 +271,34 @@ def test_a_deformation_whose_next_move_would_fold_goes_on_straight_to_its_target
     assert np.max(np.abs(el.offset - el.target)) < 1e-3
     assert not res.blocked  # deformed round the obstacle, the tube is open again
     assert el.fold_rejections == 0
+
+
+def _closest_wall(cfg: ElasticConfig, eps: float | None) -> float:
+    """Agents measured still at y = 0.30-0.50 in a tube an obstacle pushes towards them, each
+    alone: the least clearance the walls leave to where one is measured."""
+    return min(_closest_wall_to(cfg, eps, y) for y in np.linspace(0.3, 0.5, 5))
+
+
+def _closest_wall_to(cfg: ElasticConfig, eps: float | None, y: float) -> float:
+    nominal = Tube.straight((0.0, 0.0), (24.0, 0.0), 1.0, BAND, 0.4)
+    ob = Obstacle(0, "circle", (0.4, 0.4), 3.0, path=np.array([[12.0, 6.0]]), velocity=(0.0, -0.3))
+    el = ElasticTube(nominal, cfg, eps)
+    at = np.array([[12.0, y]])
+    start = float(el.tube.clearances(at)[0])
+    least = start
+    for k in range(round(20.0 / H)):
+        el.step(k * H, H, [ob], at)
+        least = min(least, float(el.tube.clearances(at)[0]))
+    assert least < start  # the wall came as near as it was let
+    return least
+
+
+def test_walls_keep_the_agents_uncertainty_margin_from_where_they_are_measured() -> None:
+    """A wall stops short of a measured position by the planner's uncertainty margin eps (3
+    sigma, as the tube rows keep): a true centre one localisation error away along the wall's
+    normal is then still inside with the planner's confidence. 5 cm (1.7 sigma) let a wall
+    moving at v_shift over a waiting agent whose measurement erred by 7 cm (gen-crossing-94)."""
+    eps = PlannerConfig().eps
+    assert eps - 1e-9 <= _closest_wall(ElasticConfig(), None) < eps + 0.02
+    assert 0.15 - 1e-9 <= _closest_wall(ElasticConfig(), 0.15) < 0.15 + 0.02
+    assert 0.05 - 1e-9 <= _closest_wall(ElasticConfig(yield_margin=0.05), 0.15) < eps

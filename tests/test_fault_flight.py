@@ -11,8 +11,6 @@ reason), and 0 tube violations, in every case.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
-from typing import Any
 
 import pytest
 
@@ -58,48 +56,12 @@ CASES = [
 ]
 
 
-def _cases(known: Callable[[str, int], bool], mark: pytest.MarkDecorator) -> list[Any]:
-    """CASES with `mark` (a strict xfail) on the cases `known` names."""
-    return [
-        pytest.param(
-            fault,
-            seed,
-            marks=[
-                pytest.mark.xdist_group(f"flight-{fault}-{seed}"),
-                *([mark] if known(fault, seed) else []),
-            ],
-        )
-        for fault in sorted(FAULTS)
-        for seed in (0, 1)
-    ]
-
-
-# A live agent boxed in for good by the killed one (agent 11 beside agent 5's frozen body,
-# paper-dynamic-12 seed 0, from 8 s on: no collision, 10 of 11 arrive): since the separation
-# rows are priced by step (planner.step_price_exponent 2; with 4, step 1 alone, it arrives), and
-# no deadlock resolution gets it round a body that does not move (docs/BENCHMARKS.md, Faults).
-_BOXED_BY_THE_DEAD = pytest.mark.xfail(
-    strict=True, reason="an agent boxed in for good beside the killed one (no deadlock resolution)"
-)
-SEPARATION_CASES = _cases(
-    lambda fault, seed: (fault, seed) == ("agent-killed", 0), _BOXED_BY_THE_DEAD
-)
-# While the tube service is down no process tells an agent where an obstacle is: the planner
-# sees obstacles only through its hull, so an agent holding on its last hull is reached by an
-# obstacle moving into the tube (0.07-0.1 m from its footprint, < r_min / 2). Open: agents need
-# the obstacles themselves (their own rows against a non-cooperative body) to stay clear then.
-BLIND_WHILE_THE_TUBE_IS_DOWN = pytest.mark.xfail(
-    reason="agents are blind to obstacles while the tube service is down", strict=True
-)
-OBSTACLE_CASES = _cases(lambda fault, seed: fault == "tube-restarted", BLIND_WHILE_THE_TUBE_IS_DOWN)
-
-
 @functools.cache
 def flight(fault: str, seed: int) -> Metrics:
     return simulate(resolve("paper-dynamic-12", [*FAULTS[fault], f"run.seed={seed}"])).metrics
 
 
-@pytest.mark.parametrize(("fault", "seed"), SEPARATION_CASES)
+@pytest.mark.parametrize(("fault", "seed"), CASES)
 def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.collisions == 0, (fault, seed, m.d_min_m)
@@ -129,7 +91,7 @@ def test_paper_dynamic_12_stays_in_the_tube(fault: str, seed: int) -> None:
         assert m.min_boundary_clearance_m >= -residual, (fault, seed, m.tube_violations)
 
 
-@pytest.mark.parametrize(("fault", "seed"), OBSTACLE_CASES)
+@pytest.mark.parametrize(("fault", "seed"), CASES)
 def test_paper_dynamic_12_keeps_clear_of_the_obstacles(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.obstacle_collisions == 0, (fault, seed, m.min_obstacle_distance_m)

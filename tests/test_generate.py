@@ -70,6 +70,26 @@ def test_the_families_draw_what_they_are_named_for() -> None:
         assert first.path[0] != second.path[0]
 
 
+def test_obstacles_that_stop_all_stop_on_one_side_of_the_tube() -> None:
+    """Two obstacles stopped from opposite sides near one station can close the tube (it
+    cannot bend both ways): gen-mixed-3000062 left a 0.37 m gap in its neck and no agent could
+    arrive. Every obstacle that stops (a two-point path ending inside) starts on one side."""
+    seen = 0
+    for seed in range(60):
+        s = resolve_tree(generate("mixed", seed))
+        tube = build_layout(s).tube
+        sides = set()
+        for o in s.obstacles:
+            if len(o.path) == 2 and tube.clearance(np.asarray(o.path[-1])) > -tube.r_safe:
+                start, stop = np.asarray(o.path[0]), np.asarray(o.path[-1])
+                u = tube.station(tube.project(stop))
+                normal = tube.normals[min(round(u), tube.n - 1)]
+                sides.add(bool((start - stop) @ normal > 0))
+        seen += len(sides) > 0
+        assert len(sides) <= 1, seed
+    assert seen >= 5  # the draw has obstacles that stop
+
+
 def test_a_crossing_obstacle_is_timed_to_meet_the_swarm() -> None:
     for seed in SEEDS:
         s = resolve_tree(generate("crossing", seed))

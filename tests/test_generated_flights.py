@@ -48,3 +48,27 @@ def test_a_stretch_blocked_within_braking_distance_is_no_wall_to_fly_into() -> N
     assert m.tube_violations == 0 and m.min_boundary_clearance_m >= 0.0, m
     assert m.collisions == 0 and m.obstacle_collisions == 0 and m.arrived == m.agents, m
     assert m.planned_separation_violations == 0, m
+
+
+def test_a_wall_stops_short_of_a_waiting_agent_by_its_uncertainty_margin() -> None:
+    """gen-crossing-94 (26 agents, a 1.0 m tube with a 0.2 m band, a crossing obstacle): an
+    agent waiting beside the obstacle, measured 7 cm from where it was, had a wall moving at
+    v_shift stop 5 cm from its measurement: its true centre was 1.7 cm outside at t = 12.8 s.
+    Walls now keep eps from where an agent is measured (ElasticConfig.yield_margin "eps")."""
+    m = simulate(resolve(SCENARIOS / "gen-crossing-94.toml", ["run.duration=13.4"])).metrics
+    assert m.tube_violations == 0 and m.min_boundary_clearance_m >= 0.0, m
+    assert m.collisions == 0 and m.obstacle_collisions == 0, m
+    assert m.planned_separation_violations == 0, m
+
+
+def test_an_agent_between_two_crossing_obstacles_leaves_their_stretch_forwards() -> None:
+    """gen-mixed-62 (30 agents, a 0.78 m neck, two obstacles crossing it side by side): the
+    stretch the obstacles block split and joined round the lead agent, which was in the back
+    half of one piece while both obstacles were behind it; backing out towards them it was
+    caught against the wall, its QP infeasible for 4 s, up to 0.28 m outside the tube (or, as
+    the walls gave, planned 0.394 m from a neighbour). It now leaves away from the nearest
+    obstacle (tube_service.hull._backs_out)."""
+    m = simulate(resolve(SCENARIOS / "gen-mixed-62.toml", ["run.duration=14.4"])).metrics
+    assert m.tube_violations == 0 and m.min_boundary_clearance_m >= 0.0, m
+    assert m.collisions == 0 and m.obstacle_collisions == 0, m
+    assert m.planned_separation_violations == 0 and m.d_min_planned_m >= m.r_safe_m, m

@@ -145,6 +145,24 @@ def test_a_stretch_blocked_within_braking_distance_caps_the_hull_where_the_agent
     assert np.max(hull.vertices[:, 0]) <= 4.5 + 1e-9
 
 
+def test_an_agent_a_stretch_grew_over_leaves_it_away_from_the_obstacle() -> None:
+    """Inside a blocked stretch, in its back half: with the obstacle behind it (two obstacles
+    crossing side by side, the stretch of the one ahead grown back over it) it flies on out up to
+    the next stretch; with the obstacle ahead it brakes and backs out; with none known it backs
+    out, as from a stretch that grew back over it."""
+    tube = Tube.straight((0.0, 0.0), (12.0, 0.0), 1.0, BAND, 0.4)
+    task = AgentTask(0.0, np.array([12.0, 0.0, 1.5]))
+    p, blocked = np.array([3.4, 0.0, 1.0]), ((3.0, 5.0), (7.0, 8.0))
+    on = build_hull(tube, p, task, 5.4, CFG, 0.0, blocked, threats=[np.array([3.2, 0.9])])
+    assert on.blocked and on.subgoal[0] == pytest.approx(5.4)
+    assert 5.4 < np.max(on.vertices[:, 0]) <= 7.0 + 1e-9  # on out, short of the next stretch
+    _check_hull(tube, on, p)
+    for threats in ([np.array([4.5, -0.9])], []):
+        back = build_hull(tube, p, task, 5.4, CFG, 0.0, blocked, threats=threats)
+        assert back.subgoal[0] < p[0] and np.max(back.vertices[:, 0]) <= p[0] + CFG.section_spacing
+        _check_hull(tube, back, p)
+
+
 def test_few_vertices_still_hold_the_agent() -> None:
     tube = Tube.arc((0.0, 0.0), 2.0, 0.0, math.pi, 1.0, BAND, 0.4)
     cfg = HullConfig(max_vertices=3)

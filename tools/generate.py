@@ -17,9 +17,9 @@ The families (docs/SCENARIOS.md, "Generated scenarios"):
 - `mixed`: any tube, band and obstacles of the above together.
 
 Every scenario has 8-32 agents. The generator only makes scenarios a swarm can fly: the tubes
-neither fold nor cross themselves, obstacles keep clear of the start and exit grids, and an
-obstacle that stops leaves the tube room to bend around it. Whatever such a scenario does to the
-swarm is the swarm's failure, not the scenario's.
+neither fold nor cross themselves, obstacles keep clear of the start and exit grids, and the
+obstacles that stop all stop on one side, leaving the tube room to bend around them. Whatever
+such a scenario does to the swarm is the swarm's failure, not the scenario's.
 """
 
 from __future__ import annotations
@@ -219,8 +219,11 @@ def _draw_obstacles(
     else:
         kinds = []
     obstacles: list[dict[str, Any]] = []
+    stop_side: list[float] = []  # the side the first obstacle that stops came from
     for kind in kinds:
-        drawn = _opposite_pair(rng, tube) if kind == "opposite" else [_one(kind, rng, tube)]
+        drawn = (
+            _opposite_pair(rng, tube) if kind == "opposite" else [_one(kind, rng, tube, stop_side)]
+        )
         if any(o is None for o in drawn):
             return None
         obstacles.extend(o for o in drawn if o is not None)
@@ -229,11 +232,18 @@ def _draw_obstacles(
     return obstacles
 
 
-def _one(kind: str, rng: np.random.Generator, tube: _Tube) -> dict[str, Any] | None:
+def _one(
+    kind: str, rng: np.random.Generator, tube: _Tube, stop_side: list[float]
+) -> dict[str, Any] | None:
+    """One obstacle of `kind`. Obstacles that stop all come from one side (`stop_side` holds
+    it once drawn): two stopped from opposite sides near one station can close the tube, which
+    cannot bend both ways (a 0.37 m gap between two bodies, where an agent needs r'_min)."""
     s = _meeting_place(rng, tube.layout)
     side = float(rng.choice([-1.0, 1.0]))
     if kind == "stopping":
-        return _stopping(rng, tube, s, side)
+        if not stop_side:
+            stop_side.append(side)
+        return _stopping(rng, tube, s, stop_side[0])
     return _crossing(rng, tube, s, side)
 
 

@@ -88,12 +88,15 @@ class TubeServiceCore:
         tasks: Mapping[int, AgentTask],
         cfg: TubeConfig,
         planning_step: float | None = None,
+        eps: float | None = None,
     ) -> None:
+        """`eps`: the agents' uncertainty margin (PlannerConfig.eps), which walls keep from
+        where an agent is measured (ElasticConfig.yield_margin "eps"; None: the default's)."""
         self.cfg = cfg
         # The agents' h, if updates come more often than they plan: the walls' look-ahead is
         # counted in planning steps (None: one update per step, as under the sim clock).
         self.planning_step = planning_step
-        self.elastic = ElasticTube(nominal, cfg.elastic)
+        self.elastic = ElasticTube(nominal, cfg.elastic, eps)
         self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in tasks.items()}
         self.exits = (
             ExitAssigner(nominal, tasks, cfg.exit_claim_distance, cfg.exit_park_distance)
@@ -294,6 +297,7 @@ class TubeServiceCore:
                 self.managers[aid].retask(task)
         stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
         queued = self._queued(hull_tube, positions, stops, res.blocked)
+        threats = [ob.position_at(t) for ob in obstacles if ob.height > self.elastic.nominal.z_min]
         for aid, p in positions.items():
             mgr = self._manager(aid)
             blocked = queued.get(aid, res.blocked)
@@ -301,7 +305,7 @@ class TubeServiceCore:
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
             stop = stops[aid]
             tube = self._hull_tube(p[:2], ahead_s, hull_tube)
-            _, trigger = mgr.update(t, p, tube, moved or intruder, blocked, stop, motion)
+            _, trigger = mgr.update(t, p, tube, moved or intruder, blocked, stop, motion, threats)
             if trigger is not None:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, blocked)

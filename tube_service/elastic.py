@@ -81,6 +81,16 @@ def _resample(nominal: Tube, spacing: float) -> Tube:
     )
 
 
+def _yield_margin(cfg: ElasticConfig, eps: float | None) -> float:
+    if cfg.yield_margin != "eps":
+        return float(cfg.yield_margin)
+    if eps is None:
+        from swarm_runtime.config.planner import PlannerConfig
+
+        eps = PlannerConfig().eps
+    return float(eps)
+
+
 def _merge(intervals: list[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
     out: list[list[float]] = []
     for a, b in sorted(intervals):
@@ -94,8 +104,11 @@ def _merge(intervals: list[tuple[float, float]]) -> tuple[tuple[float, float], .
 class ElasticTube:
     """Owns the nominal tube and its deformed copy; `step` advances the deformation."""
 
-    def __init__(self, nominal: Tube, cfg: ElasticConfig) -> None:
+    def __init__(self, nominal: Tube, cfg: ElasticConfig, eps: float | None = None) -> None:
+        """`eps`: the agents' uncertainty margin (m), the yield margin "eps" stands for (None:
+        the planner's default)."""
         self.cfg = cfg
+        self.yield_margin = _yield_margin(cfg, eps)
         self.nominal = _resample(nominal, cfg.waypoint_spacing)
         nom = self.nominal
         self._base = nom.centreline
@@ -416,7 +429,7 @@ class ElasticTube:
         """The offsets `new` and their tube, held back where a wall would pass over an agent.
 
         A wall moves over an agent only as far as the agent has moved out of its way: an agent
-        measured at least `yield_margin` inside stays that far inside, one nearer the wall or
+        measured at least the yield margin inside stays that far inside, one nearer the wall or
         outside it gets no nearer or further out (one more than _YIELD_OUTSIDE out is in no
         wall's way: parked past the tube's end, say). The agents follow a moving wall through
         their look-ahead hulls (`ahead`), which still show where the walls are going; a wall
@@ -430,7 +443,7 @@ class ElasticTube:
         occupants, now = occupants[now > -_YIELD_OUTSIDE], now[now > -_YIELD_OUTSIDE]
         if occupants.size == 0:
             return new, tube
-        keep = np.minimum(now, self.cfg.yield_margin)
+        keep = np.minimum(now, self.yield_margin)
         hold = 2.0 * float(np.max(self.nominal.radii))
         step = new - self.offset
         for held in range(_YIELD_ROUNDS + 1):

@@ -177,6 +177,31 @@ def _blocked_ahead(
     return min(ahead, key=lambda iv: iv[0]) if ahead else None
 
 
+def _backs_out(
+    tube: Tube,
+    block: tuple[float, float],
+    s_a: float,
+    threats: Sequence[np.ndarray],
+    reach: float,
+) -> bool:
+    """An agent at s_a inside the blocked interval leaves it backwards: when the nearest
+    obstacle within `reach` of the interval is ahead of it along the tube (it flies on when that
+    obstacle is level with it or behind), or, with none known, when it is in the back half (the
+    interval grew back over it). Which half it is in says little where obstacles cross side by
+    side or the interval splits and joins as the walls move: the agent between two crossing
+    obstacles, in the back half of the stretch of the one ahead of both, backed out towards them
+    and was caught against the wall (gen-mixed-62)."""
+    near = [
+        s_o
+        for c in threats
+        if np.all(np.isfinite(c))
+        and block[0] - reach <= (s_o := tube.project(c)) <= block[1] + reach
+    ]
+    if not near:
+        return s_a - block[0] <= block[1] - s_a
+    return min(near, key=lambda s_o: abs(s_o - s_a)) > s_a
+
+
 def build_hull(
     tube: Tube,
     p: np.ndarray,
@@ -187,17 +212,18 @@ def build_hull(
     blocked: Sequence[tuple[float, float]] = (),
     stop: np.ndarray | None = None,
     pull_back: bool = False,
+    threats: Sequence[np.ndarray] = (),
 ) -> HullConstraint:
     """The agent's local convex region of the effective tube and its sub-goal.
 
     `s_goal` is the sub-goal's arc length on `tube`; at (or past) the exit slot's the sub-goal is
     the exit slot (`is_final`). A blocked interval ahead caps both the hull and the sub-goal,
     which is then placed `block_standoff` before it so the agent holds. An agent the interval
-    has grown over leaves it by its nearer edge, away from what blocks it: in the back half
-    (the interval grew back over the agent) the hull ends at the agent's own section, so that
-    it never flies further in, and the sub-goal goes `block_standoff` before the interval, at
-    most `look_behind` back: it brakes and backs out. In the front half it flies on out (what
-    blocks is behind it; braking there holds it in the obstacle's way). `stop` (x-y of where
+    has grown over leaves it away from what blocks it (`_backs_out`): backing out, the hull
+    ends at the agent's own section, so that it never flies further in, and the sub-goal goes
+    `block_standoff` before the interval, at most `look_behind` back; flying on, it keeps its
+    sub-goal (braking there holds it in the obstacle's way) and the hull ends at the next
+    interval. `threats`: x-y of the obstacles' centres. `stop` (x-y of where
     the agent would come to rest braking now) is kept in the hull where a choice allows it: a
     hull that holds the position but not the braking path leaves the planner no feasible plan.
     `pull_back` (an agent stalled at its hull's edge, HullManager): a sub-goal the hull does not
@@ -223,9 +249,14 @@ def build_hull(
         if block[0] > s_a:
             s_end = max(block[0], s_stop)
             s_goal = min(s_goal, max(s_a, block[0] - cfg.block_standoff))
-        elif s_a - block[0] <= block[1] - s_a:  # in its back half: no further in, back out
+        elif _backs_out(tube, block, s_a, threats, cfg.r_fov):  # no further in, back out
             s_end = max(s_a, s_stop)
             s_goal = min(s_goal, max(block[0] - cfg.block_standoff, s_a - cfg.look_behind, 0.0))
+        else:  # flies on out, up to the next stretch
+            beyond = _blocked_ahead(blocked, block[1] + 1e-9)
+            if beyond is not None and beyond[0] > block[1]:
+                s_end = max(beyond[0], s_stop)
+                s_goal = min(s_goal, max(s_a, beyond[0] - cfg.block_standoff))
     s_exit = exit_s(tube, task)
     is_final = task.wait_s is None and s_goal >= s_exit - 1e-9 and s_end >= s_exit
     goal = task.exit_slot.copy() if is_final else subgoal_point(tube, s_goal, task, cfg)
@@ -321,6 +352,7 @@ def drifting_hull(
     t: float,
     blocked: Sequence[tuple[float, float]] = (),
     stop: np.ndarray | None = None,
+    threats: Sequence[np.ndarray] = (),
 ) -> HullConstraint | None:
     """The agent's hull drifting with the walls at the agent's section, or None where that
     cannot be checked safe (then the hull holds still, in the part of the tube that stays
@@ -346,7 +378,7 @@ def drifting_hull(
         if tube is None or not tube.contains(p[:2]):
             return None
         hull = build_hull(tube, p, task, tube.s_at_station(now.station(s_goal)), cfg, t,
-                          blocked, stop)  # fmt: skip
+                          blocked, stop, threats=threats)  # fmt: skip
         region = shapely.Polygon(hull.vertices)
         moved = shapely.Polygon(hull.vertices + shift)
         if not hull.outside and now.covers(region) and later.covers(moved):
@@ -441,12 +473,14 @@ class HullManager:
         blocked: Sequence[tuple[float, float]] = (),
         stop: np.ndarray | None = None,
         motion: WallMotion | None = None,
+        threats: Sequence[np.ndarray] = (),
     ) -> tuple[HullConstraint, str | None]:
         """The current hull and the trigger that rebuilt it this call ("init", "task",
         "obstacle", "time", "stalled"), or None if the previous hull still holds. `stop`: see
         build_hull.
         `motion`: how the tube of now moves, for a hull that drifts with the walls
-        (drifting_hull); `tube` is the part that stays admissible, for one that holds still."""
+        (drifting_hull); `tube` is the part that stays admissible, for one that holds still.
+        `threats`: x-y of the obstacles' centres (build_hull)."""
         p = np.asarray(p, dtype=float)
         s_p = tube.project(p[:2])
         if self._still is None or np.linalg.norm(p[:2] - self._still[1][:2]) >= STALL_DISTANCE:
@@ -466,7 +500,7 @@ class HullManager:
         if trigger is not None:
             assert self.goal_station is not None
             pull_back = trigger == "stalled"
-            self.hull = self._build(t, p, tube, blocked, stop, motion, pull_back)
+            self.hull = self._build(t, p, tube, blocked, stop, motion, pull_back, threats)
             self.builds += 1
         assert self.hull is not None
         return self.hull, trigger
@@ -489,12 +523,15 @@ class HullManager:
         stop: np.ndarray | None,
         motion: WallMotion | None,
         pull_back: bool = False,
+        threats: Sequence[np.ndarray] = (),
     ) -> HullConstraint:
         assert self.goal_station is not None
         s_goal = tube.s_at_station(self.goal_station)
-        still = build_hull(tube, p, self.task, s_goal, self.cfg, t, blocked, stop, pull_back)
+        still = build_hull(
+            tube, p, self.task, s_goal, self.cfg, t, blocked, stop, pull_back, threats
+        )
         if motion is None:
             return still
         s_now = motion.now.s_at_station(self.goal_station)
-        drifting = drifting_hull(motion, p, self.task, s_now, self.cfg, t, blocked, stop)
+        drifting = drifting_hull(motion, p, self.task, s_now, self.cfg, t, blocked, stop, threats)
         return still if drifting is None else drifting

@@ -34,7 +34,9 @@ class TubeShell:
         # Under the wall clock the service may update more often than agents plan.
         self.updates = tube.wall_updates_per_step if clock == "wall" else 1
         self.dt = self.h / self.updates
-        core = TubeServiceCore(layout.tube, layout.tasks, tube, planning_step=self.h)
+        core = TubeServiceCore(
+            layout.tube, layout.tasks, tube, planning_step=self.h, eps=scenario.planner.eps
+        )
         self.runner = TubeRunner(core)
 
     def input_keys(self) -> list[str]:

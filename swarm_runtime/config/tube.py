@@ -83,10 +83,11 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     wall_accel: Positive | None = None
     # Not in the paper: a wall moves over an agent only as far as the agent makes room
     # (tube_service.elastic.ElasticTube._yielding), keeping this far (m) from where the agent is
-    # measured: its true centre is some localisation noise (planner.sigma) away. False: walls
-    # move whoever is there, as the paper's.
+    # measured: its true centre is some localisation noise (planner.sigma) away, so "eps" (the
+    # planner's uncertainty margin, as its tube rows keep) leaves the truth inside with the
+    # planner's confidence. False: walls move whoever is there, as the paper's.
     yield_to_agents: bool = True
-    yield_margin: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05  # m
+    yield_margin: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] | Literal["eps"] = "eps"
 
     def __post_init__(self) -> None:
         check_fields(self)  # the bounds are on the fields; none spans several fields
