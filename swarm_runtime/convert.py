@@ -39,6 +39,8 @@ def hull_to_msg(
         exit_slot=None if exit_slot is None else vec(exit_slot),  # type: ignore[arg-type]
         drift=vec(np.asarray(h.drift, dtype=float).reshape(2)),  # type: ignore[arg-type]
         drift_for=float(h.drift_for),
+        valid_for=float(h.valid_for),
+        wall_speed=float(h.wall_speed),
         obstacles=[
             ObstacleNear(
                 obstacle_id=int(o.obstacle_id),
@@ -69,6 +71,8 @@ def hull_from_msg(m: HullMsg) -> HullConstraint:
         vertices=np.asarray(m.vertices, dtype=float).reshape(-1, 2),
         drift=np.asarray(m.drift, dtype=float),
         drift_for=m.drift_for,
+        valid_for=m.valid_for,
+        wall_speed=m.wall_speed,
         obstacles=tuple(
             ObstaclePath(
                 o.obstacle_id,

@@ -136,6 +136,8 @@ class HullConstraint:
     vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2), for display
     drift: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) m/s
     drift_for: float = 0.0  # s after `stamp` over which the region drifts, then holds
+    valid_for: float = 0.0  # s after `stamp` the region holds as the walls move (0: not said)
+    wall_speed: float = 0.0  # m/s the walls may move after that
     obstacles: tuple[ObstaclePath, ...] = ()  # the moving obstacles near the agent
 
     def shift_at(self, t: float) -> np.ndarray:

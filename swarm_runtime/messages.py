@@ -172,6 +172,12 @@ class HullMsg(Message, frozen=True):
     # drift_for s after the stamp; zero from a service that does not say.
     drift: Vec2 = (0.0, 0.0)
     drift_for: NonNeg = 0.0
+    # How long after the stamp the region holds as the walls move (s: the look-ahead the tube
+    # service built it on), and how fast the walls may move after that (m/s: v_shift while the
+    # tube moves, 0 at rest): a plan whose first step lands later keeps that much further from
+    # the faces (agents.planner.tube). Zero from a service that does not say.
+    valid_for: NonNeg = 0.0
+    wall_speed: NonNeg = 0.0
     # The moving obstacles near the agent and where they will be; none from a service that
     # does not say.
     obstacles: Annotated[list[ObstacleNear], msgspec.Meta(max_length=64)] = []

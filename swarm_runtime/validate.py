@@ -237,6 +237,8 @@ def check_hull(m: HullMsg, ctx: Context) -> str | None:
     # a region drifting faster than an agent can fly, or for longer than a plan, is no tube's
     if math.hypot(*m.drift) > ctx.v_max or m.drift_for > ctx.K * ctx.h:
         return f"hull: drift {m.drift!r} for {m.drift_for!r} s beyond v_max or the horizon"
+    if m.wall_speed > ctx.v_max or m.valid_for > ctx.K * ctx.h:
+        return f"hull: walls at {m.wall_speed!r} m/s after {m.valid_for!r} s, beyond v_max or K h"
     return _first(
         _position(m.subgoal, ctx),
         None if m.exit_slot is None else _position(m.exit_slot, ctx),

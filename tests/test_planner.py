@@ -452,6 +452,28 @@ def test_hull_marked_outside_goes_straight_to_soft_tube_rows() -> None:
     assert out.velocities[0][1] < 0  # heading back in
 
 
+def test_a_late_plan_keeps_clear_of_where_the_walls_may_have_come() -> None:
+    """A hull holds for `valid_for` s after its stamp; a plan whose first step lands later keeps
+    `wall_speed` times the excess more from every face (agents.planner.tube.late_margin):
+    nothing on time (the sim clock), 0.6 m/s x (0.7 + 0.2 - 0.4) s = 0.3 m for a plan made
+    0.7 s after a stamp, and nothing from a tube at rest."""
+    cfg = PlannerConfig(announce_first_step=False, time_budget_ms=math.inf)
+    box = box_hull(-5, 5, -1.0, 1.0, [3.0, 0.9, 1.0])
+    x0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+
+    def highest(hull: HullConstraint, t: float) -> float:
+        out = Planner(0, cfg).step(PlanInput(t, x0, hull, [], np.zeros(3)))
+        assert out.diag.rung == 1, out.diag.status
+        return float(out.positions[:, 1].max())
+
+    moving = dataclasses.replace(box, valid_for=0.4, wall_speed=0.6)
+    on_time = highest(moving, 0.0)
+    assert on_time == pytest.approx(1.0 - cfg.eps, abs=0.01)  # it leans on the face
+    assert highest(moving, 0.2) == pytest.approx(on_time, abs=1e-6)  # within valid_for
+    assert highest(moving, 0.7) == pytest.approx(on_time - 0.3, abs=0.01)
+    assert highest(dataclasses.replace(moving, wall_speed=0.0), 0.7) == pytest.approx(on_time)
+
+
 def test_more_faces_than_allocated_keeps_the_nearest() -> None:
     cfg = paper_config()
     planner = Planner(0, cfg, max_hull_faces=4)

@@ -321,12 +321,15 @@ class TubeServiceCore:
         paths = self._paths(
             t, dt, [o for o in obstacles if any(o.obstacle_id in c for c in caught.values())]
         )
+        # Each hull holds for the look-ahead it was built on; after that the walls may move at
+        # up to v_shift while the tube moves (agents.planner.tube: a late plan keeps clear).
+        wall_speed = self.cfg.elastic.v_shift if self.elastic.moving else 0.0
         hulls = {}
         for aid, p_xy in at.items():
             hull = self.managers[aid].hull
             assert hull is not None
             hull = clear_of(hull, p_xy, regions, cap) if regions else hull
             mine = tuple(paths[i] for i in caught[aid] if i in paths)
-            hulls[aid] = replace(hull, obstacles=mine) if mine else hull
+            hulls[aid] = replace(hull, obstacles=mine, valid_for=ahead_s, wall_speed=wall_speed)
         exits = {aid: m.task.exit_slot for aid, m in self.managers.items()}
         return TubeUpdate(t, res.tube, res.changed, res.blocked, hulls, exits, triggers)

@@ -262,6 +262,11 @@ class ElasticTube:
         new[0] = new[-1] = 0.0
         return np.minimum(np.abs(new), np.maximum(self._taper, np.abs(o))) * np.sign(new)
 
+    @property
+    def moving(self) -> bool:
+        """The walls moved at the last update or are yet to reach their target."""
+        return bool(np.any(self.velocity) or np.any(self.offset != self.target))
+
     def ahead(self, lookahead: float) -> Tube:
         """The tube whose effective region is the current one intersected with the one `lookahead`
         s later (moving at the same rates towards the target extrapolated at its last rate):

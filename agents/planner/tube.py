@@ -83,7 +83,7 @@ class Tube:
             g = g.copy()
             g[:2] += shifts[-1]
         if hd.A.shape[0]:
-            self._faces(hd.A, hd.b, P0, shifts, u)
+            self._faces(hd.A, hd.b, P0, shifts, u, self.late_margin(hull, t))
         new_key = (hd.A.tobytes(), hd.A.shape[0])
         if new_key == state.hull_key:
             return TubeRows(g, hd.note, state.values, new_key, False)
@@ -108,14 +108,16 @@ class Tube:
         P0: np.ndarray,
         shifts: np.ndarray | None,
         u: np.ndarray,
+        late: float = 0.0,
     ) -> None:
-        """The faces' upper bounds: a_m' p_k <= b_m, less the free response, tightened."""
+        """The faces' upper bounds: a_m' p_k <= b_m, less the free response, tightened by
+        tube_margin and `late` (late_margin)."""
         M, K = A.shape[0], self.hz.K
         clear = b[:, None] - A @ P0[:, :2].T - self.backoff  # (M, K)
         if shifts is not None:
             clear += A @ shifts.T
         first = clear[:, 0].copy()
-        clear -= self.margin
+        clear -= self.margin + late
         step1 = -self.reach * np.sum(np.abs(A), axis=1)
         clear[:, 0] = np.maximum(clear[:, 0], np.minimum(step1, first))
         start = self.lay.hull.start
@@ -130,6 +132,18 @@ class Tube:
         out = values.copy()
         out[lay.hull_slice] = (padded[:, t_axis] * t_coef).ravel()
         return out
+
+    def late_margin(self, hull: HullConstraint, t: float) -> float:
+        """How much further (m) a plan made at t keeps from the faces: the hull holds for
+        `valid_for` s after its stamp as the walls move, and this plan's first step lands at
+        t + h; by then walls moving at `wall_speed` may have come that much further. Zero under
+        the sim clock (a plan is made at its hull's stamp, which holds for two steps); under
+        the wall clock, a hull that reached a late plan (a service or an agent short of CPU)."""
+        valid_for = float(getattr(hull, "valid_for", 0.0))
+        speed = float(getattr(hull, "wall_speed", 0.0))
+        if not (valid_for > 0.0 and speed > 0.0 and math.isfinite(valid_for * speed)):
+            return 0.0
+        return speed * max(0.0, t + self.hz.h - float(hull.stamp) - valid_for)
 
     def drift(self, hull: HullConstraint, t: float) -> np.ndarray | None:
         """(K, 2) how far a drifting hull has moved at steps 1..K of a plan made at t; None
