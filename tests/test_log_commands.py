@@ -22,7 +22,7 @@ from tools.analyze import LinkTracker, analyze_log
 from tools.bench.analyze import write_synthetic_log
 from tools.logs import open_log
 
-SWARM = [sys.executable, "-m", "tools.cli"]
+SWARM = [sys.executable, "-m", "tools.entry"]  # the `swarm` command
 WALL_FIELDS = {"ended", "died", "wall_s", "startup_s", "realtime_factor", "log"}
 # What the launcher alone knows: the log's completeness, refused messages, processes that came
 # back, the transport it set up.
@@ -334,6 +334,20 @@ def test_the_log_tools_import_neither_the_planner_nor_scipy() -> None:
     assert r.stdout.split() == ["False", "False"], r.stderr
 
 
+def test_analyze_by_hand_loads_no_typer(tmp_path: Path) -> None:
+    """`swarm analyze LOG` (tools.entry) analyses without importing typer or the other
+    commands: a tenth of its 1 s budget (BENCHMARKS.md)."""
+    log = write_synthetic_log(tmp_path / "run.mcap", agents=2, duration_s=0.4).path
+    code = (
+        "import sys\nfrom tools.analyze_command import direct\n"
+        f"code = direct(['analyze', {str(log)!r}, '--json'])\n"
+        "print(code, 'typer' in sys.modules, 'tools.cli' in sys.modules, file=sys.stderr)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stderr.split()[-3:] == ["0", "False", "False"], r.stderr
+    assert json.loads(r.stdout)["verdict"] == "success"
+
+
 def test_the_shipped_foxglove_layout_names_topics_every_run_has(tmp_path: Path) -> None:
     """docs/foxglove/tube-swarm-layout.json opens any run: it names topics, not run ids."""
     import re
@@ -351,13 +365,13 @@ def test_the_shipped_foxglove_layout_names_topics_every_run_has(tmp_path: Path) 
 
 
 def test_analyze_parsed_by_hand_is_analyze_parsed_by_typer(tmp_path: Path) -> None:
-    """`swarm analyze LOG [--json]` skips typer (tools.log_commands.direct_analyze); `--` sends
+    """`swarm analyze LOG [--json]` skips typer (tools.analyze_command.direct); `--` sends
     the same command through typer: the same output and exit code. Other shapes go to typer."""
-    from tools.log_commands import direct_analyze
+    from tools.analyze_command import direct
 
     for argv in (["analyze"], ["analyze", "--help"], ["analyze", "a", "b"], ["analyze", "-x"],
                  ["analyze", "--", "a"], ["info", "a"], []):  # fmt: skip
-        assert direct_analyze(argv) is None, argv
+        assert direct(argv) is None, argv
     log = write_synthetic_log(tmp_path / "run.mcap", agents=3, duration_s=1.0).path
     for flags in ([], ["--json"]):
         by_hand = _swarm("analyze", str(log), *flags)
@@ -373,10 +387,10 @@ def test_analyze_parsed_by_hand_ends_as_typer_would(
     monkeypatch: pytest.MonkeyPatch, raised: type[BaseException], code: int
 ) -> None:
     """Interrupted (Ctrl-C) or its reader gone (`| head`): typer's exit codes, no traceback."""
-    import tools.log_commands as commands
+    import tools.analyze_command as command
 
-    def interrupted(log: str, as_json: bool = False) -> None:
+    def interrupted(log: str, as_json: bool = False) -> int:
         raise raised
 
-    monkeypatch.setattr(commands, "analyze", interrupted)
-    assert commands.direct_analyze(["analyze", "run.mcap"]) == code
+    monkeypatch.setattr(command, "run", interrupted)
+    assert command.direct(["analyze", "run.mcap"]) == code

@@ -6,15 +6,12 @@ Exit codes: 0 success, 1 a failed mission (collision, violation, not all arrived
 
 from __future__ import annotations
 
-import sys
 from enum import Enum, IntEnum
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-
-from swarm_runtime.threads import single_threaded_blas
 
 # What a command needs is imported in the command: `swarm --help` and the log commands load
 # neither the scenario machinery nor the planner, the simulation or scipy (BENCHMARKS.md).
@@ -27,9 +24,13 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # plain help: rich's help panels import rich.markdown and markdown_it, half of `--help`
+    rich_markup_mode=None,
 )
 scenarios_app = typer.Typer(
-    help="List and show the built-in scenarios.", invoke_without_command=True
+    help="List and show the built-in scenarios.",
+    invoke_without_command=True,
+    rich_markup_mode=None,
 )
 app.add_typer(scenarios_app, name="scenarios")
 
@@ -451,11 +452,10 @@ log_commands.register(app)  # info, replay, analyze, plot
 
 
 def main() -> None:
-    single_threaded_blas()
-    code = log_commands.direct_analyze(sys.argv[1:])  # the one hot command, parsed by hand
-    if code is not None:
-        sys.exit(code)
-    app()
+    """`python -m tools.cli`: as the `swarm` command (tools.entry), typer already loaded."""
+    from tools.entry import main as swarm
+
+    swarm()
 
 
 if __name__ == "__main__":

@@ -2,14 +2,14 @@
 
 `register(app)` adds them to the `swarm` typer app. Every command maps a bad log (missing, empty,
 truncated header, not MCAP, another format version, no usable run metadata) and bad options to
-one line on stderr and exit code 2, never a traceback. What `swarm analyze` computes is
-tools.analyze's `analyze_log`; this module reads the log, renders the tables and maps errors.
+one line on stderr and exit code 2, never a traceback. `swarm analyze` is
+tools.analyze_command (what it computes, tools.analyze's `analyze_log`), which runs without
+typer; this module reads the log, renders the tables and maps errors for the others.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -18,15 +18,14 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from tools import analyze_command
+from tools.analyze_command import print_error
+
 # The reader (mcap, zstd) and msgspec are imported by the commands: `swarm --help` skips them.
 if TYPE_CHECKING:
-    from tools.analyze import LogAnalysis
     from tools.logs import LogInfo, LogReader
 
-EXIT_BAD_INPUT = 2
-EXIT_INCOMPLETE = 4  # `swarm analyze`: the log ends before its run did (a truncated log)
 _out = Console()
-_err = Console(stderr=True)
 
 
 # -- presentation -----------------------------------------------------------------------------
@@ -180,26 +179,8 @@ def _metadata_table(info: LogInfo) -> Table:
     return table
 
 
-def links_table(a: LogAnalysis) -> Table:
-    table = Table(title=f"message loss and latency per key kind ({a.latency_kind})")
-    for name, justify in (("kind", "left"), ("keys", "right"), ("messages", "right"),
-                          ("missing", "right"), ("p50 ms", "right"), ("p99 ms", "right"),
-                          ("max ms", "right")):  # fmt: skip
-        table.add_column(name, justify=justify)  # type: ignore[arg-type]
-    for kind, k in a.kinds.items():
-        cells = [f"{k[q]:.3f}" if k[q] is not None else "-" for q in ("p50_ms", "p99_ms", "max_ms")]
-        table.add_row(kind, str(k["keys"]), str(k["count"]), str(k["missing"]), *cells)
-    lost = {i: v["missing"] for i, v in a.apt_loss.items() if v["missing"]}
-    table.caption = "APT loss: " + (
-        ", ".join(f"agent {i}: {n}" for i, n in sorted(lost.items())) if lost else "none"
-    )
-    return table
-
-
 def _bad(message: str) -> typer.Exit:
-    # escaped: paths and log contents are text, not rich markup (`[x].mcap`, `[[agents]]`)
-    _err.print(f"[red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
-    return typer.Exit(EXIT_BAD_INPUT)
+    return typer.Exit(print_error(message))
 
 
 def _open(path: str) -> LogReader:
@@ -240,29 +221,7 @@ def analyze(log: LogArg, as_json: JsonOpt = False) -> None:
     """The run's metrics from its log alone (as `swarm launch` prints them), plus message loss
     and latency per key. Exit code 1 if the analysed mission failed, as for simulate; 4 if the
     log ends before the run did (truncated, no safety failure so far): verdict "incomplete"."""
-    from tools.analyze import analyze_log
-    from tools.logs import LogError
-    from tools.report import metrics_table
-
-    reader = _open(log)
-    try:
-        result = analyze_log(reader)
-    except LogError as exc:
-        raise _bad(str(exc)) from None
-    if as_json:
-        import msgspec
-
-        print(msgspec.json.encode(result.to_json()).decode())
-    else:
-        m = result.metrics
-        note = "  [red](truncated log)[/]" if result.truncated else ""
-        title = f"{escape(m.scenario)}  {escape(Path(log).name)}{note}"
-        ends = f"the log ends at t = {m.t_end_s:.2f} s, before the run did"
-        why = ends if result.incomplete else ""
-        _out.print(metrics_table(m, title=title, incomplete=why))
-        _out.print(links_table(result))
-    codes = {"success": 0, "failed": 1, "incomplete": EXIT_INCOMPLETE}
-    raise typer.Exit(codes[result.verdict])
+    raise typer.Exit(analyze_command.run(log, as_json))
 
 
 def replay(
@@ -369,44 +328,6 @@ def plot(
         raise _bad(f"cannot write to {out}: {exc.strerror or exc}") from None
     for f in files:
         _out.print(escape(str(f)), highlight=False)
-
-
-def direct_analyze(argv: Sequence[str]) -> int | None:
-    """`swarm analyze LOG [--json]` run without typer's parsing, its exit code; None for any
-    other command line, which typer parses as usual.
-
-    Why: typer coerces every argument through a pydantic TypeAdapter, and importing pydantic
-    and building the adapter is a tenth of the command's 1 s budget (docs/BENCHMARKS.md). Only
-    these two shapes are taken, the log a plain path; `--help`, other options, `--` and a
-    path that starts with `-` go through typer, so what the command does is the same."""
-    if not argv or argv[0] != "analyze":
-        return None
-    rest = list(argv[1:])
-    as_json = "--json" in rest
-    if as_json:
-        rest.remove("--json")
-    if len(rest) != 1 or rest[0].startswith("-"):
-        return None
-    try:
-        analyze(rest[0], as_json)
-    except typer.Exit as done:
-        return done.exit_code
-    except KeyboardInterrupt:
-        return 130  # as typer: interrupted, no traceback
-    except BrokenPipeError:  # `swarm analyze LOG | head`: as typer, exit 1 without a traceback
-        _quiet_stdout()
-        return 1
-    return 0
-
-
-def _quiet_stdout() -> None:
-    """Point stdout at /dev/null, so that flushing it at exit raises no second BrokenPipeError."""
-    import contextlib
-    import os
-
-    # stdout that is no file (captured) has nothing to flush into a pipe
-    with contextlib.suppress(OSError, ValueError):
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def register(app: typer.Typer) -> None:

@@ -11,8 +11,8 @@ decodes and validates exactly what it would in a real log. `--log` times a real 
 (the figure of BENCHMARKS.md is a 12-agent faulted launch's). Timed: `analyze_log` (the
 RunAnalyzer pass plus loss and latency), from opening the file to the finished figures; and, as
 a user meets them, `swarm analyze LOG` and `swarm --help` as subprocesses (`python -m
-tools.cli`: interpreter start, imports, reading, output). The median of `--repeat` runs is
-reported (the machine may be shared).
+tools.entry`, what `swarm` runs: interpreter start, imports, reading, output). The median of
+`--repeat` runs is reported (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -265,7 +265,7 @@ def _command_times(
     """Wall and CPU (user + system) times of `swarm ARGS` as a subprocess, `repeat` times (the
     first run warms the page cache and is not counted). On a shared machine the CPU time is the
     figure that does not count the neighbours' load."""
-    argv = [sys.executable, "-m", "tools.cli", *args]
+    argv = [sys.executable, "-m", "tools.entry", *args]  # the `swarm` command
     walls, cpus = [], []
     for i in range(max(1, repeat) + 1):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
