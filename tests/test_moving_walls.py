@@ -168,7 +168,7 @@ def test_a_hull_is_cut_clear_of_where_an_obstacle_will_be() -> None:
     """A hull reaching into an obstacle's keep-out (its footprint over the prediction horizon,
     plus r'/2) is cut along the region's tangent facing the agent: nothing of it is left in the
     region, drifted or not, the agent is still in it, and the hull says blocked."""
-    from tube_service.hull import clear_of
+    from tube_service.hull_cuts import clear_of
 
     verts = np.array([[0.0, -1.0], [4.0, -1.0], [4.0, 1.0], [0.0, 1.0]])
     a = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])

@@ -1,9 +1,9 @@
 """Moving obstacles in the plan: each hull names the obstacles near its agent and where they will
 be (HullMsg.obstacles), and the planner keeps their disc plus r'/2 at every step of its plan.
 
-The hull alone (tube_service.hull.clear_of) keeps an agent out of where an obstacle will be only
-while the agent is outside that region: an obstacle that runs onto an agent, holding before a
-stretch it blocks with the swarm packed behind, left it no constraint at all (generated
+The hull alone (tube_service.hull_cuts.clear_of) keeps an agent out of where an obstacle will be
+only while the agent is outside that region: an obstacle that runs onto an agent, holding before
+a stretch it blocks with the swarm packed behind, left it no constraint at all (generated
 crossings: agents 0.2 m inside the footprint; tests/scenarios/gen-crossing-31.toml).
 """
 

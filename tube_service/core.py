@@ -24,7 +24,8 @@ from swarm_runtime.geometry import HullConstraint, ObstaclePath
 from swarm_runtime.obstacles import Obstacle
 from tube_service.elastic import ElasticTube
 from tube_service.exits import ExitAssigner
-from tube_service.hull import AgentTask, HullManager, clear_of
+from tube_service.hull import AgentTask, HullManager
+from tube_service.hull_cuts import clear_of
 from tube_service.tube import Tube
 
 
@@ -182,7 +183,7 @@ class TubeServiceCore:
 
     def _keep_out(self, t: float, obstacles: Sequence[Obstacle]) -> dict[int, shapely.Geometry]:
         """Per obstacle reaching into the altitude band (by id): the convex hull of its
-        footprints now and over predict_horizon, grown by r'/2 (hull.clear_of cuts hulls clear
+        footprints now and over predict_horizon, grown by r'/2 (hull_cuts.clear_of cuts hulls clear
         of them)."""
         horizon = self.cfg.elastic.predict_horizon
         grow = 0.5 * self.elastic.nominal.r_safe
@@ -217,7 +218,7 @@ class TubeServiceCore:
     @staticmethod
     def _caught(keep_out: Mapping[int, shapely.Geometry], p_xy: np.ndarray) -> tuple[int, ...]:
         """The obstacles whose keep-out region holds the agent: a hull cannot be cut clear of a
-        region the agent is in (hull.clear_of), so the planner is told where the obstacle goes
+        region the agent is in (hull_cuts.clear_of), so the planner is told where the obstacle goes
         and keeps clear of it step by step (planner.obstacle_rows)."""
         if not keep_out or not np.all(np.isfinite(p_xy)):
             return ()

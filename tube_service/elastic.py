@@ -81,16 +81,6 @@ def _resample(nominal: Tube, spacing: float) -> Tube:
     )
 
 
-def _yield_margin(cfg: ElasticConfig, eps: float | None) -> float:
-    if cfg.yield_margin != "eps":
-        return float(cfg.yield_margin)
-    if eps is None:
-        from swarm_runtime.config.planner import PlannerConfig
-
-        eps = PlannerConfig().eps
-    return float(eps)
-
-
 def _merge(intervals: list[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
     out: list[list[float]] = []
     for a, b in sorted(intervals):
@@ -108,7 +98,7 @@ class ElasticTube:
         """`eps`: the agents' uncertainty margin (m), the yield margin "eps" stands for (None:
         the planner's default)."""
         self.cfg = cfg
-        self.yield_margin = _yield_margin(cfg, eps)
+        self.yield_margin = cfg.yield_distance(eps)
         self.nominal = _resample(nominal, cfg.waypoint_spacing)
         nom = self.nominal
         self._base = nom.centreline

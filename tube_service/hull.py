@@ -9,8 +9,9 @@ shrinks it), never dropping one whose removal would exclude the agent.
 
 An agent outside the effective tube gets the hull around the nearest point inside it, flagged
 `outside` (the planner softens its tube rows); the hull is never empty. The polygon work (the
-clipped convex hull, the cuts along inner walls, simplification, half-spaces) is in
-tube_service.hull_cuts; this module decides what a hull must hold and when it is rebuilt.
+clipped convex hull, the cuts along inner walls and clear of obstacles, simplification,
+half-spaces) is in tube_service.hull_cuts; this module decides what a hull must hold and when it
+is rebuilt.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import shapely.affinity
 
 from swarm_runtime.config.tube import HullConfig
 from swarm_runtime.geometry import HullConstraint
-from tube_service.hull_cuts import candidate_ring, clip_halfplane, halfspaces, ring_area, simplify
+from tube_service.hull_cuts import candidate_ring, halfspaces, simplify
 from tube_service.tube import Tube
 from tube_service.wall_motion import WallMotion
 
@@ -184,13 +185,12 @@ def _backs_out(
     threats: Sequence[np.ndarray],
     reach: float,
 ) -> bool:
-    """An agent at s_a inside the blocked interval leaves it backwards: when the nearest
-    obstacle within `reach` of the interval is ahead of it along the tube (it flies on when that
-    obstacle is level with it or behind), or, with none known, when it is in the back half (the
-    interval grew back over it). Which half it is in says little where obstacles cross side by
-    side or the interval splits and joins as the walls move: the agent between two crossing
-    obstacles, in the back half of the stretch of the one ahead of both, backed out towards them
-    and was caught against the wall (gen-mixed-62)."""
+    """An agent at s_a inside the blocked interval leaves it backwards when the nearest obstacle
+    within `reach` of the interval is ahead of it along the tube (level or behind: it flies on),
+    or, with none known, when it is in the back half (the interval grew back over it). The half
+    says little where obstacles cross side by side and the interval splits and joins round the
+    agent: one in the back half of the stretch of the obstacle ahead of both backed out towards
+    them and was caught against the wall (gen-mixed-62)."""
     near = [
         s_o
         for c in threats
@@ -223,9 +223,9 @@ def build_hull(
     ends at the agent's own section, so that it never flies further in, and the sub-goal goes
     `block_standoff` before the interval, at most `look_behind` back; flying on, it keeps its
     sub-goal (braking there holds it in the obstacle's way) and the hull ends at the next
-    interval. `threats`: x-y of the obstacles' centres. `stop` (x-y of where
-    the agent would come to rest braking now) is kept in the hull where a choice allows it: a
-    hull that holds the position but not the braking path leaves the planner no feasible plan.
+    interval. `threats`: x-y of the obstacles' centres. `stop` (x-y of where the agent would
+    come to rest braking now) is kept in the hull where a choice allows it: a hull that holds
+    the position but not the braking path leaves the planner no feasible plan.
     `pull_back` (an agent stalled at its hull's edge, HullManager): a sub-goal the hull does not
     hold is moved back along the tube towards the agent until it does.
     """
@@ -241,10 +241,9 @@ def build_hull(
         is_blocked = True
         # The hull ends where the stretch begins, or where the agent comes to rest braking now
         # if that is further: a stretch that appears (or grows back) within its braking
-        # distance leaves no plan that stops before it: the slack QP then gives way on the tube
-        # rows or on its neighbours' (without this, in 4 of 200 generated scenarios, 3 had an
-        # agent-step 5-6 mm outside the tube and 1 a pair planned 0.393 m apart). What blocks
-        # stays out by the obstacles' keep-out cut (clear_of).
+        # distance leaves no plan that stops before it, and the slack QP then gives way on the
+        # tube rows or its neighbours' (docs/BENCHMARKS.md, battery). What blocks stays out by
+        # the obstacles' keep-out cut (hull_cuts.clear_of).
         s_stop = tube.project(stop) if stop is not None and inside else s_a
         if block[0] > s_a:
             s_end = max(block[0], s_stop)
@@ -384,42 +383,6 @@ def drifting_hull(
         if not hull.outside and now.covers(region) and later.covers(moved):
             return replace(hull, drift=drift, drift_for=motion.lookahead)
     return None
-
-
-def clear_of(
-    hull: HullConstraint, p_xy: np.ndarray, keep_out: Sequence[shapely.Geometry], max_vertices: int
-) -> HullConstraint:
-    """The hull with every convex keep-out region it meets (an obstacle's footprint over the
-    next predict_horizon, plus r'/2) cut off along the region's tangent at its point nearest the
-    agent: what the agent plans in never reaches into where an obstacle will be. A drifting hull
-    is cut so that it stays clear drifted too (by the region moved back by its drift), and keeps
-    drifting; an agent already inside a region keeps its hull (no side of it to cut to). A cut
-    hull is flagged blocked."""
-    if hull.vertices.shape[0] < 3 or not keep_out or not np.all(np.isfinite(p_xy)):
-        return hull
-    poly = shapely.Polygon(hull.vertices)
-    shift = np.asarray(hull.drift, dtype=float) * hull.drift_for
-    regions = list(keep_out)
-    if np.any(shift):  # the drifted hull clear of g <=> the hull clear of g moved back
-        regions += [shapely.affinity.translate(g, -shift[0], -shift[1]) for g in keep_out]
-    hits = [g for g in regions if poly.intersects(g)]
-    if not hits:
-        return hull
-    ring, agent = hull.vertices, shapely.Point(p_xy)
-    for region in hits:
-        if region.contains(agent):
-            continue
-        q = np.asarray(shapely.get_coordinates(shapely.shortest_line(region, agent))[0])
-        n = np.asarray(p_xy, dtype=float) - q
-        if float(np.linalg.norm(n)) < 1e-12:
-            continue  # on its edge: no side of it to cut to, as inside
-        n /= float(np.linalg.norm(n))
-        cut = clip_halfplane(ring, -n, -float(n @ q))  # keep n . (x - q) >= 0
-        if cut.shape[0] >= 3 and ring_area(cut) > 0.0:
-            ring = cut
-    ring = simplify(ring, max_vertices, [np.asarray(p_xy, dtype=float)])
-    A, b = halfspaces(ring)
-    return replace(hull, A=A, b=b, vertices=ring, blocked=True)
 
 
 # --- per-agent manager ------------------------------------------------------------------------

@@ -1,16 +1,20 @@
 """The polygon work of a local hull (tube_service.hull): the convex hull of sampled
-cross-sections clipped to the field of view, cut along the inner wall of bends and dents,
-simplified to few vertices, and written as half-spaces. Plain rings of (x, y) vertices,
+cross-sections clipped to the field of view, cut along the inner wall of bends and dents and
+clear of obstacles' keep-out regions (`clear_of`), simplified to few vertices, and written as
+half-spaces. Plain rings of (x, y) vertices,
 counter-clockwise and open; no tube state beyond the chains a tube gives."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import shapely
+import shapely.affinity
 
+from swarm_runtime.geometry import HullConstraint
 from tube_service.tube import Tube
 
 _EDGE_EPS = 1e-9
@@ -288,3 +292,39 @@ def halfspaces(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- the hull ---------------------------------------------------------------------------------
+
+
+def clear_of(
+    hull: HullConstraint, p_xy: np.ndarray, keep_out: Sequence[shapely.Geometry], max_vertices: int
+) -> HullConstraint:
+    """The hull with every convex keep-out region it meets (an obstacle's footprint over the
+    next predict_horizon, plus r'/2) cut off along the region's tangent at its point nearest the
+    agent: what the agent plans in never reaches into where an obstacle will be. A drifting hull
+    is cut so that it stays clear drifted too (by the region moved back by its drift), and keeps
+    drifting; an agent already inside a region keeps its hull (no side of it to cut to). A cut
+    hull is flagged blocked."""
+    if hull.vertices.shape[0] < 3 or not keep_out or not np.all(np.isfinite(p_xy)):
+        return hull
+    poly = shapely.Polygon(hull.vertices)
+    shift = np.asarray(hull.drift, dtype=float) * hull.drift_for
+    regions = list(keep_out)
+    if np.any(shift):  # the drifted hull clear of g <=> the hull clear of g moved back
+        regions += [shapely.affinity.translate(g, -shift[0], -shift[1]) for g in keep_out]
+    hits = [g for g in regions if poly.intersects(g)]
+    if not hits:
+        return hull
+    ring, agent = hull.vertices, shapely.Point(p_xy)
+    for region in hits:
+        if region.contains(agent):
+            continue
+        q = np.asarray(shapely.get_coordinates(shapely.shortest_line(region, agent))[0])
+        n = np.asarray(p_xy, dtype=float) - q
+        if float(np.linalg.norm(n)) < 1e-12:
+            continue  # on its edge: no side of it to cut to, as inside
+        n /= float(np.linalg.norm(n))
+        cut = clip_halfplane(ring, -n, -float(n @ q))  # keep n . (x - q) >= 0
+        if cut.shape[0] >= 3 and ring_area(cut) > 0.0:
+            ring = cut
+    ring = simplify(ring, max_vertices, [np.asarray(p_xy, dtype=float)])
+    A, b = halfspaces(ring)
+    return replace(hull, A=A, b=b, vertices=ring, blocked=True)

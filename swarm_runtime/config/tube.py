@@ -92,6 +92,17 @@ class ElasticConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     def __post_init__(self) -> None:
         check_fields(self)  # the bounds are on the fields; none spans several fields
 
+    def yield_distance(self, eps: float | None = None) -> float:
+        """The yield margin in metres: "eps" is the agents' uncertainty margin `eps` (None: the
+        default planner's)."""
+        if self.yield_margin != "eps":
+            return float(self.yield_margin)
+        if eps is None:
+            from swarm_runtime.config.planner import PlannerConfig
+
+            eps = PlannerConfig().eps
+        return float(eps)
+
 
 class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     hull: HullConfig = msgspec.field(default_factory=HullConfig)
