@@ -30,6 +30,10 @@ class APT:
     # (K,) or None: more (m) to keep at each point's time, what the sender's plan gave up of
     # its half of the receiver's separation (agents.planner.outputs.Outputs.shortfalls).
     shortfall: np.ndarray | None = None
+    # (K, 3) or None: the points as the sender announced them, where `points` are what the
+    # receiver made of them (a silent neighbour held where its vehicle brakes to). A pair's
+    # plane drawn from the announced plans is the one the sender draws too (collision_rows).
+    announced: np.ndarray | None = None
 
     def at(self, times: np.ndarray) -> np.ndarray:
         """Positions (n, 3) at the given run times (linear interpolation, ends held)."""

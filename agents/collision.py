@@ -23,6 +23,12 @@ import numpy as np
 _DEGENERATE = 1e-9  # |w| below this has no direction: fall back to a fixed, antisymmetric one
 
 
+def per_pair(own: np.ndarray) -> np.ndarray:
+    """Our points for each pair: (K, 3) shared by all neighbours -> (1, K, 3); (N, K, 3) as is
+    (each pair drawn from its own version of our plan: agents.planner.collision_rows)."""
+    return own if own.ndim == 3 else own[None]
+
+
 def theta_r_inv(theta_z: float) -> np.ndarray:
     """Diagonal of Theta_r^-1 = diag(1, 1, 1/theta_z)."""
     return np.array([1.0, 1.0, 1.0 / theta_z])
@@ -47,13 +53,13 @@ def risk_activation(
 ) -> Activation:
     """The paper's rule: j active iff min_k |Theta_r^-1 (p_bar_i,k - p_bar_j,k)| <= threshold_j.
 
-    own (K, 3), others (N, K, 3), threshold (N,). k_risk is the first step at which the predicted
-    distance is inside the threshold; rows k_risk..K are then imposed.
+    own (K, 3) or (N, K, 3), others (N, K, 3), threshold (N,). k_risk is the first step at which
+    the predicted distance is inside the threshold; rows k_risk..K are then imposed.
     """
-    d = scaled_distance(own[None], others, theta_z)  # (N, K)
+    d = scaled_distance(per_pair(own), others, theta_z)  # (N, K)
     inside = d <= threshold[:, None]
     active = inside.any(axis=1)
-    K = own.shape[0]
+    K = others.shape[1]
     k_risk = np.where(active, inside.argmax(axis=1), K)
     min_d = d.min(axis=1) if d.size else np.zeros(others.shape[0])
     return Activation(active=active, k_risk=k_risk, min_distance=min_d)
@@ -80,10 +86,10 @@ def held_directions(
     feasibility is kept). A held direction is turned by `twist` (rad, counter-clockwise about z)
     for both agents alike, which keeps the pair's halves complementary (i's is minus j's) and
     makes a symmetric head-on pair slide past each other instead of locking (right-hand rule).
-    own (K, 3), others (N, K, 3), now (3,), now_others (N, 3).
+    own (K, 3) or (N, K, 3), others (N, K, 3), now (3,) or (N, 3), now_others (N, 3).
     """
     inv = theta_r_inv(theta_z)
-    w = np.concatenate([(now - now_others)[:, None], own[None] - others], axis=1) * inv
+    w = np.concatenate([(now - now_others)[:, None], per_pair(own) - others], axis=1) * inv
     K1 = w.shape[1]
     close = np.linalg.norm(w, axis=-1) < r_safe  # (N, K + 1)
     first = np.where(close.any(axis=1), close.argmax(axis=1), K1)  # first overlapping step
@@ -112,7 +118,8 @@ def halfspaces(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Half-spaces c' p_i,k >= rhs for every neighbour and step: c (N, K, 3), rhs (N, K).
 
-    own (K, 3) and others (N, K, 3) are APT points at the same times; cooperative (N,) bool;
+    own (K, 3) or (N, K, 3) and others (N, K, 3) are APT points at the same times;
+    cooperative (N,) bool;
     margin (N,) or (N, K) extra metres; fallback (N, 3) unit directions used where the APTs
     coincide (they must be antisymmetric between i and j, e.g. signed by agent id, so the halves
     still add up).
@@ -120,14 +127,15 @@ def halfspaces(
     is taken along (see held_directions); it must be antisymmetric between i and j too.
     """
     inv = theta_r_inv(theta_z)
-    diff = own[None] - others if directions is None else directions
+    mine = per_pair(own)
+    diff = mine - others if directions is None else directions
     w = diff * inv  # (N, K, 3)
     norm = np.linalg.norm(w, axis=-1, keepdims=True)
     degenerate = norm < _DEGENERATE
     n = np.where(degenerate, fallback[:, None, :], w / np.where(degenerate, 1.0, norm))
     c = n * inv  # n' Theta_r^-1 as a row acting on p
     coop = cooperative[:, None]
-    anchor = np.where(coop[..., None], 0.5 * (own[None] + others), others)
+    anchor = np.where(coop[..., None], 0.5 * (mine + others), others)
     extra = margin[:, None] if margin.ndim == 1 else margin
     share = np.where(coop, 0.5 * r_safe, r_safe) + extra
     rhs = np.einsum("nkd,nkd->nk", c, anchor) + share

@@ -197,7 +197,11 @@ class AgentRunner:
         margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
         if m.cooperative and extra + h <= r.silent_after and not gone:
             return APT(m.agent_id, t0, m.h, cached[1], True, margin, given_up)
-        return APT(m.agent_id, t0, m.h, self._stopped(cached[1], m.h), False, margin, given_up)
+        stopped = self._stopped(cached[1], m.h)
+        # Silent, not gone: it may be alive and cut off, flying on and keeping to the plane it
+        # draws from the last plans we exchanged; we keep to ours (collision_rows).
+        announced = None if gone or not m.cooperative else cached[1]
+        return APT(m.agent_id, t0, m.h, stopped, False, margin, given_up, announced)
 
     def _stopped(self, points: np.ndarray, h: float) -> np.ndarray:
         """A silent neighbour's APT as far as it can still be true: its last command expired

@@ -32,9 +32,9 @@ PINNED: dict[tuple[str, str, str], dict[str, tuple[str, str, str]]] = {
             "acdd803f1ad9908e03f47cd7803d02fda8d9126787aff54069c5fa7e840949e8",
         ),
         "paper-dynamic-12-faulted": (
-            "eb64c5510840225bf9736654a75f28490aecd0d344e18f0a769c1fab4d231914",
-            "6b5caaa7edc146c7a3e3ddc701d3ad809ba40664d9d97bb1ee8fe82541685a7d",
-            "87aaf436c20bd05894ff946e8d55f59d3f8b61f24fd143ba6257a302ec066c0e",
+            "8884d4060c57d4b05c6f75352e246a6a579f4024a1b1bf7716f7c65473bdcc19",
+            "ad158461bc29a90962ff4c2e00666d3dfd438c4a67c11af0b63431c226e4d011",
+            "6c78c0926cb5ff4380c2a89402d7ef0ec710a858dc7710db725ff258adb6fee7",
         ),
     },
 }

@@ -599,6 +599,54 @@ def test_a_stale_neighbours_rows_are_priced_higher_not_changed() -> None:
     np.testing.assert_allclose(plans[0].positions, plans[1].positions, atol=1e-6)
 
 
+def _cut_off(plane: str, goals: list, cut: tuple[float, float], steps: int = 60):
+    """Two agents flying to `goals` from the far sides of a 12 m box, unable to hear each other
+    during `cut` (s): each keeps the other's last APT, cooperative until silent_after (0.6 s)
+    and then held where the other would brake to with what it announced kept, as AgentRunner
+    does. Returns the smallest true separation and each agent's distance to its goal."""
+    cfg = PlannerConfig(stale_plane=plane, time_budget_ms=math.inf)
+    starts = [-np.asarray(g, float) * [1, 1, 0] + [0, 0, 1] for g in goals]
+    x = [np.concatenate([s, np.zeros(3)]) for s in starts]
+    u = [np.zeros(3), np.zeros(3)]
+    planners = [Planner(i, cfg) for i in range(2)]
+    heard = [hold_apt(1 - i, x[1 - i][:3], cfg) for i in range(2)]  # what i holds of the other
+    d_min = math.inf
+    for step in range(steps):
+        t = step * cfg.h
+        outs = []
+        for i in range(2):
+            a = heard[i]
+            if t - a.t0 - cfg.h > 0.6 + 1e-9:  # silent: held where it brakes to
+                held = a.points.copy()
+                held[4:] = held[3]
+                a = APT(a.agent_id, a.t0, a.h, held, False, announced=a.points)
+            hull = box_hull(-6, 6, -6, 6, goals[i])
+            outs.append(planners[i].step(PlanInput(t, x[i], hull, [a], u[i])))
+        for i, out in enumerate(outs):
+            P, V = rollout(x[i], out.u[None], cfg.h)
+            x[i], u[i] = np.concatenate([P[0], V[0]]), out.u
+        if not cut[0] <= t < cut[1]:
+            heard = [outs[1].apt, outs[0].apt]
+        d_min = min(d_min, float(scaled_distance(x[0][:3], x[1][:3], cfg.theta_z)))
+    return d_min, [float(np.linalg.norm(x[i][:3] - goals[i])) for i in range(2)], cfg.r_safe
+
+
+@pytest.mark.parametrize("cut", [(1.0, 4.0), (1.6, 4.6), (2.4, 5.4)])
+@pytest.mark.parametrize("way", ["crossing", "head-on"])
+def test_a_pair_cut_off_from_each_other_keeps_to_the_plane_it_last_shared(cut, way) -> None:
+    """A partition as the pair meet: each side draws the pair's plane from the last plans they
+    exchanged (stale_plane = "shared"), so the two halves still add up to r'_min however each
+    has flown since. From our latest plan instead, the planes differ and the pair collide."""
+    goals = [[4.0, 0.0, 1.0], [0.0, 4.0, 1.0]] if way == "crossing" else [[4.0, 0.0, 1.0]] * 2
+    if way == "head-on":
+        goals[1] = [-4.0, 0.1, 1.0]
+    d_min, left, r_safe = _cut_off("shared", goals, cut)
+    assert d_min >= r_safe, d_min
+    assert max(left) < 0.1, left  # and both get there
+    d_latest, _, _ = _cut_off("latest", goals, cut)
+    assert d_latest < 0.3, d_latest
+
+
 # --------------------------------------------------------------------------------- start-up
 
 

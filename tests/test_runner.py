@@ -36,6 +36,8 @@ def test_a_neighbour_silent_past_the_deadline_is_held_where_it_brakes_to() -> No
     assert not apt.cooperative
     assert np.ptp(apt.points[-5:, 0]) == 0.0  # held still at the end
     assert apt.points[-1, 0] < CFG.h * CFG.K  # short of where its plan went
+    # it may also be alive and cut off: what it announced is kept for the pair's shared plane
+    np.testing.assert_array_equal(apt.announced, np.asarray(flying_apt(0).points))
 
 
 def test_a_gone_neighbour_is_non_cooperative_at_once() -> None:
@@ -46,6 +48,7 @@ def test_a_gone_neighbour_is_non_cooperative_at_once() -> None:
     silent = runner.neighbour_apt(1, flying_apt(0), 4 * H_NS)
     assert fresh.cooperative and not gone.cooperative
     np.testing.assert_array_equal(gone.points, silent.points)  # the same braking hold
+    assert gone.announced is None and fresh.announced is None  # dead, or heard as announced
 
 
 def test_without_delay_handling_every_apt_is_one_step_old_and_cooperative() -> None:

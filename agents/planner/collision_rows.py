@@ -5,6 +5,7 @@ constraint matrix and the lower bounds, priced by how far the neighbour can be t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -76,6 +77,51 @@ class Versions:
         return Versions(apts, mine)
 
 
+def matched_plans(
+    published: Sequence[APT], newest: APT | None, neighbours: Sequence[APT]
+) -> tuple[APT, ...]:
+    """Our plans a step keeps for the next (PlanState.published): the newest, and for each
+    neighbour's APT the one of ours it was drawn against (pair_plan), so that a neighbour heard
+    no more is still paired with the version of our plan it last heard."""
+    mine = [*published, *([] if newest is None else [newest])]
+    keep = {id(p): p for p in ([] if newest is None else [newest])}
+    heard = neighbours if isinstance(neighbours, Sequence) else ()  # garbage in: no pairs
+    for apt in heard:
+        t0 = apt.t0 if isinstance(apt, APT) else None
+        if isinstance(t0, float) and math.isfinite(t0):
+            match = pair_plan(mine, t0)
+            if match is not None:
+                keep[id(match)] = match
+    return tuple(sorted(keep.values(), key=lambda p: p.t0))
+
+
+def pair_plan(published: Sequence[APT], t0: float) -> APT | None:
+    """The newest of our published plans made no later than t0: the one a neighbour whose
+    APT was made at t0 had last heard (synchronous steps: the one made at t0 itself)."""
+    best = None
+    for p in published:
+        if p.t0 <= t0 + 1e-6 and (best is None or p.t0 > best.t0):
+            best = p
+    return best
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """The pairs one step imposes rows for: each valid APT with the version of our own plan
+    its plane is drawn from. A neighbour heard within STALE_STEPS is paired with our latest
+    plan (the paper's pair); a stale one with the plan of ours it last heard (pair_plan), and
+    its rows are imposed whatever the activation test says (`frozen`): both sides then draw
+    the same plane, whatever each has flown since, and keep to their halves of it. A silent
+    neighbour that may be alive (APT.announced) has both: the whole separation from where it
+    brakes to (it may be dead) and its half of the last plane the pair shared (it may be cut
+    off and flying on, keeping to the other half)."""
+
+    apts: list[APT]
+    own: np.ndarray  # (N, K, 3) our points of each pair at t+h..t+Kh
+    own_now: np.ndarray  # (N, 3) our point of each pair at t
+    frozen: np.ndarray  # (N,) bool
+
+
 @dataclass(frozen=True)
 class ImposedRows:
     """The collision rows one solve imposed: whose, how scaled, what the neighbours gave up."""
@@ -103,6 +149,8 @@ class _Selected:
     obstacle: np.ndarray
     margin: np.ndarray
     given: np.ndarray  # (valid, K)
+    own: np.ndarray  # (valid, K, 3) our points of each pair (_Pairs)
+    own_now: np.ndarray  # (valid, 3)
 
 
 class Collisions:
@@ -137,13 +185,15 @@ class Collisions:
         )
         if not valid or self.lay.N == 0:
             return none
-        s = self._select(valid, t, ctx.x0, own, own_now, ctx.versions)
+        pairs = self._pairs(valid, t, own, own_now, ctx.published)
+        s = self._select(pairs, t, ctx.x0, own, ctx.versions)
         if s is None:
             return none
         sel = s.sel
-        directions = self._directions(s, own, own_now, ctx.band, noncoop_from_now)
+        valid = pairs.apts
+        directions = self._directions(s, ctx.band, noncoop_from_now)
         C, rhs = halfspaces(
-            own,
+            s.own[sel],
             s.others[sel],
             self.r_safe,
             self.cfg.theta_z,
@@ -179,43 +229,86 @@ class Collisions:
                 valid.append(apt)
         return valid, rejected
 
-    def _select(
+    def _pairs(
         self,
         valid: list[APT],
         t: float,
-        x0: np.ndarray,
         own: np.ndarray,
         own_now: np.ndarray,
-        seen: Versions,
+        published: Sequence[APT],
+    ) -> _Pairs:
+        """Each valid APT with the version of our plan its plane is drawn from (_Pairs)."""
+        apts: list[APT] = []
+        mine: list[np.ndarray] = []
+        frozen: list[bool] = []
+        times = t + self.hz.kh
+        latest = np.vstack([own_now[None], own])
+        for apt in valid:
+            stale = (
+                self.cfg.stale_plane == "shared"
+                and apt.agent_id >= 0
+                and t - apt.t0 > STALE_STEPS * self.hz.h
+            )
+            match = pair_plan(published, apt.t0) if stale else None
+            if match is None:
+                apts.append(apt)
+                mine.append(latest)
+                frozen.append(False)
+                continue
+            then = match.at(times)
+            if apt.cooperative:
+                apts.append(apt)
+                mine.append(then)
+                frozen.append(True)
+                continue
+            apts.append(apt)  # the whole separation from where it brakes to
+            mine.append(latest)
+            frozen.append(False)
+            if apt.announced is not None:  # and our half of the plane it may keep to
+                heard = APT(apt.agent_id, apt.t0, apt.h, apt.announced, True, apt.margin)
+                apts.append(heard)
+                mine.append(then)
+                frozen.append(True)
+        stacked = np.stack(mine)
+        return _Pairs(apts, stacked[:, 1:], stacked[:, 0], np.array(frozen))
+
+    def _select(
+        self, pairs: _Pairs, t: float, x0: np.ndarray, own: np.ndarray, seen: Versions
     ) -> _Selected | None:
-        """Risk-aware activation (or all in range): the neighbours whose rows are imposed."""
-        cfg = self.cfg
+        """Risk-aware activation (or all in range): the neighbours whose rows are imposed.
+        A stale pair's rows are imposed whenever it is in range (_Pairs)."""
+        cfg, valid = self.cfg, pairs.apts
         pts = evaluate_apts(valid, t + self.hz.kh)  # (N, K+1, 3): at t, t+h, ..., t+Kh
         ids = np.array([a.agent_id for a in valid])
         obstacle = ids < 0
         if np.any(obstacle):  # at our own altitude, step by step: horizontal separation
-            pts[obstacle, 0, 2] = own_now[2]
-            pts[obstacle, 1:, 2] = own[None, :, 2]
+            pts[obstacle, 0, 2] = pairs.own_now[obstacle, 2]
+            pts[obstacle, 1:, 2] = pairs.own[obstacle, :, 2]
         in_range = np.linalg.norm(pts[:, 0] - x0[:3], axis=1) <= cfg.comm_range
         margin = np.array([float(a.margin) for a in valid])
         given = self.given_up(valid, t)  # (N, K)
         coop = np.array([bool(a.cooperative) for a in valid])
         others = pts[:, 1:]
         if cfg.activation == "always":
-            d_min = scaled_distance(own[None], others, cfg.theta_z).min(axis=1)
+            d_min = scaled_distance(pairs.own, others, cfg.theta_z).min(axis=1)
             active, k_risk = in_range, np.zeros(len(valid), dtype=np.intp)
         else:
             threshold = self.r_safe + margin + given.max(axis=1) + cfg.activation_margin
             if cfg.activation_drift:
                 threshold = threshold + self._drifts(valid, t, own, others, seen)
-            act = risk_activation(own, others, threshold, cfg.theta_z)
-            active, k_risk, d_min = act.active & in_range, act.k_risk, act.min_distance
+            act = risk_activation(pairs.own, others, threshold, cfg.theta_z)
+            active = (act.active | pairs.frozen) & in_range
+            k_risk = np.where(pairs.frozen, 0, act.k_risk)
+            d_min = act.min_distance
         sel = np.flatnonzero(active)
         if sel.size == 0:
             return None
         if sel.size > self.lay.N:  # keep the nearest
             sel = sel[np.argsort(d_min[sel], kind="stable")[: self.lay.N]]
-        return _Selected(sel, k_risk, others, pts[:, 0], ids, coop, obstacle, margin, given)
+        return _Selected(
+            sel, k_risk, others, pts[:, 0], ids, coop, obstacle, margin, given,
+            pairs.own, pairs.own_now,
+        )  # fmt: skip
 
     def _drifts(
         self, valid: list[APT], t: float, own: np.ndarray, others: np.ndarray, seen: Versions
@@ -266,16 +359,11 @@ class Collisions:
         return np.minimum(1.0, self.hz.h / np.maximum(apart, 1e-9))
 
     def _directions(
-        self,
-        s: _Selected,
-        own: np.ndarray,
-        own_now: np.ndarray,
-        band: float | None,
-        noncoop_from_now: bool,
+        self, s: _Selected, band: float | None, noncoop_from_now: bool
     ) -> np.ndarray | None:
         """The rows' normals where they are not the usual ones (own - other, per step)."""
         cfg, sel = self.cfg, s.sel
-        others = s.others[sel]
+        others, own, own_now = s.others[sel], s.own[sel], s.own_now[sel]
         directions = None
         if cfg.normals == "held":
             directions = held_directions(
@@ -287,17 +375,17 @@ class Collisions:
             # component only makes the pair push each other up and down against the band
             # (noise in z starts it). Horizontal normals keep |dxy| >= r'_min, hence the
             # ellipsoidal distance too.
-            directions = (own[None] - others) if directions is None else directions.copy()
+            directions = (own - others) if directions is None else directions.copy()
             directions[..., 2] = 0.0
         if noncoop_from_now and np.any(~s.coop[sel]):
             nc = ~s.coop[sel]
-            directions = (own[None] - others) if directions is None else directions.copy()
-            directions[nc] = own_now[None, None, :] - others[nc]
+            directions = (own - others) if directions is None else directions.copy()
+            directions[nc] = own_now[nc, None, :] - others[nc]
             if planar:
                 directions[..., 2] = 0.0
         if np.any(s.obstacle[sel]):
             # An obstacle stands on the ground and reaches above the band: no passing over it.
-            directions = (own[None] - others) if directions is None else directions.copy()
+            directions = (own - others) if directions is None else directions.copy()
             directions[s.obstacle[sel], :, 2] = 0.0
         return directions
 

@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 
 from agents.planner.braking import Braking
-from agents.planner.collision_rows import Collisions
+from agents.planner.collision_rows import Collisions, matched_plans
 from agents.planner.cost import cost_matrices, linear_term
 from agents.planner.estimator import estimate, first_state, own_apt, own_now
 from agents.planner.interface import PlanInput, PlanOutput
@@ -69,9 +69,13 @@ class Planner:
         raises: a failure anywhere ends on rung 3 with its reason."""
         t_start = time.perf_counter()
         try:
-            return self._plan(state, inp, t_start)
+            out, new = self._plan(state, inp, t_start)
         except Exception as exc:  # the ladder's last rung catches everything, by design
-            return self._safe_fallback(state, inp, t_start, f"error: {type(exc).__name__}: {exc}")
+            out, new = self._safe_fallback(
+                state, inp, t_start, f"error: {type(exc).__name__}: {exc}"
+            )
+        newest = None if new.plan is None or new.plan is state.plan else new.plan.apt
+        return out, replace(new, published=matched_plans(new.published, newest, inp.neighbours))
 
     def _plan(
         self, state: PlanState, inp: PlanInput, t_start: float
@@ -136,6 +140,7 @@ class Planner:
                 if self.cfg.activation_drift
                 else state.versions
             ),
+            published=state.published,
             values=tube.values,
             hull_key=tube.key,
             tube_dirty=tube.dirty,

@@ -144,4 +144,8 @@ class Outputs:
         # pair echoed each deficit back to the other, which could carry it no better, and the
         # requests grew step by step in a crowd (a generated bottleneck: 9 planned pairs short).
         gap = np.clip(gap - rows.given, 0.0, 0.5 * self.cfg.r_safe)
-        return {int(j): g for j, g in zip(ids, gap, strict=True) if j >= 0 and g.max() > 0}
+        out: dict[int, np.ndarray] = {}
+        for j, g in zip(ids, gap, strict=True):  # a silent one's two pairs: the larger
+            if j >= 0 and g.max() > 0:
+                out[int(j)] = np.maximum(out[int(j)], g) if int(j) in out else g
+        return out

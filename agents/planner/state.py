@@ -42,6 +42,9 @@ class PlanState:
     last_qp: tuple[np.ndarray, Bounds] | None  # (f, bounds) of the last QP: Planner.export_qp
     # the neighbours' and our own last two plans, for the activation drift (collision_rows)
     versions: Versions = field(default_factory=Versions)
+    # our published plans a stale neighbour may still be drawing its planes from
+    # (collision_rows.matched_plans), oldest first
+    published: tuple[APT, ...] = ()
 
     @classmethod
     def initial(cls, values: np.ndarray) -> PlanState:
@@ -66,6 +69,7 @@ class StepContext:
     neighbours: Sequence[APT]  # the neighbours' APTs and the hull's moving obstacles
     hull_note: str
     versions: Versions  # the plans' versions with this step's (PlanState.versions after it)
+    published: tuple[APT, ...]  # PlanState.published
     values: np.ndarray  # the value buffer with this step's hull faces
     hull_key: tuple[bytes, int]
     tube_dirty: bool  # `values` has new hull faces

@@ -65,6 +65,13 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # default: on, it fixes 11 of 12 such generated failures, but a partitioned
     # paper-dynamic-12 (tests/test_fault_flight.py) then collides (docs/BENCHMARKS.md).
     activation_drift: bool = False
+    # A neighbour heard last more than 1.5 steps ago: its plane is drawn from the last pair of
+    # plans the two exchanged ("shared": our plan it last heard, its plan we last heard; both
+    # sides draw the same plane and keep to their halves, imposed whatever the activation
+    # test says) or from our latest plan ("latest": the pair's planes differ, nothing holds
+    # them apart while they cannot hear each other). Only under faults: synchronous APTs are
+    # one step old, where both are the paper's pair.
+    stale_plane: Literal["shared", "latest"] = "shared"
     # Rows of an active neighbour are imposed from step max(1, k_risk - risk_lead); 0 is the
     # paper (from k_risk). Not the paper's default: rows before k_risk are absent, so the new
     # plans may cross there, and the next step finds the conflict at k_risk = 1 or 2, too late
