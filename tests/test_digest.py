@@ -22,19 +22,19 @@ PINNED: dict[tuple[str, str, str], dict[str, tuple[str, str, str]]] = {
     ("Haswell", "AVX2", "2.4.6"): {
         # recorded on AMD EPYC (2 vCPUs, the project's python class), 2026-12-18
         "paper-dynamic-12": (
-            "0e35ec4adfeda225e2133dfb9aa88683789c185e3a27abb5581b46b6e4af7030",
-            "a88c275bf3ce1e0004801d5f4d0f3ccedecc676cb389fcaaa52e6d7b68d5d334",
-            "a5db766ebffaf48de99f8cff81118faf73b51da1f532efbb90087b46d59847bf",
+            "da646118ae936de92e5c916933953300ea6cf2be8428efa7b994664308b7de39",
+            "4fb2e05985f6425d69a9d34a758af0485fd19952f044a4c2f05dfb03e8ad0540",
+            "37f4c3bc0a0873e71fe498cd286d0787ac13152a9084a9efb26513fa225e8c98",
         ),
         "paper-static-10": (
-            "b82201fbe8f084fc822a70338580e95c5de465ad912fb16d5e4131df35e91516",
-            "5d4682b25aba6f7520dd953c4d62bcf0db4508de5b5be7c05e9a6173c7f98773",
-            "acdd803f1ad9908e03f47cd7803d02fda8d9126787aff54069c5fa7e840949e8",
+            "85bc3f5e196f9da96459c80e925f1335468bb7a9986a986340d4a1297c8b47b9",
+            "1b861f47b41878c36c5f52a7a18c2eccec3b2d68a9c9d82adfc43db9bc432ded",
+            "c9a99b9538d24d5de2a9dd836df245a0f276fea493699a4b438e7793f857da37",
         ),
         "paper-dynamic-12-faulted": (
-            "8884d4060c57d4b05c6f75352e246a6a579f4024a1b1bf7716f7c65473bdcc19",
-            "ad158461bc29a90962ff4c2e00666d3dfd438c4a67c11af0b63431c226e4d011",
-            "6c78c0926cb5ff4380c2a89402d7ef0ec710a858dc7710db725ff258adb6fee7",
+            "21338d421d4c5b38ac6636cdb3dfec20e26f93435e16149815444508783a4517",
+            "6fe0e9dc0741eb7817d02ad979ce1efe26b9ba69f222569f540c4cdc21ae4ad5",
+            "9e4f0693466173644d7589ce208f311b4fc08db376c832d9b34aed6684c5f58d",
         ),
     },
 }

@@ -54,23 +54,6 @@ CASES = [
     for fault in sorted(FAULTS)
     for seed in (0, 1)
 ]
-# A live agent boxed in for good beside the killed one's frozen body (paper-dynamic-12 seed 1:
-# agent 8 beside agent 5 from 8 s on, no collision, 10 of 11 alive arrive; seed 0 had it the
-# same way, agent 11, before walls kept eps from the agents): no deadlock resolution gets it
-# round a body that does not move (docs/BENCHMARKS.md, Faults).
-BOXED_BY_THE_DEAD = {("agent-killed", 1)}
-SEPARATION_CASES = [
-    pytest.param(
-        *case.values,
-        marks=[
-            *case.marks,
-            pytest.mark.xfail(strict=True, reason="boxed in beside the killed agent"),
-        ]
-        if tuple(case.values) in BOXED_BY_THE_DEAD
-        else case.marks,
-    )
-    for case in CASES
-]
 
 
 @functools.cache
@@ -78,7 +61,7 @@ def flight(fault: str, seed: int) -> Metrics:
     return simulate(resolve("paper-dynamic-12", [*FAULTS[fault], f"run.seed={seed}"])).metrics
 
 
-@pytest.mark.parametrize(("fault", "seed"), SEPARATION_CASES)
+@pytest.mark.parametrize(("fault", "seed"), CASES)
 def test_paper_dynamic_12_keeps_its_separation(fault: str, seed: int) -> None:
     m = flight(fault, seed)
     assert m.collisions == 0, (fault, seed, m.d_min_m)

@@ -85,8 +85,8 @@ def test_a_pair_whose_plans_move_fast_is_activated_in_time(name: str, duration: 
     hard QP was infeasible and the slack plan gave way: agent 19 0.071 m outside the tube at
     t = 1.4 s, agents 11 and 13 planned 0.392 m apart at t = 17.6 s. The activation threshold
     grows, with PlannerConfig.activation_drift, by how far the pair's plans moved per step
-    between their last two versions (not the default yet: docs/BENCHMARKS.md)."""
-    sets = [f"run.duration={duration}", "planner.activation_drift=true"]
+    between their last two versions."""
+    sets = [f"run.duration={duration}"]
     m = simulate(resolve(SCENARIOS / f"{name}.toml", sets)).metrics
     assert m.tube_violations == 0 and m.min_boundary_clearance_m >= 0.0, m
     assert m.planned_separation_violations == 0 and m.d_min_planned_m >= m.r_safe_m, m

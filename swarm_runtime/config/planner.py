@@ -61,10 +61,9 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # between their last two versions (the neighbour's APT and our own). A pair tested against
     # a fixed margin activates late when its plans move more than that per step (a crowd
     # pushed against a wall, the start): the new rows ask the pair to separate within a step or
-    # two, the hard QP is infeasible and the slack plan comes closer than r'_min. Off by
-    # default: on, it fixes 11 of 12 such generated failures, but a partitioned
-    # paper-dynamic-12 (tests/test_fault_flight.py) then collides (docs/BENCHMARKS.md).
-    activation_drift: bool = False
+    # two, the hard QP is infeasible and the slack plan comes closer than r'_min. Not the
+    # paper's default: it fixes 11 of 12 such generated failures (docs/BENCHMARKS.md).
+    activation_drift: bool = True
     # A neighbour heard last more than 1.5 steps ago: its plane is drawn from the last pair of
     # plans the two exchanged ("shared": our plan it last heard, its plan we last heard; both
     # sides draw the same plane and keep to their halves, imposed whatever the activation
