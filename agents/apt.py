@@ -34,6 +34,8 @@ class APT:
     # receiver made of them (a silent neighbour held where its vehicle brakes to). A pair's
     # plane drawn from the announced plans is the one the sender draws too (collision_rows).
     announced: np.ndarray | None = None
+    subgoal: np.ndarray | None = None  # (3,) where the sender says it is going, if it does
+    final: bool = False  # that sub-goal is the sender's exit slot (where it then stays)
 
     def at(self, times: np.ndarray) -> np.ndarray:
         """Positions (n, 3) at the given run times (linear interpolation, ends held)."""

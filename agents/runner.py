@@ -128,7 +128,9 @@ class AgentRunner:
             )  # fmt: skip
         return AgentOutput(
             apt=apt_to_msg(
-                self.agent_id, out.apt.points, plan_ns, h, plan_ns, seq, shortfalls=out.shortfalls
+                self.agent_id, out.apt.points, plan_ns, h, plan_ns, seq,
+                shortfalls=out.shortfalls, subgoal=out.apt.subgoal,
+                subgoal_final=out.apt.final,
             ),
             cmd=Command(
                 stamp_ns=t_ns, seq=seq, agent_id=self.agent_id, u=vec(out.u),  # type: ignore[arg-type]
@@ -140,7 +142,7 @@ class AgentRunner:
                 solve_ms=d.solve_ms, total_ms=d.total_ms, status=d.status[:200],
                 iterations=d.iterations, rung=d.rung,
                 active=[a for a in d.active if a[0] >= 0],  # obstacles: negative ids
-                live_rows=d.live_rows, rejected_apts=d.rejected_apts,
+                live_rows=d.live_rows, rejected_apts=d.rejected_apts, deadlock=d.deadlock,
                 neighbour_ages_ms={j: a for j, a in ages.items() if j != self.agent_id},
                 gone_neighbours=sorted(j for j in gone if j in neighbours),
             ),
@@ -190,18 +192,28 @@ class AgentRunner:
         # (agents.planner.outputs.Outputs.shortfalls).
         given = m.shortfalls.get(self.agent_id)
         given_up = None if given is None else np.asarray(given, dtype=float)
+        going = None if m.subgoal is None else np.asarray(m.subgoal, dtype=float)
         if not r.delay_handling:
             t0 = t_ns * 1e-9 - h
-            return APT(m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin, given_up)
+            return APT(
+                m.agent_id, t0, m.h, cached[1], m.cooperative, m.margin, given_up,
+                subgoal=going, final=m.subgoal_final,
+            )  # fmt: skip
         extra = max(0.0, (t_ns - m.t0_ns) * 1e-9 - h)
         margin = m.margin + min(r.stale_margin_rate * extra, r.stale_margin_max)
         if m.cooperative and extra + h <= r.silent_after and not gone:
-            return APT(m.agent_id, t0, m.h, cached[1], True, margin, given_up)
+            return APT(
+                m.agent_id, t0, m.h, cached[1], True, margin, given_up,
+                subgoal=going, final=m.subgoal_final,
+            )  # fmt: skip
         stopped = self._stopped(cached[1], m.h)
         # Silent, not gone: it may be alive and cut off, flying on and keeping to the plane it
         # draws from the last plans we exchanged; we keep to ours (collision_rows).
         announced = None if gone or not m.cooperative else cached[1]
-        return APT(m.agent_id, t0, m.h, stopped, False, margin, given_up, announced)
+        return APT(
+            m.agent_id, t0, m.h, stopped, False, margin, given_up, announced, going,
+            m.subgoal_final,
+        )  # fmt: skip
 
     def _stopped(self, points: np.ndarray, h: float) -> np.ndarray:
         """A silent neighbour's APT as far as it can still be true: its last command expired

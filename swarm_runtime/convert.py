@@ -111,6 +111,8 @@ def apt_to_msg(
     cooperative: bool = True,
     margin: float = 0.0,
     shortfalls: dict[int, np.ndarray] | None = None,
+    subgoal: np.ndarray | None = None,
+    subgoal_final: bool = False,
 ) -> AptMsg:
     """AptMsg from a (K, 3) array of predicted positions."""
     return AptMsg(
@@ -125,4 +127,11 @@ def apt_to_msg(
         shortfalls={
             int(j): np.asarray(s, dtype=float).tolist() for j, s in (shortfalls or {}).items()
         },
+        subgoal=None if subgoal is None else _vec3(subgoal),
+        subgoal_final=bool(subgoal_final),
     )
+
+
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()
+    return (x, y, z)

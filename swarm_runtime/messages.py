@@ -134,6 +134,11 @@ class AptMsg(Message, frozen=True):
     # separation (one value per point): the neighbour keeps that much more
     # (agents.planner.outputs.Outputs.shortfalls).
     shortfalls: Annotated[dict[Id, NonNegList], _Max] = {}
+    # Where the sender is going (its hull's sub-goal), if it says: a receiver held up by it tells
+    # a queue (it goes our way, or waits) from a deadlock (it comes our way, or is parked at
+    # its exit slot) by it (agents.planner.deadlock.in_the_way).
+    subgoal: Vec3 | None = None
+    subgoal_final: bool = False  # that sub-goal is the sender's exit slot: there, it stays
 
     def __post_init__(self) -> None:
         n = len(self.points)
@@ -211,6 +216,8 @@ class Diag(Message, frozen=True):
     response_ms: NonNeg = 0.0
     late_steps: Count = 0
     speed_share: NonNeg = 1.0
+    # The planner's deadlock level after this step (agents.planner.deadlock); 0: none.
+    deadlock: Count = 0
 
 
 class TubeState(Message, frozen=True):

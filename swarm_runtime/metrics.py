@@ -107,6 +107,11 @@ class Metrics(msgspec.Struct, frozen=True, kw_only=True):
     synchronous: bool = True
     fallbacks: dict[str, int]  # rung -> count ("1" hard, "2" slack, "3" braking)
     mean_live_rows: float
+    # deadlocks the planners reported (agents.planner.deadlock): begun, ended within the run,
+    # and agent-seconds spent in one
+    deadlocks: int = 0
+    deadlocks_resolved: int = 0
+    deadlock_s: float = 0.0
     holding: list[int] = []  # agents that did not arrive
     holding_why: dict[str, str] = {}  # agent id -> why it is holding, as far as the truth says
 
@@ -233,6 +238,9 @@ class MetricsAccumulator:
     last_planned: dict[int, float] = field(default_factory=dict)  # agent -> time of its last plan
     # agent -> what its newest hull said: (blocked ahead, sub-goal is its slot, sub-goal (3,))
     last_hull: dict[int, tuple[bool, bool, np.ndarray, bool]] = field(default_factory=dict)
+    # agent -> (time of its last plan, its deadlock level then); episodes begun, ended; seconds
+    deadlock_last: dict[int, tuple[float, int]] = field(default_factory=dict)
+    deadlock_counts: list[float] = field(default_factory=lambda: [0, 0, 0.0])
     t_end: float = 0.0  # set by finish
 
     def record_truth(
@@ -306,6 +314,20 @@ class MetricsAccumulator:
         self.live_rows.append(live_rows)
         self.rungs[str(rung)] = self.rungs.get(str(rung), 0) + 1
 
+    def record_deadlock(self, agent_id: int, t: float, level: int) -> None:
+        """An agent's deadlock level after its plan at time t (s; Diag.deadlock, in time order
+        per agent): a rise from 0 begins a deadlock, a fall to 0 ends it, and the time between
+        plans with a level counts as time in deadlock."""
+        t_prev, level_prev = self.deadlock_last.get(agent_id, (t, 0))
+        counts = self.deadlock_counts
+        if level_prev > 0:
+            counts[2] += max(0.0, t - t_prev)
+        if level > 0 and level_prev == 0:
+            counts[0] += 1
+        elif level == 0 and level_prev > 0:
+            counts[1] += 1
+        self.deadlock_last[agent_id] = (t, level)
+
     def finish(self, arrival_times: Mapping[int, float], t_end: float) -> Metrics:
         self.t_end = t_end
         best, violations = planned_across_times(
@@ -345,6 +367,9 @@ class MetricsAccumulator:
             synchronous=self.synchronous,
             fallbacks={k: v for k, v in self.rungs.items() if k != "1"},
             mean_live_rows=float(np.mean(self.live_rows)) if self.live_rows else 0.0,
+            deadlocks=int(self.deadlock_counts[0]),
+            deadlocks_resolved=int(self.deadlock_counts[1]),
+            deadlock_s=round(float(self.deadlock_counts[2]), 6),
             holding=sorted(set(self.agent_ids) - set(arrival_times)),
             holding_why={
                 str(i): self.why_holding(i) for i in set(self.agent_ids) - set(arrival_times)

@@ -22,19 +22,19 @@ PINNED: dict[tuple[str, str, str], dict[str, tuple[str, str, str]]] = {
     ("Haswell", "AVX2", "2.4.6"): {
         # recorded on AMD EPYC (2 vCPUs, the project's python class), 2026-12-18
         "paper-dynamic-12": (
-            "da646118ae936de92e5c916933953300ea6cf2be8428efa7b994664308b7de39",
-            "4fb2e05985f6425d69a9d34a758af0485fd19952f044a4c2f05dfb03e8ad0540",
-            "37f4c3bc0a0873e71fe498cd286d0787ac13152a9084a9efb26513fa225e8c98",
+            "5c59f1f71cc67203559e28f6d6c1a3ba0d531e62f98825eef87aa1ec41d0f98a",
+            "958add268ada91c4516a9fd7e0df247628efeb11f2974d864550a9ad1fbdacea",
+            "7620fe5cc7cc5fb7e71705e8903e5136fc7ca1be18d127e2ec624df4b099f613",
         ),
         "paper-static-10": (
-            "85bc3f5e196f9da96459c80e925f1335468bb7a9986a986340d4a1297c8b47b9",
+            "232b6cf15e36692c5341127fce7b724ac27defd21bdb99bc0a2f47123c183164",
             "1b861f47b41878c36c5f52a7a18c2eccec3b2d68a9c9d82adfc43db9bc432ded",
             "c9a99b9538d24d5de2a9dd836df245a0f276fea493699a4b438e7793f857da37",
         ),
         "paper-dynamic-12-faulted": (
-            "21338d421d4c5b38ac6636cdb3dfec20e26f93435e16149815444508783a4517",
-            "6fe0e9dc0741eb7817d02ad979ce1efe26b9ba69f222569f540c4cdc21ae4ad5",
-            "9e4f0693466173644d7589ce208f311b4fc08db376c832d9b34aed6684c5f58d",
+            "bdb980f8de7e352a0d02a33951a3e7bc5dc87d02403afdc7d8ab1187486e4c9f",
+            "a940716fbb68771d67223427403b28eb46ad81d60b4b336d5f21ba4137120c5a",
+            "cf9f3cc716759d2f25a3d0e51c6d1bcc5a13e1f0c50437138805695bec6cfcca",
         ),
     },
 }

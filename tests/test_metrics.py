@@ -104,3 +104,15 @@ def test_truth_clearances_are_truth_clearance_of_every_point_to_the_bit() -> Non
     assert batched.tolist() == [truth_clearance(tube, p) for p in points]
     assert (batched < 0).any() and (batched > 0).any()  # inside and outside both tried
     assert truth_clearances(tube, np.zeros((0, 3))).shape == (0,)
+
+
+def test_deadlocks_are_counted_from_the_levels_the_agents_report() -> None:
+    acc = MetricsAccumulator("x", 0, "risk", [0, 1], r_min=0.2, r_safe=0.4, theta_z=2.0)
+    # agent 0: in deadlock from 1.0 s to 2.0 s, then from 3.0 s to the end; agent 1: never
+    levels = {0.0: 0, 0.5: 0, 1.0: 1, 1.5: 2, 2.0: 0, 2.5: 0, 3.0: 1, 3.5: 1}
+    for t, level in levels.items():
+        acc.record_deadlock(0, t, level)
+        acc.record_deadlock(1, t, 0)
+    m = acc.finish({}, t_end=3.5)
+    assert (m.deadlocks, m.deadlocks_resolved) == (2, 1)
+    assert m.deadlock_s == pytest.approx(1.0 + 0.5)

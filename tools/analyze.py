@@ -209,6 +209,7 @@ class RunAnalyzer:
                 acc.record_apt(a, t0, h, points, announced=a in announced.get(t0, ()))
         for d in sorted(self.diags, key=lambda d: (d.stamp_ns, d.agent_id)):
             acc.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+            acc.record_deadlock(d.agent_id, d.stamp_ns * 1e-9, d.deadlock)
         for i, h in sorted(self.hulls.items()):
             acc.record_hull(i, h.blocked, h.is_final, np.asarray(h.subgoal), h.waiting)
         t_end = (

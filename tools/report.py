@@ -57,6 +57,9 @@ def metrics_table(m: Metrics, title: str | None = None, incomplete: str = "") ->
         table.add_row(label, _fmt(getattr(m, key), pattern), _fmt(paper.get(key), pattern))
     fallbacks = ", ".join(f"rung {k}: {v}" for k, v in sorted(m.fallbacks.items())) or "none"
     table.add_row("fallbacks", fallbacks, "")
+    if m.deadlocks:
+        deadlocks = f"{m.deadlocks}, {m.deadlocks_resolved} resolved, {m.deadlock_s:.1f} agent-s"
+        table.add_row("deadlocks", deadlocks, "")
     for i in m.holding:
         table.add_row(f"not arrived: {i}", m.holding_why.get(str(i), ""), "")
     failed = m.failed

@@ -144,6 +144,7 @@ class SwarmSimulation:
         for out in outputs.values():
             d = out.diag
             self.metrics.record_solve(d.total_ms, d.solve_ms, d.rung, d.live_rows)
+            self.metrics.record_deadlock(d.agent_id, d.stamp_ns * 1e-9, d.deadlock)
         self.world_shell.latch_exits(t)
         self.world_shell.latch_commands(t)
         apts = {i: out.apt for i, out in outputs.items()}

@@ -13,6 +13,7 @@ state for the shells). One job per module:
 | `limits` | velocity and acceleration limit rows and their bounds |
 | `tube` | hull-face and altitude-band rows |
 | `collision_rows` | collision half-spaces: validation, activation, normals, prices |
+| `deadlock` | deadlock detection and the right-hand turn of the cost's target |
 | `problems` | the hard and the slack QP, allocated once, and their constraint matrix |
 | `ladder` | rungs 1 and 2 (OSQP taking over from DAQP on the slack rung), then rung 3 |
 | `braking` | the braking plan (rung 0) and the shifted plan with a braking tail (rung 3) |

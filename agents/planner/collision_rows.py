@@ -238,17 +238,18 @@ class Collisions:
         published: Sequence[APT],
     ) -> _Pairs:
         """Each valid APT with the version of our plan its plane is drawn from (_Pairs)."""
+        times = t + self.hz.kh
+        latest = np.vstack([own_now[None], own])
+        late = STALE_STEPS * self.hz.h
+        if self.cfg.stale_plane != "shared" or all(t - a.t0 <= late for a in valid):
+            n = len(valid)  # every pair is the paper's: one buffer shared by all
+            shared = np.broadcast_to(latest, (n, *latest.shape))
+            return _Pairs(valid, shared[:, 1:], shared[:, 0], np.zeros(n, dtype=bool))
         apts: list[APT] = []
         mine: list[np.ndarray] = []
         frozen: list[bool] = []
-        times = t + self.hz.kh
-        latest = np.vstack([own_now[None], own])
         for apt in valid:
-            stale = (
-                self.cfg.stale_plane == "shared"
-                and apt.agent_id >= 0
-                and t - apt.t0 > STALE_STEPS * self.hz.h
-            )
+            stale = apt.agent_id >= 0 and t - apt.t0 > late
             match = pair_plan(published, apt.t0) if stale else None
             if match is None:
                 apts.append(apt)

@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agents.planner import deadlock
 from agents.planner.braking import Braking
 from agents.planner.collision_rows import Collisions, matched_plans
 from agents.planner.cost import cost_matrices, linear_term
@@ -123,6 +124,7 @@ class Planner:
         tube = self.tube.rows(inp.hull, t, x0, P0, Bounds(l, u), state)
         band = float(inp.hull.z_max) - float(inp.hull.z_min)
         neighbours = [*inp.neighbours, *self.collisions.obstacle_apts(inp.hull)]
+        goal = deadlock.target(self.cfg, state.deadlock, x0, tube.subgoal)
         return StepContext(
             inp=inp,
             t=t,
@@ -130,11 +132,12 @@ class Planner:
             x0=x0,
             P0=P0,
             own=own,
-            f=linear_term(self.F_z, x0, tube.subgoal, u_prev),
+            f=linear_term(self.F_z, x0, goal, u_prev),
             bounds=Bounds(l, u),
             band=band if math.isfinite(band) else None,
             neighbours=neighbours,
             hull_note=tube.note,
+            subgoal=np.asarray(tube.subgoal, dtype=float),
             versions=(
                 state.versions.after(neighbours, t, own)
                 if self.cfg.activation_drift
@@ -159,6 +162,16 @@ class Planner:
         posed = Posed(ctx, bounds, rows, ctx.tube_dirty or rows.written, assembly_ms)
         attempt = self.ladder.solve(posed, state.plan)
         out, plan = self.outputs.output(ctx.t, ctx.x0, attempt, ctx.t_start, posed)
+        stuck = state.deadlock
+        if attempt.rung in (1, 2) and np.all(np.isfinite(plan.apt.points[-1])):
+
+            def blocked() -> bool:
+                return deadlock.in_the_way(
+                    self.cfg, ctx.x0, ctx.subgoal, ctx.neighbours, rows.ids, ctx.t
+                )
+
+            stuck = deadlock.update(self.cfg, stuck, plan.apt.points[-1], ctx.subgoal, blocked)
+        out = replace(out, diag=replace(out.diag, deadlock=stuck.level))
         new = replace(
             state,
             plan=plan,
@@ -166,6 +179,7 @@ class Planner:
             hull_key=ctx.hull_key,
             values=rows.values,
             last_qp=(ctx.f, bounds),
+            deadlock=stuck,
             versions=ctx.versions,
         )
         return out, new, rows.noncoop

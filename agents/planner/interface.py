@@ -48,6 +48,7 @@ class PlanDiagnostics:
     error: bool = False
     slack_backup: int = 0
     relinearised: bool = False
+    deadlock: int = 0  # the deadlock's level after this step (agents.planner.deadlock); 0: none
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,9 @@ class Outputs:
         inputs = U.reshape(hz.K, 3)
         positions = x0[:3] + hz.steps * x0[3:] + (hz.pred.B_pos @ U).reshape(hz.K, 3)
         velocities = x0[3:] + (hz.pred.B_vel @ U).reshape(hz.K, 3)
-        apt = APT(agent_id=self.agent_id, t0=t, h=hz.h, points=positions)
+        goal = None if posed is None else posed.ctx.subgoal  # where this plan was going
+        final = posed is not None and bool(getattr(posed.ctx.inp.hull, "is_final", False))
+        apt = APT(self.agent_id, t, hz.h, positions, subgoal=goal, final=final)
         plan = Plan(t, apt, inputs.copy(), velocities)
         u_cmd = inputs[0].copy()
         bounds = posed.bounds if posed is not None else None

@@ -14,6 +14,7 @@ import numpy as np
 
 from agents.apt import APT
 from agents.planner.collision_rows import ImposedRows, Versions
+from agents.planner.deadlock import Deadlock
 from agents.planner.interface import PlanInput
 from agents.planner.layout import Bounds
 
@@ -40,6 +41,8 @@ class PlanState:
     # a step does not impose keep their last entries, with infinite bounds.
     values: np.ndarray
     last_qp: tuple[np.ndarray, Bounds] | None  # (f, bounds) of the last QP: Planner.export_qp
+    # detection's window and level (agents.planner.deadlock)
+    deadlock: Deadlock = field(default_factory=Deadlock)
     # the neighbours' and our own last two plans, for the activation drift (collision_rows)
     versions: Versions = field(default_factory=Versions)
     # our published plans a stale neighbour may still be drawing its planes from
@@ -68,6 +71,7 @@ class StepContext:
     band: float | None  # height of the altitude band (None: unbounded)
     neighbours: Sequence[APT]  # the neighbours' APTs and the hull's moving obstacles
     hull_note: str
+    subgoal: np.ndarray  # (3,) the hull's sub-goal (the cost's target may be moved off it)
     versions: Versions  # the plans' versions with this step's (PlanState.versions after it)
     published: tuple[APT, ...]  # PlanState.published
     values: np.ndarray  # the value buffer with this step's hull faces

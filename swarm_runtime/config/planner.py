@@ -91,6 +91,23 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # band, less the altitude rows' margins, is lower than theta_z (r'_min + 2 collision_buffer),
     # where no vertical separation the rows ask for fits (Planner._planar).
     planar_normals: bool | Literal["auto"] = "auto"
+    # Deadlock (agents.planner.deadlock, after Chen et al.'s IMPC-DR): a plan whose terminal
+    # point came less than deadlock_progress (m) nearer its sub-goal over deadlock_window_s,
+    # farther than deadlock_distance (m) from it, with the rows of a neighbour in the way
+    # imposed (ahead, and coming our way, parked at its exit slot or not cooperating; one
+    # going our way or waiting is a queue), is in deadlock. "right_hand" then aims the cost
+    # deadlock_shift (m) per level to the right of the way to the sub-goal, for the first
+    # window of each level from a point deadlock_retreat (m) back from where the agent is; the
+    # level rises each window without progress (up to deadlock_max_level) and falls each window
+    # with. Only the cost changes: every hard row is kept. "off": detected and reported, not
+    # resolved.
+    deadlock_resolution: Literal["off", "right_hand"] = "right_hand"
+    deadlock_window_s: Positive = 1.0
+    deadlock_progress: Positive = 0.05
+    deadlock_distance: NonNegative = 0.3
+    deadlock_shift: NonNegative = 0.25
+    deadlock_retreat: NonNegative = 0.5
+    deadlock_max_level: Annotated[int, msgspec.Meta(ge=1)] = 4
     comm_range: Positive = 5.0  # neighbours farther than this are ignored (m)
     max_neighbours: NonNegativeInt = 12  # collision rows allocated once for this many neighbours
     # State estimate: gain of the observer that corrects the previous plan's prediction by the
@@ -177,6 +194,7 @@ class PlannerConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
             self,
             activation_margin=0.0,
             activation_drift=False,
+            deadlock_resolution="off",
             risk_lead=0,
             normals="per_step",
             normal_twist=0.0,

@@ -44,7 +44,8 @@ class LoopResult:
 def corridor_hull(goal: np.ndarray) -> HullConstraint:
     A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     b = np.array([HALF_LENGTH, HALF_LENGTH, HALF_WIDTH, HALF_WIDTH])
-    return HullConstraint(A=A, b=b, z_min=0.5, z_max=1.5, subgoal=goal)
+    # the goal is the agent's own end: there it stays (what an exit slot is in a tube)
+    return HullConstraint(A=A, b=b, z_min=0.5, z_max=1.5, subgoal=goal, is_final=True)
 
 
 def scenario(seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
