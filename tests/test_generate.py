@@ -178,15 +178,20 @@ def test_battery_jobs_name_distinct_scenarios_per_seed_and_the_summary_counts_th
     assert not {j[:2] for j in a} & {j[:2] for j in b}
     rows = [
         {"family": "curved", "seed": 0, "agents": 8, "classes": [], "wall_s": 1.0,
-         "d_min_m": 0.41, "min_boundary_clearance_m": 0.02},
+         "d_min_m": 0.41, "min_boundary_clearance_m": 0.02, "name": "a", "t_finish_s": 20.0,
+         "deadlocks": 2, "deadlock_s": 1.5},
         {"family": "crossing", "seed": 1, "agents": 9, "classes": ["tube violation"],
-         "wall_s": 3.0, "d_min_m": 0.38, "min_boundary_clearance_m": -0.05, "name": "c"},
+         "wall_s": 3.0, "d_min_m": 0.38, "min_boundary_clearance_m": -0.05, "name": "c",
+         "t_finish_s": None, "deadlocks": 0, "deadlock_s": 0.0},
     ]  # fmt: skip
     out = summarise(rows, 4.0)
     assert (out["count"], out["passed"], out["pass_rate"]) == (2, 1, 0.5)
     assert out["failures_by_class"] == {"tube violation": 1}
     assert out["worst"]["d_min_m"] == 0.38 and out["worst"]["min_boundary_clearance_m"] == -0.05
     assert out["agents_flown"] == 17 and math.isclose(out["wall_per_scenario_median_s"], 2.0)
+    # finish times by scenario (None: not all arrived), their median over those that finished
+    assert out["t_finish_s"] == {"a": 20.0, "c": None} and out["t_finish_median_s"] == 20.0
+    assert (out["deadlocks"], out["deadlock_agent_s"]) == (2, 1.5)
 
 
 def resolve_tree(tree: dict) -> Scenario:

@@ -30,7 +30,8 @@ SEED_STRIDE = 1_000_000
 # the figures of each run the battery keeps (tools.simulate's Metrics fields)
 FIGURES = ("agents", "arrived", "t_finish_s", "collisions", "obstacle_collisions",
            "tube_violations", "planned_separation_violations", "d_min_m", "d_min_planned_m",
-           "min_boundary_clearance_m", "min_obstacle_distance_m", "holding_why")  # fmt: skip
+           "min_boundary_clearance_m", "min_obstacle_distance_m", "holding_why",
+           "deadlocks", "deadlock_s")  # fmt: skip
 
 
 Job = tuple[str, int, tuple[str, ...]]  # family, generator seed, --set overrides
@@ -159,6 +160,10 @@ def _since(started: float) -> float:
     return round(time.perf_counter() - started, 2)
 
 
+def median(values: list[float]) -> float | None:
+    return round(statistics.median(values), 2) if values else None
+
+
 def summarise(rows: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
     flown = [r for r in rows if "agents" in r]
     failing = [r for r in rows if r["classes"]]
@@ -183,6 +188,12 @@ def summarise(rows: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
             "tube_violations": worst("tube_violations", max),
         },
         "agents_flown": sum(r["agents"] for r in flown),
+        # how long the flights took, for comparing two runs of the same scenarios scenario by
+        # scenario (a mechanism that costs time shows here, not in the pass rate)
+        "t_finish_median_s": median([r["t_finish_s"] for r in flown if r.get("t_finish_s")]),
+        "t_finish_s": {r["name"]: r.get("t_finish_s") for r in flown if "name" in r},
+        "deadlocks": sum(r.get("deadlocks") or 0 for r in flown),
+        "deadlock_agent_s": round(sum(r.get("deadlock_s") or 0.0 for r in flown), 1),
         "wall_s": round(wall_s, 1),
         "wall_per_scenario_median_s": round(statistics.median(r["wall_s"] for r in rows), 2),
         "failing": [
