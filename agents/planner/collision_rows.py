@@ -83,8 +83,9 @@ def matched_plans(
     """Our plans a step keeps for the next (PlanState.published): the newest, and for each
     neighbour's APT the one of ours it was drawn against (pair_plan), so that a neighbour heard
     no more is still paired with the version of our plan it last heard."""
-    mine = [*published, *([] if newest is None else [newest])]
-    keep = {id(p): p for p in ([] if newest is None else [newest])}
+    newest_only = [] if newest is None else [newest]
+    mine = [*published, *newest_only]
+    keep = {id(p): p for p in newest_only}
     heard = neighbours if isinstance(neighbours, Sequence) else ()  # garbage in: no pairs
     for apt in heard:
         t0 = apt.t0 if isinstance(apt, APT) else None
@@ -245,33 +246,22 @@ class Collisions:
             n = len(valid)  # every pair is the paper's: one buffer shared by all
             shared = np.broadcast_to(latest, (n, *latest.shape))
             return _Pairs(valid, shared[:, 1:], shared[:, 0], np.zeros(n, dtype=bool))
-        apts: list[APT] = []
-        mine: list[np.ndarray] = []
-        frozen: list[bool] = []
+        out: list[tuple[APT, np.ndarray, bool]] = []  # (APT, our points of the pair, frozen)
         for apt in valid:
             stale = apt.agent_id >= 0 and t - apt.t0 > late
             match = pair_plan(published, apt.t0) if stale else None
             if match is None:
-                apts.append(apt)
-                mine.append(latest)
-                frozen.append(False)
-                continue
-            then = match.at(times)
-            if apt.cooperative:
-                apts.append(apt)
-                mine.append(then)
-                frozen.append(True)
-                continue
-            apts.append(apt)  # the whole separation from where it brakes to
-            mine.append(latest)
-            frozen.append(False)
-            if apt.announced is not None:  # and our half of the plane it may keep to
-                heard = APT(apt.agent_id, apt.t0, apt.h, apt.announced, True, apt.margin)
-                apts.append(heard)
-                mine.append(then)
-                frozen.append(True)
-        stacked = np.stack(mine)
-        return _Pairs(apts, stacked[:, 1:], stacked[:, 0], np.array(frozen))
+                out.append((apt, latest, False))
+            elif apt.cooperative:
+                out.append((apt, match.at(times), True))
+            else:
+                out.append((apt, latest, False))  # the whole separation from where it brakes to
+                if apt.announced is not None:  # and our half of the plane it may keep to
+                    heard = APT(apt.agent_id, apt.t0, apt.h, apt.announced, True, apt.margin)
+                    out.append((heard, match.at(times), True))
+        stacked = np.stack([mine for _, mine, _ in out])
+        frozen = np.array([f for _, _, f in out])
+        return _Pairs([a for a, _, _ in out], stacked[:, 1:], stacked[:, 0], frozen)
 
     def _select(
         self, pairs: _Pairs, t: float, x0: np.ndarray, own: np.ndarray, seen: Versions
