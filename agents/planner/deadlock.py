@@ -1,8 +1,9 @@
 """Deadlock detection and right-hand-rule resolution (docs/METHOD.md, "Deadlock").
 
 After Chen, Guo and Li (IEEE TAC 2024, IMPC-DR): an agent is in deadlock when its plan's
-terminal point has stopped approaching the sub-goal over a window while a neighbour agent's
-separation rows are imposed and it is still away from the sub-goal. Resolution moves the cost's
+terminal point has stopped approaching the sub-goal over a window while the rows of a
+neighbour in the way are imposed (in_the_way: one coming our way, parked at its exit slot or
+silent; not one in a queue) and it is still away from the sub-goal. Resolution moves the cost's
 target to the right of the agent's way to its sub-goal, by more each window the deadlock lasts
 (the adaptive part), and for the first window of each level aims from a point a little back
 from where the agent is: a jam of agents pressed against each other has no room to turn in
