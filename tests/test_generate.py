@@ -68,6 +68,11 @@ def test_the_families_draw_what_they_are_named_for() -> None:
         assert tube.clearance(np.asarray(stop.path[-1])) > -0.5 * tube.r_safe  # ends inside
         first, second = resolve_tree(generate("opposite", seed)).obstacles
         assert first.path[0] != second.path[0]
+        two_way = build_layout(resolve_tree(generate("two-way", seed)))
+        back = sum(task.from_end for task in two_way.tasks.values())
+        n = len(two_way.tasks)
+        assert n // 3 <= back <= n - n // 3 and back > 0  # both ways
+        assert resolve_tree(generate("two-way", seed)).tube.traffic == "two-way"
 
 
 def test_obstacles_that_stop_all_stop_on_one_side_of_the_tube() -> None:
@@ -173,7 +178,8 @@ def test_the_battery_classes_each_failure_and_names_why_agents_hold() -> None:
 
 
 def test_battery_jobs_name_distinct_scenarios_per_seed_and_the_summary_counts_them() -> None:
-    a, b = jobs(14, 0, list(FAMILIES)), jobs(14, 1, list(FAMILIES))
+    n = 2 * len(FAMILIES)
+    a, b = jobs(n, 0, list(FAMILIES)), jobs(n, 1, list(FAMILIES))
     assert [j[0] for j in a] == list(FAMILIES) * 2
     assert not {j[:2] for j in a} & {j[:2] for j in b}
     rows = [

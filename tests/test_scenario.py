@@ -22,6 +22,9 @@ EXPECTED = {
     "hw-dynamic-3": 3,
     "corridor-swap-2": 2,
     "square-swap-4": 4,
+    "square-swap-8": 8,
+    "swap-ends-16": 16,
+    "head-on-corridor-12": 12,
 }
 
 

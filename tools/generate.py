@@ -14,7 +14,10 @@ The families (docs/SCENARIOS.md, "Generated scenarios"):
   each timed to meet the swarm;
 - `stopping`: an obstacle that enters the tube and stops inside it;
 - `opposite`: two obstacles from opposite sides at about the same place;
-- `mixed`: any tube, band and obstacles of the above together.
+- `mixed`: any tube, band and obstacles of the above together;
+- `two-way`: a straight or curved tube under `traffic = "two-way"`, a third to two thirds of
+  the agents starting at its end and flying to its start, and half the time one obstacle
+  crossing.
 
 Every scenario has 8-32 agents. The generator only makes scenarios a swarm can fly: the tubes
 neither fold nor cross themselves, obstacles keep clear of the start and exit grids, and the
@@ -36,7 +39,9 @@ from swarm_runtime.config.scenario import Scenario, ScenarioError, from_tree, tr
 from tube_service.layout import Layout, build_layout
 from tube_service.tube import Tube
 
-FAMILIES = ("curved", "bottleneck", "altitude", "crossing", "stopping", "opposite", "mixed")
+FAMILIES = (
+    "curved", "bottleneck", "altitude", "crossing", "stopping", "opposite", "mixed", "two-way",
+)  # fmt: skip
 AGENTS = (8, 32)
 BEND_RADIUS = (2.5, 6.0)  # centreline radius of an arc (m)
 TUBE_RADIUS = (0.9, 1.3)  # radius of the wide stretches (m)
@@ -77,6 +82,8 @@ def generate(family: str, seed: int) -> dict[str, Any]:
         tree = {"name": f"gen-{family}-{seed}", **_draw(family, rng)}
         try:
             tube = _laid_out(tree)
+            if family == "two-way":
+                tube = _laid_out(_both_ways(tree, tube.layout, rng))
         except ScenarioError:
             continue  # a tube that folds or a swarm that does not fit: draw again
         obstacles = _draw_obstacles(family, rng, tube)
@@ -104,7 +111,8 @@ def generate_toml(family: str, seed: int) -> str:
 def _draw(family: str, rng: np.random.Generator) -> dict[str, Any]:
     with_obstacles = ["straight", "curved"]
     shapes = {"curved": ["curved"], "bottleneck": ["bottleneck"], "crossing": with_obstacles,
-              "stopping": with_obstacles, "opposite": with_obstacles}  # fmt: skip
+              "stopping": with_obstacles, "opposite": with_obstacles,
+              "two-way": with_obstacles}  # fmt: skip
     shape = str(rng.choice(shapes.get(family, ["straight", "curved", "bottleneck"])))
     agents = int(rng.integers(AGENTS[0], AGENTS[1] + 1))
     radius = _uniform(rng, TUBE_RADIUS)
@@ -191,6 +199,31 @@ def _grid_length(agents: int, radius: float) -> float:
     return math.ceil(agents / per_row) * SPACING + 0.3
 
 
+def _both_ways(tree: dict[str, Any], layout: Layout, rng: np.random.Generator) -> dict[str, Any]:
+    """The tree with part of the swarm flying from the tube's end to its start.
+
+    The layout pairs its start rows, front row first, with its exit rows, deepest first; the
+    agents that come back take the pairs from the back: the exit rows nearest the middle are
+    their front rows and the start rows nearest the entrance their deepest, so neither swarm
+    has to overtake within itself."""
+    n = len(layout.starts)
+    back = int(rng.integers(n // 3, n - n // 3 + 1))
+    agents = []
+    for i in range(n):
+        start, exit_slot = layout.starts[i], layout.tasks[i].exit_slot
+        if i >= n - back:
+            start, exit_slot = exit_slot, start
+        agents.append({"id": i, "start": _point(start), "exit": _point(exit_slot)})
+    tree["agents"] = agents
+    tree["tube"] = {"traffic": "two-way"}
+    tree["description"] += f", {back} of them coming back (two-way traffic)"
+    return tree
+
+
+def _point(p: np.ndarray) -> list[float]:
+    return [round(float(v), 4) for v in p]
+
+
 def _laid_out(tree: dict[str, Any]) -> _Tube:
     scenario = from_tree(tree["name"], tree)
     layout = build_layout(scenario)
@@ -212,6 +245,8 @@ def _draw_obstacles(
         kinds = ["stopping"]
     elif family == "opposite":
         kinds = ["opposite"]
+    elif family == "two-way":
+        kinds = ["crossing"] if rng.random() < 0.5 else []
     elif family == "mixed":
         pick = int(rng.integers(0, 4))
         kinds = [str(rng.choice(["crossing", "stopping", "opposite"])) for _ in range(pick)]

@@ -22,10 +22,12 @@ import shapely
 from swarm_runtime.config.tube import TubeConfig
 from swarm_runtime.geometry import HullConstraint, ObstaclePath
 from swarm_runtime.obstacles import Obstacle
+from tube_service.direction import DerivedTubes, ReversedView, mirrored_blocked, mirrored_task
 from tube_service.elastic import ElasticTube
 from tube_service.exits import ExitAssigner
 from tube_service.hull import AgentTask, HullManager
 from tube_service.hull_cuts import clear_of
+from tube_service.lanes import lane_blocked, lane_bounds, lane_tube, oncoming
 from tube_service.tube import Tube
 
 
@@ -98,12 +100,28 @@ class TubeServiceCore:
         # counted in planning steps (None: one update per step, as under the sim clock).
         self.planning_step = planning_step
         self.elastic = ElasticTube(nominal, cfg.elastic, eps)
-        self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in tasks.items()}
-        self.exits = (
-            ExitAssigner(nominal, tasks, cfg.exit_claim_distance, cfg.exit_park_distance)
-            if cfg.exits == "by_arrival"
-            else None
-        )
+        # Agents travelling from the tube's end work in the reversed tube's frame throughout
+        # (tube_service.direction); `tasks` are in the tube's own.
+        self.from_end = frozenset(aid for aid, task in tasks.items() if task.from_end)
+        self._reversed = ReversedView(nominal)
+        # Two-way traffic: lanes of the tubes hulls are built in (tube_service.lanes).
+        self._lanes = DerivedTubes(lane_tube) if cfg.traffic == "two-way" else None
+        self._in_lane: dict[int, str] = {}  # "lane", "merge" (heading for it) or ""
+        own = {
+            aid: mirrored_task(task, nominal.length) if aid in self.from_end else task
+            for aid, task in tasks.items()
+        }
+        self.managers = {aid: HullManager(aid, task, cfg.hull) for aid, task in own.items()}
+        # One pool of exit slots per end: an agent is handed only slots at the end it travels
+        # to, so agents that swap ends arrive only by crossing.
+        self.exits: list[tuple[ExitAssigner, bool]] = []
+        if cfg.exits == "by_arrival":
+            for from_end in (False, True):
+                pool = {a: t for a, t in own.items() if (a in self.from_end) == from_end}
+                if pool or not from_end:  # agents without a task join the tube's own pool
+                    tube = self._reversed.tube(nominal) if from_end else nominal
+                    claim, park = cfg.exit_claim_distance, cfg.exit_park_distance
+                    self.exits.append((ExitAssigner(tube, pool, claim, park), from_end))
         self.default_tasks = 0  # agents that reported a position without a task
         self._built_on: dict[int, tuple[Tube, tuple[tuple[float, float], ...]]] = {}
         self._hull_poly: dict[int, tuple[HullConstraint, shapely.Polygon]] = {}
@@ -265,6 +283,58 @@ class TubeServiceCore:
         spacing = self.cfg.hull.queue_spacing * self.elastic.nominal.r_safe
         return queue_starts(tube, stations, blocked, spacing, self.cfg.hull.block_standoff)
 
+    def _lane_users(self, tube: Tube, positions: Mapping[int, np.ndarray]) -> set[int]:
+        """Under two-way traffic, the agents with someone coming the other way ahead of them
+        (tube_service.lanes); those parked at their exits come no more."""
+        if self._lanes is None or not self.from_end:
+            return set()
+        progress, moving = {}, set()
+        park = self.cfg.exit_park_distance
+        for aid, p in positions.items():
+            if not np.all(np.isfinite(p[:3])):
+                continue
+            progress[aid] = tube.project(p[:2])
+            mgr = self.managers.get(aid)
+            if mgr is None or np.linalg.norm(p[:3] - mgr.task.exit_slot) > park:
+                moving.add(aid)
+        return oncoming(progress, self.from_end, moving, self.elastic.nominal.r_safe)
+
+    def _lane(
+        self,
+        tube: Tube,
+        blocked: tuple[tuple[float, float], ...],
+        p: np.ndarray,
+        task: AgentTask,
+    ) -> tuple[Tube, tuple[tuple[float, float], ...], float | None, bool]:
+        """The tube the agent's hull is built in, the blocked stretches on it, its sub-goal's
+        offset from that tube's centreline and whether it is its lane.
+
+        In its lane: the lane of `tube` (its own frame), the sub-goal in the lane. Outside it
+        (it was flying in the whole section when someone came the other way): the whole
+        section, the sub-goal moved across into the lane (HullManager.update, `merging`), so
+        that it merges with every hard row kept (a lane's hull around an agent outside it would
+        soften them). Where no lane can be
+        made: `tube` itself, and no offset."""
+        assert self._lanes is not None
+        lane = self._lanes.get(tube)
+        if lane is None:
+            return tube, blocked, None, False
+        offsets, halves = lane_bounds(tube)
+        u = tube.station(tube.project(p[:2]))
+        stations = np.arange(tube.n, dtype=float)
+        centre = float(np.interp(u, stations, offsets))
+        if not lane.contains(p[:2]):
+            half = float(np.interp(u, stations, halves))
+            return tube, blocked, float(np.clip(task.lane, centre - half, centre + half)), False
+        return lane, lane_blocked(blocked, tube, lane), task.lane - centre, True
+
+    def _travelling(
+        self, positions: Mapping[int, np.ndarray], from_end: bool
+    ) -> dict[int, np.ndarray]:
+        """The positions of the agents that travel from the tube's end (from_end False: from its
+        start)."""
+        return {a: p for a, p in positions.items() if (a in self.from_end) == from_end}
+
     def _last_xy(self, aid: int, positions: Mapping[int, np.ndarray]) -> np.ndarray:
         p = positions.get(aid)
         if p is not None:
@@ -292,21 +362,48 @@ class TubeServiceCore:
         hull_tube = self.elastic.ahead(ahead_s)
         motion = self.elastic.motion(ahead_s) if self.cfg.hull.drift else None
         triggers: dict[int, str] = {}
-        if self.exits is not None:
-            known = {a: p for a, p in agent_positions.items() if a in self.managers}
-            for aid, task in self.exits.step(known, res.tube).items():
+        reverse = self._reversed
+        reverse.begin_step()
+        if self._lanes is not None:
+            self._lanes.begin_step()
+        for assigner, from_end in self.exits:
+            mine = self._travelling(agent_positions, from_end)
+            known = {a: p for a, p in mine.items() if a in self.managers}
+            tube = reverse.tube(res.tube) if from_end else res.tube
+            for aid, task in assigner.step(known, tube).items():
                 self.managers[aid].retask(task)
         stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
-        queued = self._queued(hull_tube, positions, stops, res.blocked)
+        ahead_rev = reverse.tube(hull_tube) if self.from_end else hull_tube
+        blocked_rev = mirrored_blocked(res.blocked, res.tube.length)
+        queued = {
+            **self._queued(hull_tube, self._travelling(positions, False), stops, res.blocked),
+            **self._queued(ahead_rev, self._travelling(positions, True), stops, blocked_rev),
+        }
+        motion_rev = reverse.motion(motion) if self.from_end else None
         threats = [ob.position_at(t) for ob in obstacles if ob.height > self.elastic.nominal.z_min]
+        in_lanes = self._lane_users(res.tube, positions)
         for aid, p in positions.items():
             mgr = self._manager(aid)
-            blocked = queued.get(aid, res.blocked)
+            from_end = aid in self.from_end
+            blocked = queued.get(aid, blocked_rev if from_end else res.blocked)
+            tube = self._hull_tube(p[:2], ahead_s, hull_tube)
+            if from_end:
+                tube = reverse.tube(tube)
+            moves = motion_rev if from_end else motion
+            lane, in_lane = None, False
+            if aid in in_lanes and self._lanes is not None:
+                tube, blocked, lane, in_lane = self._lane(tube, blocked, p, mgr.task)
+                moves = None if in_lane else moves  # a lane's hull holds still
             moved = self._tube_moved_near(aid, p[:2], res.tube, blocked)
+            mode = "lane" if in_lane else "merge" if lane is not None else ""
+            if self._in_lane.get(aid, "") != mode:
+                moved, self._in_lane[aid] = True, mode  # into, towards or out of a lane
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
             stop = stops[aid]
-            tube = self._hull_tube(p[:2], ahead_s, hull_tube)
-            _, trigger = mgr.update(t, p, tube, moved or intruder, blocked, stop, motion, threats)
+            merging = lane is not None and not in_lane
+            _, trigger = mgr.update(
+                t, p, tube, moved or intruder, blocked, stop, moves, threats, lane, merging
+            )
             if trigger is not None:
                 triggers[aid] = trigger
                 self._built_on[aid] = (res.tube, blocked)

@@ -43,6 +43,9 @@ class AgentTask:
     # Hold at this arc length, short of the slot, until told otherwise (tube_service.exits: a
     # row is entered only once the rows beyond it are full). None: go to the slot.
     wait_s: float | None = None
+    # The agent travels from the tube's end to its start (layout): the tube service keeps its
+    # hull, queue and exit row in the reversed tube's frame (tube_service.direction).
+    from_end: bool = False
 
     def __post_init__(self) -> None:
         slot = np.asarray(self.exit_slot, dtype=float).reshape(-1)
@@ -437,13 +440,19 @@ class HullManager:
         stop: np.ndarray | None = None,
         motion: WallMotion | None = None,
         threats: Sequence[np.ndarray] = (),
+        lane: float | None = None,
+        merging: bool = False,
     ) -> tuple[HullConstraint, str | None]:
         """The current hull and the trigger that rebuilt it this call ("init", "task",
         "obstacle", "time", "stalled"), or None if the previous hull still holds. `stop`: see
         build_hull.
         `motion`: how the tube of now moves, for a hull that drifts with the walls
         (drifting_hull); `tube` is the part that stays admissible, for one that holds still.
-        `threats`: x-y of the obstacles' centres (build_hull)."""
+        `threats`: x-y of the obstacles' centres (build_hull). `lane`: the sub-goal's lateral
+        offset from `tube`'s centreline in place of the task's (`tube` a lane of the tube,
+        tube_service.lanes). `merging`: the agent is outside the lane it must keep to; its
+        sub-goal goes no further along the tube than the agent, so that it moves across into
+        the lane behind those already in it and does not meet the other way's agents there."""
         p = np.asarray(p, dtype=float)
         s_p = tube.project(p[:2])
         if self._still is None or np.linalg.norm(p[:2] - self._still[1][:2]) >= STALL_DISTANCE:
@@ -463,7 +472,11 @@ class HullManager:
         if trigger is not None:
             assert self.goal_station is not None
             pull_back = trigger == "stalled"
-            self.hull = self._build(t, p, tube, blocked, stop, motion, pull_back, threats)
+            task = self.task if lane is None else replace(self.task, lane=lane)
+            s_cap = s_p if merging else None
+            self.hull = self._build(
+                t, p, tube, blocked, stop, motion, pull_back, threats, task, s_cap
+            )
             self.builds += 1
         assert self.hull is not None
         return self.hull, trigger
@@ -487,14 +500,19 @@ class HullManager:
         motion: WallMotion | None,
         pull_back: bool = False,
         threats: Sequence[np.ndarray] = (),
+        task: AgentTask | None = None,
+        s_cap: float | None = None,
     ) -> HullConstraint:
         assert self.goal_station is not None
+        task = self.task if task is None else task
         s_goal = tube.s_at_station(self.goal_station)
-        still = build_hull(
-            tube, p, self.task, s_goal, self.cfg, t, blocked, stop, pull_back, threats
-        )
+        if s_cap is not None:
+            s_goal = min(s_goal, s_cap)
+        still = build_hull(tube, p, task, s_goal, self.cfg, t, blocked, stop, pull_back, threats)
         if motion is None:
             return still
         s_now = motion.now.s_at_station(self.goal_station)
-        drifting = drifting_hull(motion, p, self.task, s_now, self.cfg, t, blocked, stop, threats)
+        if s_cap is not None:
+            s_now = min(s_now, motion.now.project(p[:2]))
+        drifting = drifting_hull(motion, p, task, s_now, self.cfg, t, blocked, stop, threats)
         return still if drifting is None else drifting

@@ -25,6 +25,7 @@ from swarm_runtime.config.scenario import (
     SegmentSpec,
     SwarmSpec,
 )
+from tube_service.direction import travels_from_end
 from tube_service.hull import AgentTask
 from tube_service.tube import Tube, TubeGeometryError
 
@@ -217,12 +218,30 @@ def build_layout(scenario: Scenario) -> Layout:
             start_of[spec.id] = np.array(spec.start, dtype=float)
         if spec.exit is not None:
             exit_of[spec.id] = np.array(spec.exit, dtype=float)
+    _check_lanes(tube, scenario)
     _check_slots(tube, start_of, "start", scenario.planner.r_safe)
     _check_slots(tube, exit_of, "exit", scenario.planner.r_safe)
     tasks = {
-        i: AgentTask(lane=lateral_offset(tube, exit_of[i]), exit_slot=exit_of[i]) for i in exit_of
+        i: AgentTask(
+            lane=lateral_offset(tube, exit_of[i]),
+            exit_slot=exit_of[i],
+            from_end=travels_from_end(tube, start_of[i][:2], exit_of[i][:2]),
+        )
+        for i in exit_of
     }
     return Layout(tube=tube, starts=start_of, tasks=tasks)
+
+
+def _check_lanes(tube: Tube, scenario: Scenario) -> None:
+    """Two-way traffic needs a lane at least r'_min / 2 wide each way (tube_service.lanes)."""
+    r = scenario.planner.r_safe
+    if scenario.tube.traffic == "two-way" and float(np.min(tube.radii)) < 2.0 * r - 1e-9:
+        i = int(np.argmin(tube.radii))
+        raise ScenarioError(
+            f'tube.traffic = "two-way": the tube radius is {tube.radii[i]:.3g} m at waypoint '
+            f"{i}, less than 2 r'_min = {2.0 * r:.3g} m, the least that holds two lanes; "
+            'widen the tube or use traffic = "one-way"'
+        )
 
 
 def _check_slots(tube: Tube, slots: dict[int, np.ndarray], what: str, r_safe: float) -> None:

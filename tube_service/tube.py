@@ -252,6 +252,14 @@ class Tube:
             )
         return Tube(c, self.radii, self.z_min, self.z_max, self.r_safe, version)
 
+    def reversed(self) -> Tube:
+        """The same tube seen from its end: waypoints in the opposite order, so arc length runs
+        from the old end (s' = length - s), station u' = n - 1 - u and the left normal flips."""
+        return Tube(
+            self.centreline[::-1], self.radii[::-1], self.z_min, self.z_max, self.r_safe,
+            self.version,
+        )  # fmt: skip
+
     @classmethod
     def polyline(
         cls,

@@ -4,6 +4,7 @@ be carried in (tube_service.hull.drifting_hull)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,16 @@ class WallMotion:
         v = self.velocities
         i = np.arange(v.shape[0])
         return np.array([np.interp(station, i, v[:, k]) for k in (0, 1)])
+
+    def reversed(self, reverse: Callable[[Tube], Tube]) -> WallMotion:
+        """The same motion seen from the tube's end (`reverse`: Tube.reversed, or a cache of
+        it): the waypoints in the opposite order and their offsets along the flipped normals,
+        so every section moves as before."""
+        o_now, o_then = self.offsets
+        return WallMotion(
+            reverse(self.now), reverse(self.later), self.lookahead, reverse(self.nominal),
+            (-o_now[::-1], -o_then[::-1]),
+        )  # fmt: skip
 
     def carried(self, drift: np.ndarray, extra: float = 0.0) -> Tube | None:
         """The part of the tube of now whose points, moved by drift * lookahead, are in the tube

@@ -110,6 +110,9 @@ class TubeConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # Not in the paper, whose exit goals are fixed: "by_arrival" hands the exit slots out in
     # order of arrival (tube_service.exits), "fixed" keeps each agent's own slot.
     exits: Literal["by_arrival", "fixed"] = "by_arrival"
+    # Not in the paper, whose swarm all flies one way: "two-way" keeps each direction to the
+    # right half of the tube wherever someone comes the other way (tube_service.lanes).
+    traffic: Literal["one-way", "two-way"] = "one-way"
     # m of arc length before the nearest exit row: early enough that the swarm can still sort
     # itself laterally before the rows (measured: docs/REPRODUCTION.md).
     exit_claim_distance: NonNegative = 3.0
