@@ -106,7 +106,7 @@ class TubeServiceCore:
         self._reversed = ReversedView(nominal)
         # Two-way traffic: lanes of the tubes hulls are built in (tube_service.lanes).
         self._lanes = DerivedTubes(lane_tube) if cfg.traffic == "two-way" else None
-        self._in_lane: dict[int, str] = {}  # "lane", "merge" (heading for it) or ""
+        self._lane_mode: dict[int, str] = {}  # "lane", "merge" (heading for it) or ""
         own = {
             aid: mirrored_task(task, nominal.length) if aid in self.from_end else task
             for aid, task in tasks.items()
@@ -313,10 +313,8 @@ class TubeServiceCore:
         (it was flying in the whole section when someone came the other way): the whole
         section, the sub-goal moved across into the lane (HullManager.update, `merging`), so
         that it merges with every hard row kept (a lane's hull around an agent outside it would
-        soften them). Where no lane can be
-        made: `tube` itself, and no offset."""
-        assert self._lanes is not None
-        lane = self._lanes.get(tube)
+        soften them). Where no lane can be made: `tube` itself, and no offset."""
+        lane = self._lanes.get(tube) if self._lanes is not None else None
         if lane is None:
             return tube, blocked, None, False
         offsets, halves = lane_bounds(tube)
@@ -391,13 +389,13 @@ class TubeServiceCore:
                 tube = reverse.tube(tube)
             moves = motion_rev if from_end else motion
             lane, in_lane = None, False
-            if aid in in_lanes and self._lanes is not None:
+            if aid in in_lanes:
                 tube, blocked, lane, in_lane = self._lane(tube, blocked, p, mgr.task)
                 moves = None if in_lane else moves  # a lane's hull holds still
             moved = self._tube_moved_near(aid, p[:2], res.tube, blocked)
             mode = "lane" if in_lane else "merge" if lane is not None else ""
-            if self._in_lane.get(aid, "") != mode:
-                moved, self._in_lane[aid] = True, mode  # into, towards or out of a lane
+            if self._lane_mode.get(aid, "") != mode:
+                moved, self._lane_mode[aid] = True, mode  # into, towards or out of a lane
             intruder = self._new_intruder(aid, mgr.hull, t, obstacles)
             stop = stops[aid]
             merging = lane is not None and not in_lane
