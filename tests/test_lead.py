@@ -189,3 +189,33 @@ def test_the_state_observer_follows_a_plan_made_between_two_of_its_steps() -> No
     # A plan not flown by time (a vehicle's own controller follows its setpoints): between its
     # steps the observer has nothing to compare with and takes the measurement.
     assert predicted(planner.state.plan, H, t) is None
+
+
+def test_the_state_observer_follows_a_plan_made_less_than_a_step_after_the_last() -> None:
+    """Planning slots jitter on a busy core: a plan made 0.16 s after the last (h = 0.2 s)
+    lies before that plan's first step. The observer flies the last plan from the state it was
+    made from, by its first input, instead of restarting from the raw measurement (which put a
+    true centre 5 cm off its estimate and out of a 0.2 m altitude band on one core)."""
+    from agents.planner import PlanInput, Planner
+    from agents.planner.estimator import estimate, predicted
+
+    planner = Planner(0, CFG)
+    hull = HullConstraint(A=np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]),
+                          b=np.array([20.0, 5.0, 2.0, 2.0]), z_min=0.5, z_max=1.5,
+                          subgoal=np.array([10.0, 0.0, 1.0]))  # fmt: skip
+    x = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    for k in range(3):
+        out = planner.step(
+            PlanInput(t=k * H, state=x, hull=hull, neighbours=[], u_prev=np.zeros(3))
+        )
+        x = np.concatenate([out.positions[0], out.velocities[0]])
+    plan = planner.state.plan
+    assert plan is not None and plan.start is not None
+    dt = 0.8 * H
+    t = plan.t + dt
+    true = fly(plan.start, InputSchedule(plan.inputs[0:1]), plan.t, dt)
+    np.testing.assert_allclose(predicted(plan, H, t, between=True), true, atol=1e-12)
+    noisy = true + np.array([0.05, -0.05, 0.0, 0.0, 0.0, 0.0])
+    estimated, _ = estimate(CFG, plan, planner.state.filtered, t, noisy, between=True)
+    assert np.linalg.norm(estimated[:3] - true[:3]) < 0.5 * 0.05 * math.sqrt(2)
+    assert predicted(plan, H, t) is None  # not flown by time: the measurement, as before

@@ -47,8 +47,11 @@ def estimate(
 def predicted(plan: Plan | None, h: float, t: float, between: bool = False) -> np.ndarray | None:
     """The previous plan's state at t, from its first step on: at one of its steps its
     planned point; with `between` (the plan is flown by time), also between two (a
-    wall-clock plan made for a later moment than one step on, agents.lead): the plan's
-    state flown on with that step's input."""
+    wall-clock plan made for a later moment than one step on, agents.lead), or before its
+    first step (a plan made less than a step after the last: planning slots that jitter on a
+    busy core): the plan's state flown on with that step's input. Without it, such a step
+    planned from the raw measurement, sigma of noise at once (a true centre 5 cm off its
+    estimate climbed out of a 0.2 m altitude band on one core)."""
     if plan is None:
         return None
     K = plan.inputs.shape[0]
@@ -58,13 +61,18 @@ def predicted(plan: Plan | None, h: float, t: float, between: bool = False) -> n
         if not between:
             return None
         shift = math.floor(steps)
-        if not 1 <= shift < K:
+        if shift == 0 and plan.start is not None:
+            at = plan.start
+        elif 1 <= shift < K:
+            at = np.concatenate([plan.apt.points[shift - 1], plan.velocities[shift - 1]])
+        else:
             return None
-        at = np.concatenate([plan.apt.points[shift - 1], plan.velocities[shift - 1]])
         tau = t - (plan.t + shift * h)
         P, V = rollout(at, plan.inputs[shift : shift + 1], tau)
         x_pred = np.concatenate([P[0], V[0]])
         return x_pred if np.all(np.isfinite(x_pred)) else None
+    if shift == 0 and plan.start is not None:
+        return plan.start.copy()
     if not 1 <= shift <= K:
         return None
     x_pred = np.concatenate([plan.apt.points[shift - 1], plan.velocities[shift - 1]])

@@ -49,7 +49,7 @@ class Outputs:
         goal = None if posed is None else posed.ctx.subgoal  # where this plan was going
         final = posed is not None and bool(getattr(posed.ctx.inp.hull, "is_final", False))
         apt = APT(self.agent_id, t, hz.h, positions, subgoal=goal, final=final)
-        plan = Plan(t, apt, inputs.copy(), velocities)
+        plan = Plan(t, apt, inputs.copy(), velocities, np.array(x0, dtype=float))
         u_cmd = inputs[0].copy()
         bounds = posed.bounds if posed is not None else None
         r = self._row_values(U, bounds)

@@ -27,6 +27,7 @@ class Plan:
     apt: APT
     inputs: np.ndarray  # (K, 3)
     velocities: np.ndarray  # (K, 3)
+    start: np.ndarray | None = None  # (6,) the state it was made from, at t
 
 
 @dataclass(frozen=True)
