@@ -33,13 +33,10 @@ def _fly(tmp_path: Path, scenario: str, cpus: set[int] | None = None) -> dict[st
     return summary
 
 
-def _safe_and_arrived(s: dict[str, Any], agents: int, tube_slack: float = 0.0) -> None:
+def _safe_and_arrived(s: dict[str, Any], agents: int) -> None:
     assert s["arrived"] == agents, s
     assert s["collisions"] == 0 and s["obstacle_collisions"] == 0, s
-    if tube_slack:
-        assert s["min_boundary_clearance_m"] >= -tube_slack, s
-    else:
-        assert s["tube_violations"] == 0, s
+    assert s["tube_violations"] == 0, s
     assert s["t_finish_s"] <= 2 * QUIET_ARRIVAL_S[s["scenario"]], s
 
 
@@ -48,14 +45,12 @@ def test_the_whole_swarm_on_one_core_slows_down_and_stays_in_the_tube(tmp_path: 
     """Every process of the run on core 0: the state-to-command path takes longer than on
     two quiet cores (how much longer depends on the CPU); the agents plan that far ahead, the
     run's clock slows to what the tube service keeps up with (never a planning step ahead of
-    the hulls), and every agent arrives.
-
-    Not yet the target: on this core the agents squeezed at the bottleneck still end up a few
-    centimetres outside the tube now and then (up to 3.4 cm in the runs measured, beside walls
-    that deform faster than the hull's look-ahead predicts; docs/BENCHMARKS.md, "Real time
-    under load"), so the tube is held to 6 cm here, not to zero."""
+    the hulls), and every agent arrives without leaving the tube. Planning slots jitter on one
+    core, and a plan made less than a step after the last once restarted the state observer
+    from the raw measurement: agents a few centimetres outside the tube (or its altitude
+    band) in most runs, up to 3.4 cm (docs/BENCHMARKS.md, "Real time under load")."""
     s = _fly(tmp_path, "paper-dynamic-12", cpus={0})
-    _safe_and_arrived(s, 12, tube_slack=0.06)
+    _safe_and_arrived(s, 12)
     # The agents led for what they measured: how slow one core makes the state-to-command
     # path depends on the machine (p50 36-53 ms on one AMD EPYC vCPU, 15 ms on a faster one),
     # so the test holds the lead to the measured response, not to a figure: at least the
