@@ -22,9 +22,9 @@ import pytest
 from launching import launched
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from swarm_runtime.config.scenario import resolve
+from swarm_runtime.config.scenario import resolve, tree_to_toml
 from swarm_runtime.messages import AptMsg, decode
-from tools.generate import FAMILIES, generate_toml
+from tools.generate import FAMILIES, generate
 from tools.logs import open_log
 from tools.simulate import simulate
 
@@ -119,12 +119,22 @@ def test_simulate_restores_the_callers_blas_threads() -> None:
 GENERATED_TEN = [(FAMILIES[k % len(FAMILIES)], 700 + k) for k in range(10)]
 
 
+def _few(tree: dict, n: int) -> dict:
+    """The tree for n agents: its `[[agents]]` (two-way traffic) cut to the first and the last,
+    renumbered, so that both directions still fly."""
+    agents = tree.get("agents") or []
+    if agents:
+        keep = agents[: n - n // 2] + agents[len(agents) - n // 2 :]
+        tree["agents"] = [{**a, "id": i} for i, a in enumerate(keep)]
+    return tree
+
+
 @pytest.mark.parametrize(("family", "seed"), GENERATED_TEN)
 def test_launch_gives_the_verdict_of_simulate_on_generated_scenarios(
     tmp_path: Path, family: str, seed: int
 ) -> None:
     path = tmp_path / f"gen-{family}-{seed}.toml"
-    path.write_text(generate_toml(family, seed))
+    path.write_text(tree_to_toml(_few(generate(family, seed), 5)))
     sets = ["run.duration=3", "swarm.agents=5"]
     reference = flight(msgspec.to_builtins(simulate(resolve(str(path), sets)).metrics))
     summary, _ = launch_sim(tmp_path, str(path), sets, None, tmp_path / "run.mcap")
