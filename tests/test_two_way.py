@@ -101,11 +101,15 @@ def test_two_way_traffic_needs_a_tube_that_holds_two_lanes() -> None:
 def test_two_swarms_swap_ends_in_their_lanes(name: str) -> None:
     """The two crowds keep to their lanes: all arrive, each at the other end from its start,
     with 0 collisions, 0 tube violations and every pair planned r'_min apart."""
-    sim = SwarmSimulation(resolve(name))
-    starts = {i: float(a.start[0]) for i, a in enumerate(sim.scenario.agents)}  # type: ignore[index]
-    while not sim.done and sim.snapshot.t < sim.scenario.run.duration - 1e-9:
-        sim.step()
-    m = sim.finish()
+    flown: list[SwarmSimulation] = []
+
+    def keep(sim: SwarmSimulation) -> None:  # the simulation, for its world's exit slots
+        if not flown:
+            flown.append(sim)
+
+    result = simulate(resolve(name), on_step=keep)
+    m, sim = result.metrics, flown[0]
+    starts = {a.id: float(a.start[0]) for a in result.scenario.agents}  # type: ignore[index]
     assert m.arrived == m.agents, m
     assert m.collisions == 0 and m.tube_violations == 0, m
     assert m.planned_separation_violations == 0 and m.d_min_planned_m >= m.r_safe_m, m

@@ -70,12 +70,12 @@ def oncoming(
     """The agents with someone coming the other way ahead of them: `progress` is arc length on
     the tube, `moving` the agents not parked at their exits, `margin` how far behind an agent
     one coming the other way still counts (level is ahead)."""
-    ahead_of_start = [progress[b] for b in moving if b in from_end and b in progress]
-    ahead_of_end = [progress[b] for b in moving if b not in from_end and b in progress]
-    last_from_end = max(ahead_of_start, default=-np.inf)  # the deepest agent coming back
-    last_from_start = min(ahead_of_end, default=np.inf)
+    coming_back = [progress[b] for b in moving if b in from_end and b in progress]
+    going_on = [progress[b] for b in moving if b not in from_end and b in progress]
+    furthest_back = max(coming_back, default=-np.inf)  # the last one coming back has to pass
+    nearest_on = min(going_on, default=np.inf)  # the last one going on has to pass
     return {
         a
         for a, s in progress.items()
-        if (s > last_from_start - margin if a in from_end else s < last_from_end + margin)
+        if (s > nearest_on - margin if a in from_end else s < furthest_back + margin)
     }
