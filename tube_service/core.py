@@ -371,13 +371,13 @@ class TubeServiceCore:
             for aid, task in assigner.step(known, tube).items():
                 self.managers[aid].retask(task)
         stops = {aid: self._stop_point(aid, t, dt, p) for aid, p in positions.items()}
-        ahead_rev = reverse.tube(hull_tube) if self.from_end else hull_tube
-        blocked_rev = mirrored_blocked(res.blocked, res.tube.length)
-        queued = {
-            **self._queued(hull_tube, self._travelling(positions, False), stops, res.blocked),
-            **self._queued(ahead_rev, self._travelling(positions, True), stops, blocked_rev),
-        }
-        motion_rev = reverse.motion(motion) if self.from_end else None
+        queued = self._queued(hull_tube, self._travelling(positions, False), stops, res.blocked)
+        blocked_rev, motion_rev = res.blocked, None  # the reversed frame's, when anyone uses it
+        if self.from_end:
+            blocked_rev = mirrored_blocked(res.blocked, res.tube.length)
+            back = self._travelling(positions, True)
+            queued |= self._queued(reverse.tube(hull_tube), back, stops, blocked_rev)
+            motion_rev = reverse.motion(motion)
         threats = [ob.position_at(t) for ob in obstacles if ob.height > self.elastic.nominal.z_min]
         in_lanes = self._lane_users(res.tube, positions)
         for aid, p in positions.items():

@@ -22,6 +22,7 @@ import signal
 import statistics
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -110,16 +111,18 @@ def compare_launches(
     return {"flown": len(picked), "same_verdict": len(picked) - len(differ), "differ": differ}
 
 
-def _map_or_stop(pool: ProcessPoolExecutor, work: list[Job]) -> list[dict[str, Any]]:
-    """pool.map(fly, work); on SIGTERM or Ctrl-C the workers are ended with it, never left
-    flying their scenarios on their own."""
+def map_or_stop(
+    pool: ProcessPoolExecutor, work: Sequence[Any], flight: Callable[[Any], Any] | None = None
+) -> list[Any]:
+    """pool.map(flight, work) (flight: `fly`, a generated scenario); on SIGTERM or Ctrl-C the
+    workers are ended with it, never left flying their scenarios on their own."""
 
     def stop(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, stop)
     try:
-        return list(pool.map(fly, work))
+        return list(pool.map(flight or fly, work))
     except KeyboardInterrupt:
         for worker in multiprocessing.active_children():
             worker.terminate()
@@ -247,7 +250,7 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     started = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=a.workers, mp_context=ctx) as pool:
-        rows = _map_or_stop(pool, jobs(a.count, a.seed, families, tuple(a.sets)))
+        rows = map_or_stop(pool, jobs(a.count, a.seed, families, tuple(a.sets)))
     folder = Path(a.failures or f"runs/battery-{a.seed}")
     write_failures(rows, folder)
     result = {

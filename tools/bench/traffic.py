@@ -22,6 +22,8 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any
 
+from tools.bench.battery import map_or_stop
+
 # (label, built-in, overrides)
 ONE_WAY = ("agents=[]", 'tube.traffic="one-way"')  # the default grids: every agent one way
 NO_LANES = ('tube.traffic="one-way"',)
@@ -97,7 +99,7 @@ def run(as_json: bool, argv: list[str]) -> dict[str, Any]:
     a = p.parse_args(argv)
     work = [(label, name, sets, s) for label, name, sets in VARIANTS for s in range(a.seeds)]
     with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn")) as pool:
-        rows = list(pool.map(fly, work))
+        rows = map_or_stop(pool, work, fly)
     result: dict[str, Any] = {"seeds": a.seeds, "variants": {}}
     for label, _, sets in VARIANTS:
         mine = [r for r in rows if r["label"] == label]
